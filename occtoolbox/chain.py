@@ -1,0 +1,197 @@
+"""The Kushner-Dupuis locally consistent Markov chain of a segment problem.
+
+For every state ``s`` and control ``u`` the chain moves to one of the ``2 * ndim`` grid neighbours with
+rates ``lambda_i^+- = c sigma_i^2 / h_i^2 + b_i^+- / h_i`` (``c = 1/2`` for the Ito generator, 1 for the
+paper's literal form), holds for ``dt = 1 / sum(lambda)`` and jumps with ``p = lambda dt``. Periodic axes
+wrap; at a bounded edge the outward rate is dropped, which reflects the chain. The chain is built once
+and shared by every solver (value iteration, policy iteration, LP, Kolmogorov).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import DynamicsError
+from .problem import SegmentProblem
+
+INTERIOR, TARGET, AVOID = 0, 1, 2
+
+
+@dataclass(frozen=True)
+class MarkovChain:
+    """Transition data, stored per state for cache-friendly sweeps.
+
+    Attributes
+    ----------
+    prob : ndarray, shape (n, K, 2 * ndim)
+        Jump probabilities to the neighbours in :attr:`neighbours` (0 where a rate was dropped).
+    neighbours : ndarray of int64, shape (n, 2 * ndim)
+        Neighbour order per axis ``d``: ``2 d`` is ``+h_d``, ``2 d + 1`` is ``-h_d``.
+    dt : ndarray, shape (n, K)
+        Holding time; ``inf`` marks a control under which the state cannot move (excluded).
+    cost_dt : ndarray, shape (n, K)
+        Running cost times ``dt``.
+    status : ndarray of int8, shape (n,)
+        :data:`INTERIOR`, :data:`TARGET` or :data:`AVOID`.
+    penalty, discount : float
+    """
+
+    prob: np.ndarray
+    neighbours: np.ndarray
+    dt: np.ndarray
+    cost_dt: np.ndarray
+    status: np.ndarray
+    penalty: float
+    discount: float
+    min_running_cost: float
+    shape: tuple[int, ...]
+    periodic: tuple[bool, ...]
+
+    @property
+    def n_states(self) -> int:
+        return self.status.shape[0]
+
+    @property
+    def n_controls(self) -> int:
+        return self.dt.shape[1]
+
+    def boundary_values(self, hjb: bool = True) -> np.ndarray:
+        """Values held fixed: 0 on the target and, for the HJB, ``M`` on the avoid set."""
+        values = np.zeros(self.n_states)
+        if hjb:
+            values[self.status == AVOID] = self.penalty
+        return values
+
+    def free_mask(self, hjb: bool = True) -> np.ndarray:
+        """States that are unknowns: interior (HJB), or everything but the target (Kolmogorov)."""
+        return self.status == INTERIOR if hjb else self.status != TARGET
+
+    @property
+    def nbytes(self) -> int:
+        return sum(a.nbytes for a in (self.prob, self.neighbours, self.dt, self.cost_dt, self.status))
+
+
+def _describe_state(problem: SegmentProblem, s: int) -> str:
+    x = problem.coordinates[:, s]
+    parts = []
+    for axis, value in zip(problem.grid.axes, x, strict=True):
+        shown = value / axis.scale
+        parts.append(f"{axis.name}={shown:.6g}{(' ' + axis.units) if axis.units else ''}")
+    return ", ".join(parts)
+
+
+def neighbour_table(problem: SegmentProblem) -> np.ndarray:
+    """Flat indices of the ``+-`` neighbours along each axis (self where a bounded edge is hit)."""
+    grid = problem.grid
+    shape = grid.shape
+    idx = np.indices(shape).reshape(grid.ndim, -1)
+    flat = np.arange(grid.size)
+    table = np.empty((grid.size, 2 * grid.ndim), dtype=np.int64)
+    for d, axis in enumerate(grid.axes):
+        for col, step in ((2 * d, 1), (2 * d + 1, -1)):
+            moved = idx.copy()
+            k = idx[d] + step
+            if axis.periodic:
+                moved[d] = np.mod(k, axis.n)
+                table[:, col] = np.ravel_multi_index(moved, shape)
+            else:
+                inside = (k >= 0) & (k < axis.n)
+                moved[d] = np.clip(k, 0, axis.n - 1)
+                table[:, col] = np.where(inside, np.ravel_multi_index(moved, shape), flat)
+    return table
+
+
+def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
+    """Construct and check the locally consistent chain of ``problem``.
+
+    Raises
+    ------
+    DynamicsError
+        If drift, diffusion or cost is NaN/inf at a state (the message names it), or if a free state
+        cannot move under any control.
+    """
+    grid = problem.grid
+    x = problem.coordinates
+    n, ndim, K = grid.size, grid.ndim, problem.controls.size
+    h = grid.steps[:, None]
+    lower_edge = np.zeros((ndim, n), dtype=bool)
+    upper_edge = np.zeros((ndim, n), dtype=bool)
+    idx = np.indices(grid.shape).reshape(ndim, -1)
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            lower_edge[d] = idx[d] == 0
+            upper_edge[d] = idx[d] == axis.n - 1
+
+    prob = np.empty((n, K, 2 * ndim), dtype=dtype)
+    dt = np.empty((n, K))
+    cost_dt = np.empty((n, K))
+    for k, u in enumerate(problem.controls.values):
+        b, sigma = problem.sde.evaluate(x, u)
+        c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
+        for name, arr in (("drift", b), ("diffusion", sigma), ("running cost", c[None, :])):
+            bad = ~np.isfinite(arr)
+            if bad.any():
+                d, s = np.argwhere(bad)[0]
+                raise DynamicsError(
+                    f"{name} is {arr[d, s]} at state {_describe_state(problem, s)} with control "
+                    f"{dict(zip(problem.controls.names, u.tolist(), strict=True))}"
+                    f"{' (axis ' + grid.names[d] + ')' if arr.shape[0] > 1 else ''}; "
+                    "fix the dynamics there or shrink the grid to exclude it"
+                )
+        if (sigma < 0).any() or (c < 0).any():
+            what = "diffusion" if (sigma < 0).any() else "running cost"
+            s = int(np.argwhere((sigma < 0).any(axis=0) | (c < 0))[0, 0])
+            raise DynamicsError(f"{what} is negative at state {_describe_state(problem, s)}")
+        diff = problem.diffusion_factor * sigma**2 / h**2
+        up = diff + np.maximum(b, 0.0) / h
+        down = diff + np.maximum(-b, 0.0) / h
+        up[upper_edge] = 0.0
+        down[lower_edge] = 0.0
+        rates = np.empty((n, 2 * ndim))
+        rates[:, 0::2] = up.T
+        rates[:, 1::2] = down.T
+        total = rates.sum(axis=1)
+        moving = total > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dt[:, k] = np.where(moving, 1.0 / total, np.inf)
+            prob[:, k, :] = np.where(moving[:, None], rates / total[:, None], 0.0)
+        cost_dt[:, k] = np.where(moving, c * np.where(moving, dt[:, k], 0.0), np.inf)
+
+    status = np.zeros(n, dtype=np.int8)
+    status[problem.avoid_mask] = AVOID
+    status[problem.target_mask] = TARGET
+    chain = MarkovChain(
+        prob, neighbour_table(problem), dt, cost_dt, status, float(problem.costs.penalty),
+        float(problem.costs.discount), _min_running_cost(problem, cost_dt, dt),
+        grid.shape, tuple(bool(a.periodic) for a in grid.axes),
+    )
+    check_consistency(chain, problem)
+    return chain
+
+
+def _min_running_cost(problem: SegmentProblem, cost_dt: np.ndarray, dt: np.ndarray) -> float:
+    finite = np.isfinite(dt)
+    with np.errstate(invalid="ignore"):
+        rate = np.where(finite, cost_dt / np.where(finite, dt, 1.0), np.inf)
+    return float(rate.min()) if finite.any() else 0.0
+
+
+def check_consistency(chain: MarkovChain, problem: SegmentProblem) -> None:
+    """Local-consistency checks: probabilities in [0, 1] summing to 1, finite dt for some control."""
+    p = chain.prob
+    if p.min() < 0 or p.max() > 1 + 1e-12:
+        raise DynamicsError("transition probabilities left [0, 1]; this is a bug, please report it")
+    moving = np.isfinite(chain.dt)
+    sums = p.sum(axis=2)
+    tol = 1e-6 if p.dtype == np.float32 else 1e-12
+    if np.abs(np.where(moving, sums, 1.0) - 1.0).max() > tol:
+        raise DynamicsError("transition probabilities do not sum to 1; this is a bug, please report it")
+    stuck = chain.free_mask(hjb=False) & ~moving.any(axis=1)
+    if stuck.any():
+        s = int(np.argmax(stuck))
+        raise DynamicsError(
+            f"state {_describe_state(problem, s)} cannot move under any control (zero drift and "
+            "diffusion): dt is infinite. Add diffusion there, or include the state in the target"
+        )

@@ -1,0 +1,132 @@
+"""Controlled SDEs ``dx = f(x, u) dt + g(x, u) dw`` with diagonal diffusion, and finite control sets.
+
+Dynamics are pure vectorised functions: ``drift(x, u, params)`` receives ``x`` of shape ``(ndim, n)``
+and one control vector ``u`` of shape ``(m,)``, and returns an array broadcastable to ``(ndim, n)``;
+``diffusion`` returns the diagonal of ``g`` in the same shape.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+import numpy as np
+
+from .errors import ArgumentError, DimensionError
+from .expressions import Expression
+
+VectorField = Callable[[np.ndarray, np.ndarray, Mapping[str, float]], np.ndarray]
+
+
+@dataclass(frozen=True)
+class ControlSet:
+    """A finite set of control vectors, shape ``(K, m)``, with names for each component."""
+
+    names: tuple[str, ...]
+    values: np.ndarray
+
+    def __post_init__(self) -> None:
+        values = np.atleast_2d(np.asarray(self.values, dtype=float))
+        if values.shape[1] != len(self.names):
+            raise DimensionError(
+                f"control values have {values.shape[1]} components but names are {self.names}"
+            )
+        if values.shape[0] == 0 or not np.all(np.isfinite(values)):
+            raise ArgumentError("a control set needs at least one finite control value")
+        values.setflags(write=False)
+        object.__setattr__(self, "names", tuple(self.names))
+        object.__setattr__(self, "values", values)
+
+    @classmethod
+    def from_bounds(cls, bounds: Mapping[str, tuple[float, float, int]]) -> ControlSet:
+        """Tensor grid of ``n`` evenly spaced values in ``[lo, hi]`` for each named component."""
+        axes = []
+        for name, (lo, hi, n) in bounds.items():
+            if int(n) != n or n < 1:
+                raise ArgumentError(f"control '{name}': n must be a positive integer, got {n}")
+            if hi < lo:
+                raise ArgumentError(f"control '{name}': bounds inverted (lo={lo} > hi={hi})")
+            axes.append(np.linspace(lo, hi, int(n)) if n > 1 else np.array([0.5 * (lo + hi)]))
+        values = np.array(list(itertools.product(*axes)), dtype=float)
+        return cls(tuple(bounds), values)
+
+    @property
+    def size(self) -> int:
+        return self.values.shape[0]
+
+    @property
+    def lower(self) -> np.ndarray:
+        return self.values.min(axis=0)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return self.values.max(axis=0)
+
+
+@dataclass(frozen=True)
+class SDE:
+    """Drift and diagonal diffusion of a controlled SDE, with parameter values.
+
+    Use :meth:`from_expressions` for dynamics written in the safe expression language (these also
+    compile to CasADi), or pass plain vectorised Python callables.
+    """
+
+    drift: VectorField
+    diffusion: VectorField
+    params: Mapping[str, float] = field(default_factory=dict)
+    drift_expressions: tuple[Expression, ...] | None = None
+    diffusion_expressions: tuple[Expression, ...] | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
+
+    @classmethod
+    def from_expressions(
+        cls,
+        state_names: tuple[str, ...],
+        control_names: tuple[str, ...],
+        drift: tuple[Expression, ...],
+        diffusion: tuple[Expression, ...],
+        params: Mapping[str, float],
+    ) -> SDE:
+        def make(exprs: tuple[Expression, ...]) -> VectorField:
+            def field_(x, u, p):
+                env = dict(p)
+                env.update(zip(state_names, x, strict=True))
+                env.update(zip(control_names, np.atleast_1d(u), strict=True))
+                n = np.shape(x)[1] if np.ndim(x) == 2 else 1
+                return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in exprs])
+
+            return field_
+
+        return cls(make(drift), make(diffusion), params, tuple(drift), tuple(diffusion))
+
+    def evaluate(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Drift and diffusion at states ``x`` (``(ndim, n)``) for one control ``u``."""
+        shape = x.shape
+        b = np.broadcast_to(np.asarray(self.drift(x, u, self.params), dtype=float), shape)
+        s = np.broadcast_to(np.asarray(self.diffusion(x, u, self.params), dtype=float), shape)
+        return b, s
+
+    def describe(self, x: np.ndarray, controls: ControlSet) -> dict:
+        """A JSON-able description used in the problem hash."""
+        if self.drift_expressions is not None and self.diffusion_expressions is not None:
+            return {
+                "drift": [e.source for e in self.drift_expressions],
+                "diffusion": [e.source for e in self.diffusion_expressions],
+                "params": dict(sorted(self.params.items())),
+            }
+        # Python callables cannot be serialised: fingerprint what they compute on the grid.
+        digest = hashlib.sha256()
+        for u in controls.values:
+            for arr in self.evaluate(x, u):
+                digest.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        return {
+            "callable": f"{getattr(self.drift, '__module__', '?')}."
+            f"{getattr(self.drift, '__qualname__', '?')}",
+            "digest": digest.hexdigest(),
+            "params": dict(sorted(self.params.items())),
+        }

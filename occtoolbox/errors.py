@@ -1,0 +1,53 @@
+"""Typed errors, in the manner of python-control: one class per kind of mistake."""
+
+from __future__ import annotations
+
+
+class OcctError(Exception):
+    """Base class of every error occtoolbox raises on purpose."""
+
+
+class ArgumentError(OcctError, ValueError):
+    """An argument has a bad value (out of range, wrong type, inconsistent)."""
+
+
+class DimensionError(OcctError, ValueError):
+    """Arrays or states have the wrong shape or number of components."""
+
+
+class SolverNotFoundError(OcctError, LookupError):
+    """No solver is registered under that name, or its optional dependency is missing."""
+
+
+class ProblemFileError(OcctError, ValueError):
+    """A problem or scenario file is invalid; the message names the file, the key and the fix."""
+
+    def __init__(self, path, key: str | None, message: str) -> None:
+        self.path = str(path)
+        self.key = key
+        where = f"{self.path}" + (f", key '{key}'" if key else "")
+        super().__init__(f"{where}: {message}")
+
+
+class DynamicsError(OcctError, ArithmeticError):
+    """User dynamics produced NaN/inf or an inconsistent Markov chain."""
+
+
+class ConvergenceError(OcctError, RuntimeError):
+    """A solver stopped before reaching its tolerance (raised when on_failure='raise')."""
+
+    def __init__(self, message: str, result=None) -> None:
+        super().__init__(message)
+        self.result = result
+
+
+class ConvergenceWarning(UserWarning):
+    """A solver stopped before reaching its tolerance (issued when on_failure='warn')."""
+
+
+class ControllerFileError(OcctError, OSError):
+    """A saved controller is corrupt, tampered with, stale, or does not match the problem."""
+
+
+class OutputExistsError(OcctError, FileExistsError):
+    """Refusing to overwrite a user's existing output without --force / overwrite=True."""

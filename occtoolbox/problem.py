@@ -1,0 +1,179 @@
+"""The segment problem: grid, SDE, controls, target, avoid set and costs, tied together."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from functools import cached_property
+from types import MappingProxyType
+
+import numpy as np
+
+from .dynamics import SDE, ControlSet
+from .errors import ArgumentError
+from .expressions import Expression
+from .grid import Grid
+from .sets import Box, Region, union_contains
+
+GENERATORS = ("ito", "paper")
+
+
+@dataclass(frozen=True)
+class Costs:
+    """Running cost ``c(x, u)`` (1 = minimum time), penalty ``M`` on the avoid set, discount rate.
+
+    ``running`` is a number, an :class:`~occtoolbox.expressions.Expression`, or a vectorised callable
+    ``c(x, u, params) -> (n,)``. The terminal cost is 0 on the target.
+    """
+
+    running: float | Expression | Callable = 1.0
+    penalty: float = 1000.0
+    discount: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.penalty) and self.penalty >= 0):
+            raise ArgumentError(f"penalty M must be finite and >= 0, got {self.penalty}")
+        if not (math.isfinite(self.discount) and self.discount >= 0):
+            raise ArgumentError(f"discount rate must be finite and >= 0, got {self.discount}")
+        if isinstance(self.running, (int, float)) and not self.running >= 0:
+            raise ArgumentError(f"running cost must be >= 0, got {self.running}")
+
+    def running_values(self, sde: SDE, names, controls, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        n = x.shape[1]
+        if isinstance(self.running, (int, float)):
+            return np.full(n, float(self.running))
+        if isinstance(self.running, Expression):
+            env = dict(sde.params)
+            env.update(zip(names, x, strict=True))
+            env.update(zip(controls, np.atleast_1d(u), strict=True))
+            return np.broadcast_to(np.asarray(self.running.evaluate(env), float), (n,)).copy()
+        return np.broadcast_to(np.asarray(self.running(x, u, sde.params), float), (n,)).copy()
+
+    def describe(self) -> dict:
+        running = self.running
+        if isinstance(running, Expression):
+            running = running.source
+        elif callable(running):
+            running = f"{getattr(running, '__module__', '?')}.{getattr(running, '__qualname__', '?')}"
+        return {"running": running, "penalty": self.penalty, "discount": self.discount}
+
+
+@dataclass(frozen=True)
+class SolverSettings:
+    """Default solver choices and stopping rules stored with a problem (overridable per call).
+
+    ``tol`` bounds the error of V for the HJB (see docs/method.md), ``bk_tol`` the relative
+    residual of the Kolmogorov system.
+    """
+
+    hjb_method: str = "mca-pi"
+    bk_method: str = "kolmogorov"
+    tol: float = 1e-6
+    bk_tol: float = 1e-10
+    max_iterations: int = 100_000
+
+    def __post_init__(self) -> None:
+        if not (self.tol > 0 and self.bk_tol > 0):
+            raise ArgumentError("tolerances must be positive")
+        if self.max_iterations < 1:
+            raise ArgumentError("max_iterations must be >= 1")
+
+
+@dataclass(frozen=True)
+class SegmentProblem:
+    """One segment controller's problem.
+
+    Parameters
+    ----------
+    grid : Grid
+    sde : SDE
+    controls : ControlSet
+    target : Box
+        Absorbing with terminal cost 0.
+    avoid : tuple of Box or HalfSpace
+        States in any of these and not in the target are absorbing with cost ``costs.penalty``
+        for the HJB. The Kolmogorov equation treats them as ordinary states.
+    costs : Costs
+    generator : {'ito', 'paper'}
+        ``'ito'`` uses the standard generator ``b.grad + 1/2 sigma^2 d2``; ``'paper'`` the literal
+        ``sigma^2 d2`` of the paper's eq. (24)-(25), which doubles the diffusion coefficient.
+    settings : SolverSettings
+    name : str
+    source : str, optional
+        Problem file it came from, for messages.
+    """
+
+    grid: Grid
+    sde: SDE
+    controls: ControlSet
+    target: Box
+    avoid: tuple[Region, ...] = ()
+    costs: Costs = field(default_factory=Costs)
+    generator: str = "ito"
+    settings: SolverSettings = field(default_factory=SolverSettings)
+    name: str = "segment"
+    source: str | None = None
+    definition: Mapping | None = None
+
+    def __post_init__(self) -> None:
+        if self.generator not in GENERATORS:
+            raise ArgumentError(f"generator must be one of {GENERATORS}, got {self.generator!r}")
+        object.__setattr__(self, "avoid", tuple(self.avoid))
+        if self.definition is not None:
+            object.__setattr__(self, "definition", MappingProxyType(dict(self.definition)))
+        for region in (self.target, *self.avoid):
+            names = [b[0] for b in region.bounds] if isinstance(region, Box) else [region.axis]
+            for n in names:
+                self.grid.index(n)
+
+    @cached_property
+    def coordinates(self) -> np.ndarray:
+        return self.grid.coordinates()
+
+    @cached_property
+    def target_mask(self) -> np.ndarray:
+        return self.target.contains(self.grid, self.coordinates)
+
+    @cached_property
+    def avoid_mask(self) -> np.ndarray:
+        return union_contains(self.avoid, self.grid, self.coordinates) & ~self.target_mask
+
+    @cached_property
+    def chain(self):
+        """The Kushner-Dupuis chain, built once on first use and shared by all solvers."""
+        from .chain import build_chain
+
+        return build_chain(self)
+
+    @property
+    def diffusion_factor(self) -> float:
+        """Coefficient of sigma^2 in the generator's second-order term."""
+        return 0.5 if self.generator == "ito" else 1.0
+
+    def describe(self) -> dict:
+        """Everything that determines the discrete problem, as plain JSON data."""
+        return {
+            "name": self.name,
+            "grid": self.grid.to_dict(),
+            "controls": {"names": list(self.controls.names), "values": self.controls.values.tolist()},
+            "dynamics": self.sde.describe(self.coordinates, self.controls),
+            "target": self.target.to_dict(),
+            "avoid": [r.to_dict() for r in self.avoid],
+            "costs": self.costs.describe(),
+            "generator": self.generator,
+        }
+
+    @cached_property
+    def hash(self) -> str:
+        """SHA-256 of :meth:`describe`: equal hashes mean equal discrete problems."""
+        text = json.dumps(self.describe(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()
+
+    def with_(self, **changes) -> SegmentProblem:
+        """A copy with fields replaced (dataclasses.replace, keeping validation)."""
+        from dataclasses import replace
+
+        return replace(self, **changes)

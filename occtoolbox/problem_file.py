@@ -1,0 +1,315 @@
+"""Problem-definition files (TOML). See docs/problem-files.md for the format.
+
+Every mistake raises :class:`~occtoolbox.errors.ProblemFileError` naming the file, the key and the fix.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+from .dynamics import SDE, ControlSet
+from .errors import ArgumentError, ProblemFileError
+from .expressions import ExpressionError, parse
+from .grid import ANGLE_UNITS, Axis, Grid
+from .problem import GENERATORS, Costs, SegmentProblem, SolverSettings
+from .sets import Box, HalfSpace
+
+TOP_KEYS = {
+    "name", "description", "generator", "parameters", "axis", "control", "drift", "diffusion",
+    "target", "avoid", "costs", "solver",
+}
+AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
+CONTROL_KEYS = {"name", "lo", "hi", "n"}
+COST_KEYS = {"running", "penalty", "discount"}
+SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations"}
+
+
+def read_toml(path: Path) -> dict:
+    """Read a TOML file, turning I/O and syntax errors into one clear message."""
+    path = Path(path)
+    if not path.is_file():
+        raise ProblemFileError(path, None, "file not found; check the path")
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ProblemFileError(path, None, f"invalid TOML: {exc}") from None
+
+
+def _unknown(path, section: str, table: Mapping, allowed: set[str]) -> None:
+    extra = sorted(set(table) - allowed)
+    if extra:
+        key = f"{section}.{extra[0]}" if section else extra[0]
+        raise ProblemFileError(path, key, f"unknown key; allowed keys are {sorted(allowed)}")
+
+
+def _number(path, key: str, value, *, positive=False, integer=False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ProblemFileError(path, key, f"expected a finite number, got {value!r}")
+    if integer and int(value) != value:
+        raise ProblemFileError(path, key, f"expected an integer, got {value!r}")
+    if positive and value <= 0:
+        raise ProblemFileError(path, key, f"must be positive, got {value!r}")
+    return float(value)
+
+
+def _section(path, data: Mapping, key: str, kind: type, *, required=True):
+    if key not in data:
+        if required:
+            raise ProblemFileError(path, key, f"missing section [{key}]; add it (see docs/problem-files.md)")
+        return kind()
+    value = data[key]
+    if not isinstance(value, kind):
+        raise ProblemFileError(path, key, f"expected a {'table' if kind is dict else 'list of tables'}")
+    return value
+
+
+def load_problem(path: str | Path) -> SegmentProblem:
+    """Parse a problem file into a :class:`SegmentProblem`."""
+    path = Path(path)
+    data = read_toml(path)
+    return problem_from_dict(data, path)
+
+
+def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProblem:
+    """Build a problem from the parsed contents of a problem file (``path`` is used in messages)."""
+    _unknown(path, "", data, TOP_KEYS)
+    generator = data.get("generator", "ito")
+    if generator not in GENERATORS:
+        raise ProblemFileError(path, "generator", f"must be one of {list(GENERATORS)}, got {generator!r}")
+
+    params = _parameters(path, _section(path, data, "parameters", dict, required=False))
+    grid = _grid(path, _section(path, data, "axis", list))
+    controls = _controls(path, _section(path, data, "control", list), grid, params)
+    names = set(grid.names) | set(controls.names) | set(params)
+
+    drift_table = _section(path, data, "drift", dict)
+    diffusion_table = _section(path, data, "diffusion", dict, required=False)
+    drift = _field(path, "drift", drift_table, grid, names, required=True)
+    diffusion = _field(path, "diffusion", diffusion_table, grid, names, required=False)
+    sde = SDE.from_expressions(grid.names, controls.names, drift, diffusion, params)
+
+    target = _box(path, "target", _section(path, data, "target", dict), grid)
+    avoid_entries = data.get("avoid", [])
+    if isinstance(avoid_entries, dict):
+        avoid_entries = [avoid_entries]
+    if not isinstance(avoid_entries, list):
+        raise ProblemFileError(path, "avoid", "expected [[avoid]] tables")
+    avoid = tuple(_avoid(path, f"avoid[{i}]", e, grid) for i, e in enumerate(avoid_entries))
+    costs = _costs(path, _section(path, data, "costs", dict, required=False), names)
+    settings = _settings(path, _section(path, data, "solver", dict, required=False))
+
+    try:
+        problem = SegmentProblem(
+            grid, sde, controls, target, avoid, costs, generator, settings,
+            name=str(data.get("name", Path(str(path)).stem)), source=str(path), definition=data,
+        )
+    except ArgumentError as exc:
+        raise ProblemFileError(path, None, str(exc)) from None
+    _check_diffusion(path, problem, diffusion_table)
+    if not problem.target_mask.any():
+        raise ProblemFileError(
+            path, "target", "the target box contains no grid point; widen it or refine the grid"
+        )
+    return problem
+
+
+def _parameters(path, table: Mapping) -> dict[str, float]:
+    params: dict[str, float] = {}
+    for key, value in table.items():
+        if not key.isidentifier():
+            raise ProblemFileError(path, f"parameters.{key}", "parameter names must be identifiers")
+        if isinstance(value, str):
+            try:
+                expr = parse(value, params)
+            except ExpressionError as exc:
+                raise ProblemFileError(path, f"parameters.{key}", f"{exc}; a parameter may use "
+                                       "earlier parameters and pi") from None
+            params[key] = float(expr.evaluate(params))
+        else:
+            params[key] = _number(path, f"parameters.{key}", value)
+    return params
+
+
+def _grid(path, entries: list) -> Grid:
+    axes = []
+    for i, entry in enumerate(entries):
+        key = f"axis[{i}]"
+        if not isinstance(entry, dict):
+            raise ProblemFileError(path, key, "each [[axis]] must be a table")
+        _unknown(path, key, entry, AXIS_KEYS)
+        for required in ("name", "lo", "hi"):
+            if required not in entry:
+                raise ProblemFileError(path, f"{key}.{required}", "missing; every axis needs name, lo, hi "
+                                       "and one of n or step")
+        units = entry.get("units", "")
+        if units and units not in ANGLE_UNITS and not isinstance(units, str):
+            raise ProblemFileError(path, f"{key}.units", "units must be a string")
+        lo = _number(path, f"{key}.lo", entry["lo"])
+        hi = _number(path, f"{key}.hi", entry["hi"])
+        n = entry.get("n")
+        step = entry.get("step")
+        if n is not None:
+            n = int(_number(path, f"{key}.n", n, positive=True, integer=True))
+        if step is not None:
+            step = _number(path, f"{key}.step", step, positive=True)
+        periodic = entry.get("periodic", False)
+        if not isinstance(periodic, bool):
+            raise ProblemFileError(path, f"{key}.periodic", "must be true or false")
+        try:
+            axes.append(Axis.from_units(str(entry["name"]), lo, hi, n=n, step=step,
+                                        periodic=periodic, units=units))
+        except ArgumentError as exc:
+            raise ProblemFileError(path, f"{key} ({entry['name']})", str(exc)) from None
+    if not axes:
+        raise ProblemFileError(path, "axis", "at least one [[axis]] is required")
+    try:
+        return Grid(tuple(axes))
+    except ArgumentError as exc:
+        raise ProblemFileError(path, "axis", str(exc)) from None
+
+
+def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
+    bounds = {}
+    for i, entry in enumerate(entries):
+        key = f"control[{i}]"
+        if not isinstance(entry, dict):
+            raise ProblemFileError(path, key, "each [[control]] must be a table")
+        _unknown(path, key, entry, CONTROL_KEYS)
+        for required in ("name", "lo", "hi", "n"):
+            if required not in entry:
+                raise ProblemFileError(path, f"{key}.{required}", "missing; a control needs name, lo, hi, n")
+        name = str(entry["name"])
+        if not name.isidentifier() or name in grid.names or name in params:
+            raise ProblemFileError(path, f"{key}.name", f"'{name}' must be an identifier distinct "
+                                   "from axis and parameter names")
+        lo = _number(path, f"{key}.lo", entry["lo"])
+        hi = _number(path, f"{key}.hi", entry["hi"])
+        if hi < lo:
+            raise ProblemFileError(path, f"{key}", f"bounds inverted (lo={lo:g} > hi={hi:g}); swap them")
+        n = int(_number(path, f"{key}.n", entry["n"], positive=True, integer=True))
+        bounds[name] = (lo, hi, n)
+    if not bounds:
+        raise ProblemFileError(path, "control", "at least one [[control]] is required")
+    return ControlSet.from_bounds(bounds)
+
+
+def _field(path, section: str, table: Mapping, grid: Grid, names: set[str], *, required: bool):
+    extra = sorted(set(table) - set(grid.names))
+    if extra:
+        raise ProblemFileError(path, f"{section}.{extra[0]}", f"not an axis; axes are {list(grid.names)}")
+    exprs = []
+    for axis in grid.names:
+        if axis not in table:
+            if required:
+                raise ProblemFileError(path, f"{section}.{axis}",
+                                       "missing; give the drift of every axis (use 0 for none)")
+            exprs.append(parse("0", names))
+            continue
+        try:
+            exprs.append(parse(table[axis], names))
+        except ExpressionError as exc:
+            raise ProblemFileError(path, f"{section}.{axis}", str(exc)) from None
+    return tuple(exprs)
+
+
+def _interval(path, key: str, value, axis: Axis) -> tuple[float, float]:
+    if not (isinstance(value, list) and len(value) == 2):
+        raise ProblemFileError(path, key, f"expected [lo, hi] in {axis.units or 'axis units'}")
+    lo = _number(path, key, value[0]) * axis.scale
+    hi = _number(path, key, value[1]) * axis.scale
+    if hi < lo:
+        raise ProblemFileError(path, key, f"empty interval [{value[0]}, {value[1]}]; give lo <= hi")
+    return lo, hi
+
+
+def _axis_of(path, key: str, name: str, grid: Grid) -> Axis:
+    if name not in grid.names:
+        raise ProblemFileError(path, key, f"'{name}' is not an axis; axes are {list(grid.names)}")
+    return grid.axes[grid.index(name)]
+
+
+def _box(path, section: str, table: Mapping, grid: Grid) -> Box:
+    if not table:
+        raise ProblemFileError(path, section, "empty box; give at least one axis interval [lo, hi]")
+    bounds = []
+    for name, value in table.items():
+        axis = _axis_of(path, f"{section}.{name}", name, grid)
+        bounds.append((name, *_interval(path, f"{section}.{name}", value, axis)))
+    return Box(tuple(bounds))
+
+
+def _avoid(path, section: str, table, grid: Grid):
+    if not isinstance(table, dict) or not table:
+        raise ProblemFileError(path, section, "an [[avoid]] entry needs axis intervals or one side "
+                               "such as r = { le = 5 }")
+    sides = {k: v for k, v in table.items() if isinstance(v, dict)}
+    if sides:
+        if len(table) != 1:
+            raise ProblemFileError(path, section, "a one-sided avoid entry names exactly one axis; "
+                                   "use separate [[avoid]] entries")
+        (name, spec), = sides.items()
+        axis = _axis_of(path, f"{section}.{name}", name, grid)
+        if len(spec) != 1 or next(iter(spec)) not in ("le", "ge"):
+            raise ProblemFileError(path, f"{section}.{name}", "expected { le = value } or { ge = value }")
+        side, value = next(iter(spec.items()))
+        return HalfSpace(name, side, _number(path, f"{section}.{name}.{side}", value) * axis.scale)
+    return _box(path, section, table, grid)
+
+
+def _costs(path, table: Mapping, names: set[str]) -> Costs:
+    _unknown(path, "costs", table, COST_KEYS)
+    running = table.get("running", 1.0)
+    if isinstance(running, str):
+        try:
+            running = parse(running, names)
+        except ExpressionError as exc:
+            raise ProblemFileError(path, "costs.running", str(exc)) from None
+    else:
+        running = _number(path, "costs.running", running)
+        if running < 0:
+            raise ProblemFileError(path, "costs.running", "running cost must be >= 0")
+    penalty = _number(path, "costs.penalty", table.get("penalty", 1000.0))
+    discount = _number(path, "costs.discount", table.get("discount", 0.0))
+    try:
+        return Costs(running, penalty, discount)
+    except ArgumentError as exc:
+        raise ProblemFileError(path, "costs", str(exc)) from None
+
+
+def _settings(path, table: Mapping) -> SolverSettings:
+    _unknown(path, "solver", table, SOLVER_KEYS)
+    kwargs = {}
+    if "hjb" in table:
+        kwargs["hjb_method"] = str(table["hjb"])
+    if "bk" in table:
+        kwargs["bk_method"] = str(table["bk"])
+    for key in ("tol", "bk_tol"):
+        if key in table:
+            kwargs[key] = _number(path, f"solver.{key}", table[key], positive=True)
+    if "max_iterations" in table:
+        kwargs["max_iterations"] = int(_number(path, "solver.max_iterations", table["max_iterations"],
+                                               positive=True, integer=True))
+    return SolverSettings(**kwargs)
+
+
+def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> None:
+    """Diffusion coefficients must be >= 0 everywhere; find the first offending state."""
+    x = problem.coordinates
+    for u in problem.controls.values:
+        _, sigma = problem.sde.evaluate(x, u)
+        bad = ~(sigma >= 0)
+        if bad.any():
+            d, s = np.argwhere(bad)[0]
+            axis = problem.grid.names[d]
+            state = ", ".join(f"{n}={v:.6g}" for n, v in zip(problem.grid.names, x[:, s], strict=True))
+            raise ProblemFileError(
+                path, f"diffusion.{axis}",
+                f"diffusion is {sigma[d, s]:.6g} (negative or NaN) at {state}, u={u.tolist()}; "
+                "write the standard deviation sigma >= 0 (for example abs(...))",
+            )

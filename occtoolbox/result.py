@@ -1,0 +1,81 @@
+"""One result type for every solver, in the manner of scipy's OptimizeResult."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+CONVERGED = "converged"
+MAX_ITERATIONS = "max_iterations"
+FAILED = "failed"
+
+
+@dataclass(frozen=True, repr=False)
+class SolveResult:
+    """Outcome of a solver run.
+
+    Attributes
+    ----------
+    method : str
+        Registry name of the solver.
+    value : ndarray
+        V (HJB) or U (Kolmogorov) on the grid, flat; T* for minimum-time solvers.
+    policy : ndarray or None
+        Index into the control set per grid state.
+    iterations : int
+        Sweeps, policy updates or Krylov iterations, as the method defines them.
+    residual : float
+        Final residual in cost per unit time (max over states of the generator residual).
+    error_bound : float or None
+        A bound on max |value - exact discrete solution| where one is available.
+    seconds : float
+    status : str
+        ``'converged'``, ``'max_iterations'`` or ``'failed'``.
+    message : str
+        What happened and, if it did not converge, what to do.
+    info : mapping
+        Method-specific extras (inner iterations, trajectories, ...).
+    """
+
+    method: str
+    value: np.ndarray
+    policy: np.ndarray | None
+    iterations: int
+    residual: float
+    seconds: float
+    status: str
+    message: str
+    error_bound: float | None = None
+    info: Mapping = field(default_factory=dict)
+
+    @property
+    def success(self) -> bool:
+        return self.status == CONVERGED
+
+    def summary(self) -> dict:
+        """The JSON fields reported by the CLI."""
+        return {
+            "method": self.method,
+            "iterations": int(self.iterations),
+            "residual": float(self.residual),
+            "seconds": round(float(self.seconds), 4),
+        }
+
+    def __repr__(self) -> str:
+        lines = [
+            f"  method: {self.method}",
+            f"  status: {self.status}",
+            f" message: {self.message}",
+            f"iterations: {self.iterations}",
+            f"residual: {self.residual:.3e}",
+            f"error_bound: {'n/a' if self.error_bound is None else f'{self.error_bound:.3e}'}",
+            f" seconds: {self.seconds:.3f}",
+            f"   value: array{np.shape(self.value)} "
+            f"[{np.nanmin(self.value):.6g}, {np.nanmax(self.value):.6g}]"
+            if np.size(self.value) else "   value: empty",
+        ]
+        if self.policy is not None:
+            lines.append(f"  policy: array{np.shape(self.policy)}")
+        return "SolveResult(\n" + "\n".join("  " + ln for ln in lines) + "\n)"

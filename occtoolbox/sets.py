@@ -1,0 +1,96 @@
+"""Target and avoid sets: closed boxes and half-spaces on named axes."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import ArgumentError
+from .grid import Grid
+
+#: Closed sets are tested with this tolerance times the axis step, so that grid points lying exactly
+#: on a face (such as phi = +-10 deg on a 5 deg grid) count as inside despite rounding.
+BOUNDARY_TOLERANCE = 1e-9
+
+
+@dataclass(frozen=True)
+class Box:
+    """Closed box ``lo_k <= x_k <= hi_k`` on the named axes; unnamed axes are unconstrained.
+
+    ``bounds`` maps an axis name to ``(lo, hi)`` in internal units. On a periodic axis the interval is
+    taken modulo the period, so ``(-10 deg, 10 deg)`` contains ``359 deg``.
+    """
+
+    bounds: tuple[tuple[str, float, float], ...]
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in self.bounds:
+            if not (math.isfinite(lo) and math.isfinite(hi)):
+                raise ArgumentError(f"box bound on '{name}' must be finite")
+            if hi < lo:
+                raise ArgumentError(
+                    f"box on '{name}' is empty (lo={lo:g} > hi={hi:g}); give lo <= hi"
+                )
+
+    @classmethod
+    def of(cls, **bounds: tuple[float, float]) -> Box:
+        return cls(tuple((k, float(v[0]), float(v[1])) for k, v in bounds.items()))
+
+    def contains(self, grid: Grid, x: np.ndarray) -> np.ndarray:
+        """Boolean mask of the states ``x`` (shape ``(ndim, n)``) inside the closed box."""
+        x = grid.as_points(x)
+        inside = np.ones(x.shape[1], dtype=bool)
+        for name, lo, hi in self.bounds:
+            d = grid.index(name)
+            axis = grid.axes[d]
+            tol = BOUNDARY_TOLERANCE * axis.step
+            if axis.periodic:
+                span = axis.hi - axis.lo
+                offset = np.mod(x[d] - lo, span)
+                inside &= (offset <= hi - lo + tol) | (offset >= span - tol)
+            else:
+                inside &= (x[d] >= lo - tol) & (x[d] <= hi + tol)
+        return inside
+
+    def to_dict(self) -> dict:
+        return {"type": "box", "bounds": [[n, lo, hi] for n, lo, hi in self.bounds]}
+
+
+@dataclass(frozen=True)
+class HalfSpace:
+    """One side of an axis: ``x_axis <= value`` (side='le') or ``x_axis >= value`` (side='ge')."""
+
+    axis: str
+    side: str
+    value: float
+
+    def __post_init__(self) -> None:
+        if self.side not in ("le", "ge"):
+            raise ArgumentError(f"half-space side must be 'le' or 'ge', got {self.side!r}")
+        if not math.isfinite(self.value):
+            raise ArgumentError(f"half-space value on '{self.axis}' must be finite")
+
+    def contains(self, grid: Grid, x: np.ndarray) -> np.ndarray:
+        x = grid.as_points(x)
+        d = grid.index(self.axis)
+        tol = BOUNDARY_TOLERANCE * grid.axes[d].step
+        if self.side == "le":
+            return x[d] <= self.value + tol
+        return x[d] >= self.value - tol
+
+    def to_dict(self) -> dict:
+        return {"type": "halfspace", "axis": self.axis, "side": self.side, "value": self.value}
+
+
+Region = Box | HalfSpace
+
+
+def union_contains(regions: tuple[Region, ...], grid: Grid, x: np.ndarray) -> np.ndarray:
+    """Mask of states inside any of ``regions`` (all False for an empty tuple)."""
+    x = grid.as_points(x)
+    mask = np.zeros(x.shape[1], dtype=bool)
+    for region in regions:
+        mask |= region.contains(grid, x)
+    return mask

@@ -1,0 +1,96 @@
+"""Options, stopping rules and result assembly shared by the MCA backends."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning
+from occtoolbox.result import CONVERGED, SolveResult
+
+ON_FAILURE = ("warn", "raise", "ignore")
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Stopping rules and reporting for one solve.
+
+    Parameters
+    ----------
+    tol : float
+        HJB: bound on max |V - V*| (cost units). Kolmogorov: bound on max |U - U*| / max U*.
+    max_iterations : int
+        Sweeps (VI), policy updates (PI) or Krylov iterations (Kolmogorov).
+    on_failure : {'warn', 'raise', 'ignore'}
+        What a solve that did not converge does besides setting ``status``.
+    progress : bool
+        Show a progress line on stderr.
+    check_every : int
+        Value iteration computes the error bound every this many sweeps.
+    """
+
+    tol: float = 1e-4
+    max_iterations: int = 100_000
+    on_failure: str = "warn"
+    progress: bool = False
+    check_every: int = 25
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.tol, (int, float)) and self.tol > 0 and math.isfinite(self.tol)):
+            raise ArgumentError(f"tol must be a positive number, got {self.tol!r}")
+        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
+            raise ArgumentError(f"max_iterations must be a positive integer, got {self.max_iterations!r}")
+        if self.on_failure not in ON_FAILURE:
+            raise ArgumentError(f"on_failure must be one of {ON_FAILURE}, got {self.on_failure!r}")
+        if self.check_every < 1:
+            raise ArgumentError("check_every must be >= 1")
+
+
+def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost: float,
+                discount: float) -> float:
+    """Bound on ``max |V - V*|`` from the Bellman (or linear) residual ``rate`` (cost per time).
+
+    With ``rho = max |rate|`` every policy's expected (discounted) time to absorption T satisfies
+    ``T <= min(max V / (c_min - rho), 1 / beta)``, and ``|V - V*| <= rho * T`` (the residual is
+    integrated along the chain for at most T). Returns ``inf`` when no bound exists (``c_min = 0``
+    and no discounting, or ``rho >= c_min``).
+    """
+    rho = float(np.max(np.abs(rate[free]))) if free.any() else 0.0
+    vmax = float(np.max(np.abs(value[free]))) if free.any() else 0.0
+    horizon = math.inf
+    if min_cost > rho:
+        horizon = vmax / (min_cost - rho)
+    if discount > 0:
+        horizon = min(horizon, 1.0 / discount)
+    if rho == 0.0:
+        return 0.0
+    return rho * horizon
+
+
+def finish(method: str, value, policy, iterations: int, residual: float, seconds: float,
+           converged: bool, message: str, options: SolveOptions, bound=None, info=None,
+           status: str | None = None) -> SolveResult:
+    """Assemble the result and apply ``options.on_failure`` when it did not converge."""
+    result = SolveResult(
+        method=method, value=value, policy=policy, iterations=int(iterations),
+        residual=float(residual), seconds=float(seconds),
+        status=CONVERGED if converged else (status or "max_iterations"), message=message,
+        error_bound=None if bound is None else float(bound), info=info or {},
+    )
+    if not converged:
+        if options.on_failure == "raise":
+            raise ConvergenceError(f"{method}: {message}", result)
+        if options.on_failure == "warn":
+            warnings.warn(f"{method}: {message}", ConvergenceWarning, stacklevel=3)
+    return result
+
+
+def options_from(options: SolveOptions | None, **overrides) -> SolveOptions:
+    from dataclasses import replace
+
+    options = options or SolveOptions()
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    return replace(options, **overrides) if overrides else options

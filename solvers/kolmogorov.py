@@ -1,0 +1,72 @@
+"""``kolmogorov``: expected time to the target under a fixed policy, eq. (25).
+
+Solves ``(I - P_pi) U = dt_pi`` with only the target absorbing. Avoid states are ordinary states;
+their action is the one-step greedy action w.r.t. V computed as if they were interior. The stopping
+rule is the scaled residual ``rho = max |((I - P) U - dt) / dt|``, which bounds the relative error:
+``max |U - U*| <= rho * max U*`` (the residual integrates along the chain for at most U* time).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from occtoolbox.chain import AVOID
+from occtoolbox.errors import ArgumentError
+from occtoolbox.progress import Progress
+from occtoolbox.registry import Solver, register
+
+from . import kernels
+from .common import SolveOptions, finish
+from .linear import Aggregation, PolicySystem
+
+
+def kolmogorov_policy(chain, policy: np.ndarray, value: np.ndarray | None) -> np.ndarray:
+    """The HJB policy, with avoid states given the greedy action w.r.t. ``value``."""
+    full = np.array(policy, dtype=np.int64)
+    avoid = np.flatnonzero(chain.status == AVOID)
+    if avoid.size and value is not None:
+        kernels.greedy_action_values(np.asarray(value, float), chain.prob, chain.neighbours,
+                                     chain.dt, chain.cost_dt, chain.discount, avoid, full)
+    return full
+
+
+@register
+class Kolmogorov(Solver):
+    name = "kolmogorov"
+    kind = "policy"
+
+    def solve(self, problem, policy=None, value=None, options: SolveOptions | None = None,
+              chain=None, value0=None):
+        options = options or SolveOptions(tol=1e-6)
+        chain = chain or problem.chain
+        if policy is None:
+            raise ArgumentError("kolmogorov needs the policy (an index into the control set per state)")
+        policy = np.asarray(policy)
+        if policy.shape != (chain.n_states,):
+            raise ArgumentError(f"policy must have shape ({chain.n_states},), got {policy.shape}")
+        if policy.min() < 0 or policy.max() >= chain.n_controls:
+            raise ArgumentError(f"policy entries must be in [0, {chain.n_controls})")
+        start = time.perf_counter()
+        full_policy = kolmogorov_policy(chain, policy, value)
+        free = chain.free_mask(hjb=False)
+        boundary = np.zeros(chain.n_states)
+        system = PolicySystem(chain, full_policy, free, boundary, chain.dt, 0.0,
+                              Aggregation(chain, free))
+        progress = Progress(f"bk {self.name}", options.progress)
+        U, info = system.solve(value0, options.tol, options.max_iterations, progress)
+        progress.close(info.iterations, info.residual)
+        finite = bool(np.all(np.isfinite(U)))
+        converged = info.converged and finite and (U[free] >= 0).all()
+        bound = info.residual * float(np.max(U)) / max(1.0 - info.residual, 1e-300) if finite else None
+        if converged:
+            message = (f"relative residual {info.residual:.3g} <= tol {options.tol:g} after "
+                       f"{info.iterations} GMRES iterations")
+        else:
+            message = (f"relative residual {info.residual:.3g} > tol {options.tol:g} after "
+                       f"{info.iterations} iterations ({info.message}); check that the policy "
+                       "reaches the target from every state, or raise max_iterations")
+        return finish(self.name, U, full_policy, info.iterations, info.residual,
+                      time.perf_counter() - start, converged, message, options, bound,
+                      status=None if finite else "failed")

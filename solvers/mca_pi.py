@@ -1,0 +1,165 @@
+"""``mca-pi``: policy iteration with GMRES + two-level preconditioned policy evaluation."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from occtoolbox.errors import DynamicsError
+from occtoolbox.progress import NO_PROGRESS, Progress
+from occtoolbox.registry import Solver, register
+
+from . import kernels
+from .common import SolveOptions, error_bound, finish
+from .linear import Aggregation, PolicySystem
+from .mca_vi import greedy_residual, initial_value, sweep_orders
+
+
+def make_proper(chain, policy: np.ndarray, free: np.ndarray) -> int:
+    """Rewrite ``policy`` where it can never reach an absorbing state; returns states changed.
+
+    Raises
+    ------
+    DynamicsError
+        If some state cannot reach an absorbing state under any control.
+    """
+    before = policy.copy()
+    reach = kernels.reaching_states(policy, chain.prob, chain.neighbours, chain.dt, free, False)
+    if reach.all():
+        return 0
+    reach = kernels.reaching_states(policy, chain.prob, chain.neighbours, chain.dt, free, True)
+    if not reach.all():
+        s = int(np.argmin(reach))
+        raise DynamicsError(
+            f"state index {s} (grid index {np.unravel_index(s, chain.shape)}) cannot reach the "
+            "target or avoid set under any control; its cost is infinite. Enlarge the control set "
+            "or the target, or add diffusion"
+        )
+    return int((before != policy).sum())
+
+#: Gauss-Seidel value-iteration sweeps after each interpolation from the coarser level.
+WARMUP_SWEEPS = 4
+#: The cascade solves grids of at most this many states by value iteration.
+COARSEST_STATES = 10_000
+
+
+def coarser_problem(problem):
+    """The same problem on a grid with every axis halved, or None if that would lose the target."""
+    from dataclasses import replace
+
+    from occtoolbox.grid import Axis, Grid
+
+    axes = []
+    for a in problem.grid.axes:
+        if a.periodic:
+            n = a.n // 2 if a.n % 2 == 0 and a.n >= 8 else a.n
+        else:
+            n = (a.n - 1) // 2 + 1 if (a.n - 1) % 2 == 0 and a.n >= 5 else a.n
+        axes.append(Axis(a.name, a.lo, a.hi, n, a.periodic, a.units))
+    grid = Grid(tuple(axes))
+    if grid.size == problem.grid.size:
+        return None
+    coarse = replace(problem, grid=grid)
+    if not coarse.target_mask.any():
+        return None
+    return coarse
+
+
+def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
+    """Initial value from the coarsest-to-next levels: VI on the coarsest, PI above it.
+
+    A poor first policy (one that lets the pursuer fly away, say) makes its evaluation nearly
+    singular. Interpolating a coarse solution gives policy iteration a good first policy.
+    """
+    levels = [problem]
+    while levels[-1].grid.size > COARSEST_STATES:
+        coarse = coarser_problem(levels[-1])
+        if coarse is None:
+            break
+        levels.append(coarse)
+    if len(levels) == 1:
+        return None
+    from .mca_vi import ValueIteration
+
+    quiet = SolveOptions(tol=max(options.tol, 1e-3), max_iterations=200_000, on_failure="ignore",
+                         check_every=50)
+    V = ValueIteration().solve(levels[-1], quiet).value
+    for i in range(len(levels) - 2, 0, -1):
+        V0 = levels[i + 1].grid.interpolate(V, levels[i].coordinates)
+        V = PolicyIteration().solve(levels[i], quiet, value0=V0, cascade=False).value
+    return levels[1].grid.interpolate(V, levels[0].coordinates)
+
+
+@register
+class PolicyIteration(Solver):
+    """Inexact policy iteration.
+
+    Each policy is evaluated by :class:`solvers.linear.PolicySystem` to a residual that tightens with
+    the outer error bound, then improved greedily. It stops on the same error bound as value iteration
+    (from the Bellman residual of the current value), so both methods meet the same criterion.
+    """
+
+    name = "mca-pi"
+    kind = "hjb"
+
+    def solve(self, problem, options: SolveOptions | None = None, value0=None, chain=None,
+              cascade: bool = True):
+        options = options or SolveOptions()
+        chain = chain or problem.chain
+        start = time.perf_counter()
+        free = chain.free_mask(hjb=True)
+        boundary = chain.boundary_values(hjb=True)
+        if value0 is None and cascade:
+            value0 = cascade_start(problem, options)
+        V = initial_value(chain) if value0 is None else np.where(free, value0, boundary)
+        policy = np.zeros(chain.n_states, dtype=np.int64)
+        forward, backward = sweep_orders(chain)
+        for i in range(WARMUP_SWEEPS):
+            kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
+                                     chain.cost_dt, chain.discount, forward if i % 2 == 0 else backward)
+        aggregation = Aggregation(chain, free)
+        progress = Progress(f"hjb {self.name}", options.progress)
+        policy, rate, _ = greedy_residual(chain, V)
+        bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+        rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
+        updates = 0
+        krylov = 0
+        message = ""
+        repaired = 0
+        while bound > options.tol and updates < options.max_iterations:
+            repaired += make_proper(chain, policy, free)
+            vmax = max(float(np.abs(V[free]).max()), 1e-300)
+            # Solve just accurately enough: a tenth of the current residual, and at the end a
+            # residual whose error bound is a tenth of tol.
+            c_min = chain.min_running_cost if chain.min_running_cost > 0 else chain.discount * vmax
+            target_rho = 0.1 * options.tol * max(c_min, 1e-300) / vmax
+            lin_tol = max(min(0.1 * rho, 0.1 * bound * c_min / vmax), target_rho)
+            system = PolicySystem(chain, policy, free, boundary, chain.cost_dt, chain.discount,
+                                  aggregation)
+            V_new, info = system.solve(V, lin_tol, maxiter=2000, progress=NO_PROGRESS)
+            krylov += info.iterations
+            updates += 1
+            if not np.all(np.isfinite(V_new)):
+                message = f"policy evaluation failed: {info.message}"
+                break
+            V = V_new
+            policy, rate, _ = greedy_residual(chain, V)
+            rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
+            bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+            progress.update(updates, rho, f"bound {bound:.2e} krylov {krylov}")
+            if not info.converged and bound > options.tol:
+                message = f"policy evaluation did not converge: {info.message}"
+                break
+        progress.close(updates, rho, f"bound {bound:.2e} krylov {krylov}")
+        converged = bound <= options.tol
+        if converged:
+            message = (f"error bound {bound:.3g} <= tol {options.tol:g} after {updates} policy "
+                       f"updates ({krylov} Krylov iterations)")
+        else:
+            message = (f"error bound {bound:.3g} > tol {options.tol:g} after {updates} policy "
+                       f"updates. {message} Raise max_iterations, or check that every state can "
+                       "reach the target (an improper policy has infinite cost)").strip()
+        return finish(self.name, V, policy, updates, rho, time.perf_counter() - start, converged,
+                      message, options, bound, info={"krylov_iterations": krylov, "repaired_states": repaired,
+                                                      "aggregates": aggregation.n_coarse})

@@ -1,0 +1,82 @@
+"""``mca-vi``: Gauss-Seidel value iteration on the Markov chain (the reference solver)."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from occtoolbox.chain import MarkovChain
+from occtoolbox.progress import Progress
+from occtoolbox.registry import Solver, register
+
+from . import kernels
+from .common import SolveOptions, error_bound, finish
+
+
+def initial_value(chain: MarkovChain) -> np.ndarray:
+    return chain.boundary_values(hjb=True)
+
+
+def sweep_orders(chain: MarkovChain) -> tuple[np.ndarray, np.ndarray]:
+    free = np.flatnonzero(chain.free_mask(hjb=True)).astype(np.int64)
+    return free, free[::-1].copy()
+
+
+def greedy_residual(chain: MarkovChain, V: np.ndarray):
+    """Greedy policy w.r.t. V, and the Bellman residual rate (T V - V) / dt."""
+    policy = np.zeros(chain.n_states, dtype=np.int64)
+    rate = np.empty(chain.n_states)
+    free = chain.free_mask(hjb=True)
+    kernels.bellman_residual(V, chain.prob, chain.neighbours, chain.dt, chain.cost_dt,
+                             chain.discount, free, policy, rate)
+    return policy, rate, free
+
+
+@register
+class ValueIteration(Solver):
+    """Gauss-Seidel value iteration, alternating forward and backward sweeps.
+
+    Stops when the error bound of :func:`solvers.common.error_bound`, computed from the Jacobi
+    Bellman residual every ``check_every`` sweeps, is below ``tol``. The change between successive
+    sweeps is *not* used: with a contraction modulus near 1 it understates the error by orders of
+    magnitude.
+    """
+
+    name = "mca-vi"
+    kind = "hjb"
+
+    def solve(self, problem, options: SolveOptions | None = None, value0=None, chain=None):
+        options = options or SolveOptions()
+        chain = chain or problem.chain
+        start = time.perf_counter()
+        V = initial_value(chain) if value0 is None else np.array(value0, dtype=float)
+        policy = np.zeros(chain.n_states, dtype=np.int64)
+        forward, backward = sweep_orders(chain)
+        progress = Progress(f"hjb {self.name}", options.progress)
+        bound = np.inf
+        sweeps = 0
+        rate = np.zeros(chain.n_states)
+        free = chain.free_mask(hjb=True)
+        while sweeps < options.max_iterations:
+            for _ in range(min(options.check_every, options.max_iterations - sweeps)):
+                order = forward if sweeps % 2 == 0 else backward
+                kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
+                                         chain.cost_dt, chain.discount, order)
+                sweeps += 1
+            policy, rate, free = greedy_residual(chain, V)
+            bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+            progress.update(sweeps, float(np.abs(rate).max()), f"bound {bound:.2e}")
+            if not np.all(np.isfinite(V[free])):
+                break
+            if bound <= options.tol:
+                break
+        residual = float(np.abs(rate[free]).max()) if free.any() else 0.0
+        progress.close(sweeps, residual, f"bound {bound:.2e}")
+        converged = bound <= options.tol
+        message = (f"error bound {bound:.3g} <= tol {options.tol:g} after {sweeps} sweeps"
+                   if converged else
+                   f"error bound {bound:.3g} > tol {options.tol:g} after {sweeps} sweeps; raise "
+                   "max_iterations, loosen tol, or use method='mca-pi'")
+        return finish(self.name, V, policy, sweeps, residual, time.perf_counter() - start,
+                      converged, message, options, bound)
