@@ -1,0 +1,343 @@
+"""Multi-vehicle intercept: a Dubins pursuer switching among segment controllers (paper, sec. 4).
+
+The pursuer follows eqs. (1)-(3) with the active controller's heading rate; each ground vehicle
+follows (4)-(6) with a random-walk heading. Relative coordinates are (19)-(21). Runs are vectorised
+and seeded. Parameters ``v_A``, ``v_G`` and ``sigma`` come from the segment problem's parameters.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ArgumentError, ProblemFileError
+from .progress import Progress
+from .segment import LOOKUPS, SegmentController
+from .supervisor import SwitchingSupervisor, SwitchLog
+
+REQUIRED_PARAMETERS = ("v_A", "v_G", "sigma")
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Planar position and heading (radians)."""
+
+    x: float
+    y: float
+    heading: float
+
+
+@dataclass(frozen=True)
+class SimulationOptions:
+    """Time step, runs and lookup. Paper mode: ``dt=1``, explicit Euler, nearest lookup."""
+
+    dt: float = 1.0
+    runs: int = 1000
+    seed: int = 0
+    max_time: float = 5000.0
+    lookup: str = "nearest"
+    record_run: int | None = 0
+
+    def __post_init__(self) -> None:
+        if not (self.dt > 0 and math.isfinite(self.dt)):
+            raise ArgumentError(f"dt must be positive, got {self.dt!r}")
+        if int(self.runs) != self.runs or self.runs < 1:
+            raise ArgumentError(f"runs must be a positive integer, got {self.runs!r}")
+        if not self.max_time > 0:
+            raise ArgumentError(f"max_time must be positive, got {self.max_time!r}")
+        if self.lookup not in LOOKUPS:
+            raise ArgumentError(f"lookup must be one of {LOOKUPS}, got {self.lookup!r}")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A pursuer, N >= 1 ground vehicles, switching settings and simulation options."""
+
+    problem: Path
+    pursuer: Pose
+    vehicles: tuple[Pose, ...]
+    p: float = 0.05
+    threshold: float | None = None
+    switching: bool = True
+    simulation: SimulationOptions = field(default_factory=SimulationOptions)
+    source: str | None = None
+
+
+def wrap_angle(a: np.ndarray) -> np.ndarray:
+    """Map angles to [-pi, pi)."""
+    return np.mod(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
+
+
+def relative_state(px, py, ptheta, gx, gy, gtheta) -> np.ndarray:
+    """Eqs. (19)-(21): ``(r, phi, alpha)`` of each vehicle relative to the pursuer.
+
+    Pursuer arrays have shape ``(runs,)``, vehicle arrays ``(runs, N)``; the result ``(3, runs, N)``.
+    """
+    dx = gx - px[:, None]
+    dy = gy - py[:, None]
+    r = np.hypot(dx, dy)
+    phi = wrap_angle(np.arctan2(dy, dx) - ptheta[:, None])
+    alpha = wrap_angle(gtheta - ptheta[:, None])
+    return np.stack([r, phi, alpha])
+
+
+@dataclass
+class SimulationResult:
+    """Capture times (NaN where not captured by ``max_time``), switch counts and the switch log."""
+
+    capture_time: np.ndarray
+    switches: np.ndarray
+    log: SwitchLog
+    captured_by: np.ndarray
+    max_time: float
+    record: dict | None = None
+
+    @property
+    def captured(self) -> np.ndarray:
+        return np.isfinite(self.capture_time)
+
+    @property
+    def uncaptured(self) -> int:
+        return int((~self.captured).sum())
+
+    def mean_time(self) -> tuple[float, tuple[float, float]]:
+        """Mean capture time over captured runs and its normal 95% CI."""
+        t = self.capture_time[self.captured]
+        if t.size == 0:
+            return math.nan, (math.nan, math.nan)
+        mean = float(t.mean())
+        half = 1.96 * float(t.std(ddof=1)) / math.sqrt(t.size) if t.size > 1 else math.inf
+        return mean, (mean - half, mean + half)
+
+    def switch_histogram(self) -> np.ndarray:
+        return np.bincount(self.switches[self.captured] if self.captured.any() else
+                           np.zeros(0, dtype=np.int64), minlength=1)
+
+    def summary(self) -> dict:
+        mean, ci = self.mean_time()
+        hist = self.switch_histogram()
+        return {
+            "runs": int(self.capture_time.size),
+            "mean_time": mean,
+            "ci95": [ci[0], ci[1]],
+            "switch_histogram": hist.tolist(),
+            "max_switches": int(self.switches.max()) if self.switches.size else 0,
+            "uncaptured": self.uncaptured,
+        }
+
+
+def histogram_ci(counts: np.ndarray, n: int, z: float = 1.96) -> tuple[np.ndarray, np.ndarray]:
+    """Wilson 95% intervals for the normalised frequencies ``counts / n``."""
+    p = counts / n
+    denom = 1 + z**2 / n
+    centre = (p + z**2 / (2 * n)) / denom
+    half = z * np.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    return centre - half, centre + half
+
+
+def simulate(controllers: SegmentController | Sequence[SegmentController], scenario: Scenario,
+             options: SimulationOptions | None = None, supervisor: SwitchingSupervisor | None = None,
+             progress: bool = False) -> SimulationResult:
+    """Monte Carlo of the multi-vehicle intercept.
+
+    Parameters
+    ----------
+    controllers : SegmentController or sequence of them
+        One per vehicle; a single controller is shared by all (as in the paper).
+    scenario : Scenario
+    options : SimulationOptions, optional
+        Defaults to ``scenario.simulation``.
+    supervisor : SwitchingSupervisor, optional
+        Defaults to one built from the scenario's ``p``, ``threshold`` and ``switching``.
+    """
+    options = options or scenario.simulation
+    n_vehicles = len(scenario.vehicles)
+    if n_vehicles < 1:
+        raise ArgumentError("a scenario needs at least one ground vehicle")
+    if isinstance(controllers, SegmentController):
+        controllers = [controllers] * n_vehicles
+    if len(controllers) != n_vehicles:
+        raise ArgumentError(f"got {len(controllers)} controllers for {n_vehicles} vehicles")
+    problem = controllers[0].problem
+    if problem is None:
+        raise ArgumentError("the controller carries no problem definition (target, parameters); "
+                            "solve it from a problem file")
+    params = problem.sde.params
+    missing = [k for k in REQUIRED_PARAMETERS if k not in params]
+    if missing:
+        raise ArgumentError(f"the intercept simulator needs parameters {list(REQUIRED_PARAMETERS)} "
+                            f"in the problem's [parameters]; missing {missing}")
+    v_a, v_g, sigma = (float(params[k]) for k in REQUIRED_PARAMETERS)
+    supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
+
+    runs, dt = options.runs, options.dt
+    rng = np.random.default_rng(options.seed)
+    px = np.full(runs, scenario.pursuer.x)
+    py = np.full(runs, scenario.pursuer.y)
+    pth = np.full(runs, scenario.pursuer.heading)
+    gx = np.tile([v.x for v in scenario.vehicles], (runs, 1)).astype(float)
+    gy = np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float)
+    gth = np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float)
+
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(controllers):
+        groups.setdefault(id(c), []).append(i)
+    targets = [(controllers[idx[0]], idx) for idx in groups.values()]
+
+    capture = np.full(runs, np.nan)
+    captured_by = np.full(runs, -1)
+    running = np.ones(runs, dtype=bool)
+    steps = int(math.floor(options.max_time / dt + 1e-9))
+    record = None
+    rec = options.record_run
+    if rec is not None and not 0 <= rec < runs:
+        raise ArgumentError(f"record_run must be in [0, {runs}), got {rec}")
+    if rec is not None:
+        record = {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
+    bar = Progress("simulate", progress)
+    rows = np.arange(runs)
+    u_all = np.empty((runs, n_vehicles))
+    for k in range(steps + 1):
+        t = k * dt
+        rel = relative_state(px, py, pth, gx, gy, gth)
+        inside = np.zeros((runs, n_vehicles), dtype=bool)
+        for ctrl, idx in targets:
+            pts = rel[:, :, idx].reshape(3, -1)
+            inside[:, idx] = ctrl.problem.target.contains(ctrl.grid, pts).reshape(runs, len(idx))
+            u_all[:, idx] = ctrl.expected_time(pts, options.lookup).reshape(runs, len(idx))
+        new = running & inside.any(axis=1)
+        capture[new] = t
+        captured_by[new] = np.argmax(inside[new], axis=1)
+        running &= ~new
+        if k == 0:
+            supervisor.start(u_all)
+        else:
+            supervisor.update(t, u_all, running)
+        active = supervisor.active
+        if record is not None and (running[rec] or new[rec]):
+            record["t"].append(t)
+            record["pursuer"].append((px[rec], py[rec], pth[rec]))
+            record["vehicles"].append(np.stack([gx[rec], gy[rec]], axis=1).copy())
+            record["active"].append(int(active[rec]))
+            record["U"].append(u_all[rec].copy())
+        if not running.any() or k == steps:
+            break
+        # Control of each run's active segment, looked up per controller group.
+        u = np.zeros(runs)
+        for ctrl, idx in targets:
+            sel = np.isin(active, idx)
+            if sel.any():
+                pts = rel[:, rows[sel], active[sel]]
+                u[sel] = ctrl.control(pts, options.lookup)
+        noise = rng.standard_normal((runs, n_vehicles))
+        m = running
+        px[m] += v_a * np.cos(pth[m]) * dt
+        py[m] += v_a * np.sin(pth[m]) * dt
+        pth[m] += u[m] * dt
+        gx[m] += v_g * np.cos(gth[m]) * dt
+        gy[m] += v_g * np.sin(gth[m]) * dt
+        gth[m] += sigma * math.sqrt(dt) * noise[m]
+        bar.update(k, float(running.sum()), "runs left")
+    bar.close(k, float(running.sum()), "runs left")
+    if record is not None:
+        record = {key: np.asarray(val) for key, val in record.items()}
+        record["switches"] = supervisor.log.events(rec)
+    switches = supervisor.log.counts(runs)
+    return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record)
+
+
+# --------------------------------------------------------------------------- scenario files
+SCENARIO_KEYS = {"problem", "description", "pursuer", "vehicle", "switching", "simulation"}
+POSE_KEYS = {"x", "y", "heading_deg"}
+SWITCHING_KEYS = {"p", "threshold", "enabled"}
+SIMULATION_KEYS = {"dt", "runs", "seed", "max_time", "lookup"}
+
+
+def _num(path, key, value, positive=False):
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise ProblemFileError(path, key, f"expected a finite number, got {value!r}")
+    if positive and value <= 0:
+        raise ProblemFileError(path, key, f"must be positive, got {value!r}")
+    return float(value)
+
+
+def _pose(path, key, table) -> Pose:
+    if not isinstance(table, dict):
+        raise ProblemFileError(path, key, "expected a table with x, y, heading_deg")
+    extra = sorted(set(table) - POSE_KEYS)
+    if extra:
+        raise ProblemFileError(path, f"{key}.{extra[0]}", f"unknown key; allowed {sorted(POSE_KEYS)}")
+    for k in POSE_KEYS:
+        if k not in table:
+            raise ProblemFileError(path, f"{key}.{k}", "missing; a pose needs x, y and heading_deg")
+    return Pose(_num(path, f"{key}.x", table["x"]), _num(path, f"{key}.y", table["y"]),
+                math.radians(_num(path, f"{key}.heading_deg", table["heading_deg"])))
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Parse a scenario file; errors name the key and the fix."""
+    from .problem_file import read_toml
+
+    path = Path(path)
+    data = read_toml(path)
+    extra = sorted(set(data) - SCENARIO_KEYS)
+    if extra:
+        raise ProblemFileError(path, extra[0], f"unknown key; allowed {sorted(SCENARIO_KEYS)}")
+    if "problem" not in data or not isinstance(data["problem"], str):
+        raise ProblemFileError(path, "problem", "missing; give the segment problem file, relative "
+                               "to this scenario file")
+    problem = (path.parent / data["problem"]).resolve()
+    if not problem.is_file():
+        raise ProblemFileError(path, "problem", f"{problem} does not exist; fix the relative path")
+    if "pursuer" not in data:
+        raise ProblemFileError(path, "pursuer", "missing [pursuer] table with x, y, heading_deg")
+    pursuer = _pose(path, "pursuer", data["pursuer"])
+    vehicles = data.get("vehicle")
+    if not isinstance(vehicles, list) or not vehicles:
+        raise ProblemFileError(path, "vehicle", "give at least one [[vehicle]] with x, y, heading_deg")
+    vehicles = tuple(_pose(path, f"vehicle[{i}]", v) for i, v in enumerate(vehicles))
+
+    sw = data.get("switching", {})
+    if not isinstance(sw, dict):
+        raise ProblemFileError(path, "switching", "expected a table")
+    extra = sorted(set(sw) - SWITCHING_KEYS)
+    if extra:
+        raise ProblemFileError(path, f"switching.{extra[0]}", f"unknown key; allowed {sorted(SWITCHING_KEYS)}")
+    p = _num(path, "switching.p", sw.get("p", 0.05))
+    if not 0 < p < 1:
+        raise ProblemFileError(path, "switching.p", f"must lie in (0, 1), got {p}")
+    threshold = sw.get("threshold")
+    if threshold is not None:
+        threshold = _num(path, "switching.threshold", threshold, positive=True)
+    enabled = sw.get("enabled", True)
+    if not isinstance(enabled, bool):
+        raise ProblemFileError(path, "switching.enabled", "must be true or false")
+
+    sim = data.get("simulation", {})
+    if not isinstance(sim, dict):
+        raise ProblemFileError(path, "simulation", "expected a table")
+    extra = sorted(set(sim) - SIMULATION_KEYS)
+    if extra:
+        raise ProblemFileError(path, f"simulation.{extra[0]}",
+                               f"unknown key; allowed {sorted(SIMULATION_KEYS)}")
+    kwargs = {}
+    for key in ("dt", "max_time"):
+        if key in sim:
+            kwargs[key] = _num(path, f"simulation.{key}", sim[key], positive=True)
+    for key in ("runs", "seed"):
+        if key in sim:
+            v = sim[key]
+            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "runs" else 0):
+                raise ProblemFileError(path, f"simulation.{key}", "must be a "
+                                       f"{'positive' if key == 'runs' else 'non-negative'} integer")
+            kwargs[key] = v
+    if "lookup" in sim:
+        if sim["lookup"] not in LOOKUPS:
+            raise ProblemFileError(path, "simulation.lookup", f"must be one of {list(LOOKUPS)}")
+        kwargs["lookup"] = sim["lookup"]
+    return Scenario(problem, pursuer, vehicles, p, threshold, enabled, SimulationOptions(**kwargs),
+                    str(path))
