@@ -98,7 +98,9 @@ class SDE:
                 env.update(zip(state_names, x, strict=True))
                 env.update(zip(control_names, np.atleast_1d(u), strict=True))
                 n = np.shape(x)[1] if np.ndim(x) == 2 else 1
-                return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in exprs])
+                # NaN/inf are reported once, by name and state, by the chain builder.
+                with np.errstate(all="ignore"):
+                    return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in exprs])
 
             return field_
 

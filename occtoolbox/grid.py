@@ -86,7 +86,7 @@ class Axis:
                     f"axis '{name}': span {hi - lo:g} is not a whole number of steps {step:g}; "
                     "change lo, hi or step so that (hi - lo)/step is an integer"
                 )
-            n = int(round(cells)) + (0 if periodic else 1)
+            n = round(cells) + (0 if periodic else 1)
         return cls(name, lo * scale, hi * scale, int(n), periodic, units)
 
     @property

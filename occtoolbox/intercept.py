@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ArgumentError, ProblemFileError
+from .problem_file import check_keys, number, read_toml
 from .progress import Progress
 from .segment import LOOKUPS, SegmentController
 from .supervisor import SwitchingSupervisor, SwitchLog
@@ -191,14 +192,14 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     capture = np.full(runs, np.nan)
     captured_by = np.full(runs, -1)
     running = np.ones(runs, dtype=bool)
-    steps = int(math.floor(options.max_time / dt + 1e-9))
+    steps = math.floor(options.max_time / dt + 1e-9)
     record = None
     rec = options.record_run
     if rec is not None and not 0 <= rec < runs:
         raise ArgumentError(f"record_run must be in [0, {runs}), got {rec}")
     if rec is not None:
         record = {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
-    bar = Progress("simulate", progress)
+    bar = Progress("simulate", progress, quantity="runs left")
     rows = np.arange(runs)
     u_all = np.empty((runs, n_vehicles))
     for k in range(steps + 1):
@@ -241,8 +242,8 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         gx[m] += v_g * np.cos(gth[m]) * dt
         gy[m] += v_g * np.sin(gth[m]) * dt
         gth[m] += sigma * math.sqrt(dt) * noise[m]
-        bar.update(k, float(running.sum()), "runs left")
-    bar.close(k, float(running.sum()), "runs left")
+        bar.update(k, float(running.sum()))
+    bar.close(k, float(running.sum()))
     if record is not None:
         record = {key: np.asarray(val) for key, val in record.items()}
         record["switches"] = supervisor.log.events(rec)
@@ -257,36 +258,24 @@ SWITCHING_KEYS = {"p", "threshold", "enabled"}
 SIMULATION_KEYS = {"dt", "runs", "seed", "max_time", "lookup"}
 
 
-def _num(path, key, value, positive=False):
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ProblemFileError(path, key, f"expected a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ProblemFileError(path, key, f"must be positive, got {value!r}")
-    return float(value)
-
-
 def _pose(path, key, table) -> Pose:
+
     if not isinstance(table, dict):
         raise ProblemFileError(path, key, "expected a table with x, y, heading_deg")
-    extra = sorted(set(table) - POSE_KEYS)
-    if extra:
-        raise ProblemFileError(path, f"{key}.{extra[0]}", f"unknown key; allowed {sorted(POSE_KEYS)}")
+    check_keys(path, key, table, POSE_KEYS)
     for k in POSE_KEYS:
         if k not in table:
             raise ProblemFileError(path, f"{key}.{k}", "missing; a pose needs x, y and heading_deg")
-    return Pose(_num(path, f"{key}.x", table["x"]), _num(path, f"{key}.y", table["y"]),
-                math.radians(_num(path, f"{key}.heading_deg", table["heading_deg"])))
+    return Pose(number(path, f"{key}.x", table["x"]), number(path, f"{key}.y", table["y"]),
+                math.radians(number(path, f"{key}.heading_deg", table["heading_deg"])))
 
 
 def load_scenario(path: str | Path) -> Scenario:
     """Parse a scenario file; errors name the key and the fix."""
-    from .problem_file import read_toml
 
     path = Path(path)
     data = read_toml(path)
-    extra = sorted(set(data) - SCENARIO_KEYS)
-    if extra:
-        raise ProblemFileError(path, extra[0], f"unknown key; allowed {sorted(SCENARIO_KEYS)}")
+    check_keys(path, "", data, SCENARIO_KEYS)
     if "problem" not in data or not isinstance(data["problem"], str):
         raise ProblemFileError(path, "problem", "missing; give the segment problem file, relative "
                                "to this scenario file")
@@ -304,15 +293,13 @@ def load_scenario(path: str | Path) -> Scenario:
     sw = data.get("switching", {})
     if not isinstance(sw, dict):
         raise ProblemFileError(path, "switching", "expected a table")
-    extra = sorted(set(sw) - SWITCHING_KEYS)
-    if extra:
-        raise ProblemFileError(path, f"switching.{extra[0]}", f"unknown key; allowed {sorted(SWITCHING_KEYS)}")
-    p = _num(path, "switching.p", sw.get("p", 0.05))
+    check_keys(path, "switching", sw, SWITCHING_KEYS)
+    p = number(path, "switching.p", sw.get("p", 0.05))
     if not 0 < p < 1:
         raise ProblemFileError(path, "switching.p", f"must lie in (0, 1), got {p}")
     threshold = sw.get("threshold")
     if threshold is not None:
-        threshold = _num(path, "switching.threshold", threshold, positive=True)
+        threshold = number(path, "switching.threshold", threshold, positive=True)
     enabled = sw.get("enabled", True)
     if not isinstance(enabled, bool):
         raise ProblemFileError(path, "switching.enabled", "must be true or false")
@@ -320,14 +307,11 @@ def load_scenario(path: str | Path) -> Scenario:
     sim = data.get("simulation", {})
     if not isinstance(sim, dict):
         raise ProblemFileError(path, "simulation", "expected a table")
-    extra = sorted(set(sim) - SIMULATION_KEYS)
-    if extra:
-        raise ProblemFileError(path, f"simulation.{extra[0]}",
-                               f"unknown key; allowed {sorted(SIMULATION_KEYS)}")
+    check_keys(path, "simulation", sim, SIMULATION_KEYS)
     kwargs = {}
     for key in ("dt", "max_time"):
         if key in sim:
-            kwargs[key] = _num(path, f"simulation.{key}", sim[key], positive=True)
+            kwargs[key] = number(path, f"simulation.{key}", sim[key], positive=True)
     for key in ("runs", "seed"):
         if key in sim:
             v = sim[key]

@@ -41,14 +41,16 @@ def read_toml(path: Path) -> dict:
         raise ProblemFileError(path, None, f"invalid TOML: {exc}") from None
 
 
-def _unknown(path, section: str, table: Mapping, allowed: set[str]) -> None:
+def check_keys(path, section: str, table: Mapping, allowed: set[str]) -> None:
+    """Reject keys outside ``allowed``, naming the first unknown one."""
     extra = sorted(set(table) - allowed)
     if extra:
         key = f"{section}.{extra[0]}" if section else extra[0]
         raise ProblemFileError(path, key, f"unknown key; allowed keys are {sorted(allowed)}")
 
 
-def _number(path, key: str, value, *, positive=False, integer=False) -> float:
+def number(path, key: str, value, *, positive=False, integer=False) -> float:
+    """A finite number from a file, or an error naming the key."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ProblemFileError(path, key, f"expected a finite number, got {value!r}")
     if integer and int(value) != value:
@@ -78,7 +80,7 @@ def load_problem(path: str | Path) -> SegmentProblem:
 
 def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProblem:
     """Build a problem from the parsed contents of a problem file (``path`` is used in messages)."""
-    _unknown(path, "", data, TOP_KEYS)
+    check_keys(path, "", data, TOP_KEYS)
     generator = data.get("generator", "ito")
     if generator not in GENERATORS:
         raise ProblemFileError(path, "generator", f"must be one of {list(GENERATORS)}, got {generator!r}")
@@ -132,7 +134,7 @@ def _parameters(path, table: Mapping) -> dict[str, float]:
                                        "earlier parameters and pi") from None
             params[key] = float(expr.evaluate(params))
         else:
-            params[key] = _number(path, f"parameters.{key}", value)
+            params[key] = number(path, f"parameters.{key}", value)
     return params
 
 
@@ -142,7 +144,7 @@ def _grid(path, entries: list) -> Grid:
         key = f"axis[{i}]"
         if not isinstance(entry, dict):
             raise ProblemFileError(path, key, "each [[axis]] must be a table")
-        _unknown(path, key, entry, AXIS_KEYS)
+        check_keys(path, key, entry, AXIS_KEYS)
         for required in ("name", "lo", "hi"):
             if required not in entry:
                 raise ProblemFileError(path, f"{key}.{required}", "missing; every axis needs name, lo, hi "
@@ -150,14 +152,14 @@ def _grid(path, entries: list) -> Grid:
         units = entry.get("units", "")
         if units and units not in ANGLE_UNITS and not isinstance(units, str):
             raise ProblemFileError(path, f"{key}.units", "units must be a string")
-        lo = _number(path, f"{key}.lo", entry["lo"])
-        hi = _number(path, f"{key}.hi", entry["hi"])
+        lo = number(path, f"{key}.lo", entry["lo"])
+        hi = number(path, f"{key}.hi", entry["hi"])
         n = entry.get("n")
         step = entry.get("step")
         if n is not None:
-            n = int(_number(path, f"{key}.n", n, positive=True, integer=True))
+            n = int(number(path, f"{key}.n", n, positive=True, integer=True))
         if step is not None:
-            step = _number(path, f"{key}.step", step, positive=True)
+            step = number(path, f"{key}.step", step, positive=True)
         periodic = entry.get("periodic", False)
         if not isinstance(periodic, bool):
             raise ProblemFileError(path, f"{key}.periodic", "must be true or false")
@@ -180,7 +182,7 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         key = f"control[{i}]"
         if not isinstance(entry, dict):
             raise ProblemFileError(path, key, "each [[control]] must be a table")
-        _unknown(path, key, entry, CONTROL_KEYS)
+        check_keys(path, key, entry, CONTROL_KEYS)
         for required in ("name", "lo", "hi", "n"):
             if required not in entry:
                 raise ProblemFileError(path, f"{key}.{required}", "missing; a control needs name, lo, hi, n")
@@ -188,11 +190,11 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         if not name.isidentifier() or name in grid.names or name in params:
             raise ProblemFileError(path, f"{key}.name", f"'{name}' must be an identifier distinct "
                                    "from axis and parameter names")
-        lo = _number(path, f"{key}.lo", entry["lo"])
-        hi = _number(path, f"{key}.hi", entry["hi"])
+        lo = number(path, f"{key}.lo", entry["lo"])
+        hi = number(path, f"{key}.hi", entry["hi"])
         if hi < lo:
             raise ProblemFileError(path, f"{key}", f"bounds inverted (lo={lo:g} > hi={hi:g}); swap them")
-        n = int(_number(path, f"{key}.n", entry["n"], positive=True, integer=True))
+        n = int(number(path, f"{key}.n", entry["n"], positive=True, integer=True))
         bounds[name] = (lo, hi, n)
     if not bounds:
         raise ProblemFileError(path, "control", "at least one [[control]] is required")
@@ -221,8 +223,8 @@ def _field(path, section: str, table: Mapping, grid: Grid, names: set[str], *, r
 def _interval(path, key: str, value, axis: Axis) -> tuple[float, float]:
     if not (isinstance(value, list) and len(value) == 2):
         raise ProblemFileError(path, key, f"expected [lo, hi] in {axis.units or 'axis units'}")
-    lo = _number(path, key, value[0]) * axis.scale
-    hi = _number(path, key, value[1]) * axis.scale
+    lo = number(path, key, value[0]) * axis.scale
+    hi = number(path, key, value[1]) * axis.scale
     if hi < lo:
         raise ProblemFileError(path, key, f"empty interval [{value[0]}, {value[1]}]; give lo <= hi")
     return lo, hi
@@ -258,12 +260,12 @@ def _avoid(path, section: str, table, grid: Grid):
         if len(spec) != 1 or next(iter(spec)) not in ("le", "ge"):
             raise ProblemFileError(path, f"{section}.{name}", "expected { le = value } or { ge = value }")
         side, value = next(iter(spec.items()))
-        return HalfSpace(name, side, _number(path, f"{section}.{name}.{side}", value) * axis.scale)
+        return HalfSpace(name, side, number(path, f"{section}.{name}.{side}", value) * axis.scale)
     return _box(path, section, table, grid)
 
 
 def _costs(path, table: Mapping, names: set[str]) -> Costs:
-    _unknown(path, "costs", table, COST_KEYS)
+    check_keys(path, "costs", table, COST_KEYS)
     running = table.get("running", 1.0)
     if isinstance(running, str):
         try:
@@ -271,11 +273,11 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
         except ExpressionError as exc:
             raise ProblemFileError(path, "costs.running", str(exc)) from None
     else:
-        running = _number(path, "costs.running", running)
+        running = number(path, "costs.running", running)
         if running < 0:
             raise ProblemFileError(path, "costs.running", "running cost must be >= 0")
-    penalty = _number(path, "costs.penalty", table.get("penalty", 1000.0))
-    discount = _number(path, "costs.discount", table.get("discount", 0.0))
+    penalty = number(path, "costs.penalty", table.get("penalty", 1000.0))
+    discount = number(path, "costs.discount", table.get("discount", 0.0))
     try:
         return Costs(running, penalty, discount)
     except ArgumentError as exc:
@@ -283,7 +285,7 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
 
 
 def _settings(path, table: Mapping) -> SolverSettings:
-    _unknown(path, "solver", table, SOLVER_KEYS)
+    check_keys(path, "solver", table, SOLVER_KEYS)
     kwargs = {}
     if "hjb" in table:
         kwargs["hjb_method"] = str(table["hjb"])
@@ -291,9 +293,9 @@ def _settings(path, table: Mapping) -> SolverSettings:
         kwargs["bk_method"] = str(table["bk"])
     for key in ("tol", "bk_tol"):
         if key in table:
-            kwargs[key] = _number(path, f"solver.{key}", table[key], positive=True)
+            kwargs[key] = number(path, f"solver.{key}", table[key], positive=True)
     if "max_iterations" in table:
-        kwargs["max_iterations"] = int(_number(path, "solver.max_iterations", table["max_iterations"],
+        kwargs["max_iterations"] = int(number(path, "solver.max_iterations", table["max_iterations"],
                                                positive=True, integer=True))
     return SolverSettings(**kwargs)
 

@@ -13,8 +13,10 @@ class Progress:
     is printed at most every ``10 * interval`` seconds, so logs stay short.
     """
 
-    def __init__(self, label: str, enabled: bool = True, interval: float = 0.2, stream=None):
+    def __init__(self, label: str, enabled: bool = True, interval: float = 0.2, stream=None,
+                 quantity: str = "residual"):
         self.label = label
+        self.quantity = quantity
         self.enabled = enabled
         self.stream = stream if stream is not None else sys.stderr
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
@@ -38,7 +40,8 @@ class Progress:
 
     def _write(self, iteration, residual, extra, final) -> None:
         elapsed = time.perf_counter() - self._start
-        text = (f"[{self.label}] iter {iteration:>6d}  residual {residual:9.3e}  "
+        shown = f"{residual:9.3e}" if self.quantity == "residual" else f"{residual:g}"
+        text = (f"[{self.label}] iter {iteration:>6d}  {self.quantity} {shown}  "
                 f"{elapsed:7.2f}s {extra}").rstrip()
         if self.tty:
             self.stream.write("\r\x1b[2K" + text + ("\n" if final else ""))

@@ -42,6 +42,9 @@ def make_proper(chain, policy: np.ndarray, free: np.ndarray) -> int:
 WARMUP_SWEEPS = 4
 #: The cascade solves grids of at most this many states by value iteration.
 COARSEST_STATES = 10_000
+#: When a policy evaluation fails, this many value-iteration sweeps run before the next try.
+FALLBACK_SWEEPS = 50
+MAX_FALLBACKS = 20
 
 
 def coarser_problem(problem):
@@ -78,13 +81,13 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         if coarse is None:
             break
         levels.append(coarse)
-    if len(levels) == 1:
-        return None
     from .mca_vi import ValueIteration
 
     quiet = SolveOptions(tol=max(options.tol, 1e-3), max_iterations=200_000, on_failure="ignore",
                          check_every=50)
     V = ValueIteration().solve(levels[-1], quiet).value
+    if len(levels) == 1:
+        return V
     for i in range(len(levels) - 2, 0, -1):
         V0 = levels[i + 1].grid.interpolate(V, levels[i].coordinates)
         V = PolicyIteration().solve(levels[i], quiet, value0=V0, cascade=False).value
@@ -127,6 +130,7 @@ class PolicyIteration(Solver):
         krylov = 0
         message = ""
         repaired = 0
+        fallbacks = 0
         while bound > options.tol and updates < options.max_iterations:
             repaired += make_proper(chain, policy, free)
             vmax = max(float(np.abs(V[free]).max()), 1e-300)
@@ -140,17 +144,26 @@ class PolicyIteration(Solver):
             V_new, info = system.solve(V, lin_tol, maxiter=2000, progress=NO_PROGRESS)
             krylov += info.iterations
             updates += 1
-            if not np.all(np.isfinite(V_new)):
-                message = f"policy evaluation failed: {info.message}"
-                break
+            if not (info.converged and np.all(np.isfinite(V_new))):
+                # A nearly improper policy makes its evaluation ill-conditioned: do not accept the
+                # iterate; improve V with value-iteration sweeps instead and try again.
+                fallbacks += 1
+                if fallbacks > MAX_FALLBACKS:
+                    message = f"policy evaluation failed {fallbacks} times: {info.message}."
+                    break
+                for i in range(FALLBACK_SWEEPS):
+                    kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
+                                             chain.cost_dt, chain.discount,
+                                             forward if i % 2 == 0 else backward)
+                policy, rate, _ = greedy_residual(chain, V)
+                rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
+                bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+                continue
             V = V_new
             policy, rate, _ = greedy_residual(chain, V)
             rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
             bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
             progress.update(updates, rho, f"bound {bound:.2e} krylov {krylov}")
-            if not info.converged and bound > options.tol:
-                message = f"policy evaluation did not converge: {info.message}"
-                break
         progress.close(updates, rho, f"bound {bound:.2e} krylov {krylov}")
         converged = bound <= options.tol
         if converged:
@@ -162,4 +175,5 @@ class PolicyIteration(Solver):
                        "reach the target (an improper policy has infinite cost)").strip()
         return finish(self.name, V, policy, updates, rho, time.perf_counter() - start, converged,
                       message, options, bound, info={"krylov_iterations": krylov, "repaired_states": repaired,
+                                                      "fallbacks": fallbacks,
                                                       "aggregates": aggregation.n_coarse})

@@ -1,0 +1,66 @@
+"""Reference problems with closed-form expected values, shared by the solver tests."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, SegmentProblem
+
+
+@dataclass(frozen=True)
+class Reference:
+    name: str
+    problem: SegmentProblem
+    exact: Callable[[np.ndarray], np.ndarray]  # U (= V here) at grid coordinates
+    tol: float  # max abs difference expected between the chain solution and `exact`
+
+
+def brownian_exit(n: int = 41, mu: float = 0.5, u_max: float = 0.5, sigma: float = 1.0,
+                  length: float = 2.0, extra_axis: Axis | None = None) -> SegmentProblem:
+    """dx = (mu + u) dt + sigma dw, reflecting at 0, target x = L; optimal u = u_max."""
+    axes = (Axis("x", 0.0, length, n),) + ((extra_axis,) if extra_axis else ())
+
+    def drift(x, u, p):
+        out = np.zeros_like(x)
+        out[0] = p["mu"] + u[0]
+        if extra_axis is not None:
+            out[1] = 0.7  # decoupled periodic axis: its own drift and noise, no effect on x
+        return out
+
+    def diffusion(x, u, p):
+        out = np.zeros_like(x)
+        out[0] = p["sigma"]
+        if extra_axis is not None:
+            out[1] = 0.3
+        return out
+
+    return SegmentProblem(
+        Grid(axes), SDE(drift, diffusion, {"mu": mu, "sigma": sigma}),
+        ControlSet.from_bounds({"u": (-u_max, u_max, 3)}),
+        Box.of(x=(length, length)), costs=Costs(1.0, 0.0), name="brownian",
+    )
+
+
+def brownian_exact(x, mu=0.5, u_max=0.5, sigma=1.0, length=2.0):
+    m = mu + u_max
+    k = 2 * m / sigma**2
+    return (length - x) / m - (np.exp(-k * x) - np.exp(-k * length)) / (m * k)
+
+
+def pure_drift(n: int = 51, speed: float = 0.8, length: float = 3.0) -> SegmentProblem:
+    """dx = u dt, u in {0.4, 0.8}; the minimum time (L - x)/0.8 is exact on the chain."""
+    return SegmentProblem(
+        Grid((Axis("x", 0.0, length, n),)),
+        SDE(lambda x, u, p: np.full_like(x, u[0]), lambda x, u, p: np.zeros_like(x)),
+        ControlSet.from_bounds({"u": (speed / 2, speed, 2)}),
+        Box.of(x=(length, length)), costs=Costs(1.0, 0.0), name="drift",
+    )
+
+
+REFERENCES = [
+    Reference("brownian-1d", brownian_exit(81), lambda c: brownian_exact(c[0]), 0.01),
+    Reference("pure-drift", pure_drift(), lambda c: (3.0 - c[0]) / 0.8, 1e-9),
+]

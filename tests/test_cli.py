@@ -1,0 +1,116 @@
+"""The command line: JSON output, refusal to overwrite, one-line errors, figures."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from occtoolbox.cli import main
+from occtoolbox.problem_file import read_toml
+
+
+def run_json(capsys, argv):
+    code = main(argv)
+    out = capsys.readouterr().out
+    return code, json.loads(out)  # exactly one JSON object on stdout
+
+
+@pytest.fixture()
+def small_files(tmp_path, problems_dir):
+    """A coarse copy of the paper problem and of the shipped scenario."""
+    text = (problems_dir / "multi_vehicle_intercept.toml").read_text()
+    text = text.replace("n = 100", "n = 20").replace("step = 5", "step = 15")
+    text = text.replace("phi = [-10, 10]", "phi = [-15, 15]").replace("alpha = [-20, 20]",
+                                                                       "alpha = [-30, 30]")
+    problem = tmp_path / "small.toml"
+    problem.write_text(text)
+    scen = (problems_dir / "five_vehicle_scenario.toml").read_text()
+    scen = scen.replace('problem = "multi_vehicle_intercept.toml"', 'problem = "small.toml"')
+    scen = scen.replace("runs = 1000", "runs = 60")
+    scenario = tmp_path / "scenario.toml"
+    scenario.write_text(scen)
+    return problem, scenario
+
+
+def test_solve_and_query_json(tmp_path, capsys, problems_dir):
+    out = tmp_path / "b.npz"
+    code, data = run_json(capsys, ["solve", str(problems_dir / "brownian_exit_1d.toml"), "--out",
+                                   str(out), "--json", "--quiet"])
+    assert code == 0 and out.is_file()
+    assert {"states", "hjb", "bk", "U_max", "U_min", "switch_bound"} <= set(data)
+    assert set(data["hjb"]) == {"method", "iterations", "residual", "seconds"}
+    assert data["states"] == 41
+    code, q = run_json(capsys, ["query", str(out), "--state", "x=0", "--json"])
+    assert code == 0 and set(q) == {"V", "U", "u"}
+    assert q["U"] == pytest.approx(data["U_max"])
+    assert q["u"] == pytest.approx(0.5)
+    # refuses to overwrite without --force
+    code = main(["solve", str(problems_dir / "brownian_exit_1d.toml"), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "--force" in err and str(out) in err
+    assert main(["solve", str(problems_dir / "brownian_exit_1d.toml"), "--out", str(out), "--quiet",
+                 "--force", "--json"]) == 0
+
+
+def test_bad_problem_file_gives_one_line_error(tmp_path, capsys):
+    f = tmp_path / "bad.toml"
+    f.write_text("name = 'x'\n")
+    assert main(["solve", str(f), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and str(f) in err and "axis" in err
+
+
+def test_query_lookup_and_bad_state(tmp_path, capsys, problems_dir):
+    out = tmp_path / "b.npz"
+    main(["solve", str(problems_dir / "brownian_exit_1d.toml"), "--out", str(out), "--quiet"])
+    capsys.readouterr()
+    code, _q = run_json(capsys, ["query", str(out), "--state", "x=0.025", "--lookup", "linear",
+                                "--json"])
+    assert code == 0
+    assert main(["query", str(out), "--state", "y=1"]) == 2
+    assert "missing ['x']" in capsys.readouterr().err
+
+
+def test_simulate_json(small_files, capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
+    _problem, scenario = small_files
+    code, s = run_json(capsys, ["simulate", str(scenario), "--json", "--quiet", "--runs", "40"])
+    assert code == 0
+    assert set(s) == {"runs", "mean_time", "ci95", "switch_histogram", "max_switches", "uncaptured"}
+    assert s["runs"] == 40 and sum(s["switch_histogram"]) + s["uncaptured"] == 40
+    code, n = run_json(capsys, ["simulate", str(scenario), "--json", "--quiet", "--runs", "40",
+                                "--no-switching"])
+    assert n["max_switches"] == 0
+    assert list((tmp_path / "cache" / "occtoolbox").glob("*.npz"))  # cached by hash
+
+
+def test_reproduce_writes_figures_and_refuses_overwrite(small_files, capsys, tmp_path, monkeypatch):
+    monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
+    _, scenario = small_files
+    out = tmp_path / "figs"
+    code, r = run_json(capsys, ["reproduce", "--out", str(out), "--scenario", str(scenario),
+                                "--json", "--quiet"])
+    assert code == 0
+    for name in ("fig3_switch_bound.png", "fig4_trajectories.png", "fig5_expected_times.png",
+                 "fig6_switch_histogram.png"):
+        f = out / name
+        assert f.stat().st_size > 5000 and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert json.loads((out / "results.json").read_text())["switching"]["runs"] == 60
+    assert r["cache"]["hit"] is False and r["theorem_a_holds"]
+    before = (out / "results.json").read_bytes()
+    assert main(["reproduce", "--out", str(out), "--scenario", str(scenario), "--quiet"]) == 2
+    assert "--force" in capsys.readouterr().err
+    assert (out / "results.json").read_bytes() == before
+
+
+def test_python_dash_m_entry_point(problems_dir):
+    proc = subprocess.run([sys.executable, "-m", "occtoolbox", "--help"], capture_output=True,
+                          text=True, check=True)
+    assert "solve" in proc.stdout and "reproduce" in proc.stdout
+
+
+def test_read_toml_sees_shipped_scenario(problems_dir):
+    assert read_toml(problems_dir / "five_vehicle_scenario.toml")["switching"]["p"] == 0.05

@@ -1,0 +1,114 @@
+"""SegmentController lookups and save/load integrity."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from occtoolbox import (
+    ArgumentError,
+    ControllerFileError,
+    DimensionError,
+    OutputExistsError,
+    SegmentController,
+)
+
+
+def test_nearest_and_linear_lookups(small_intercept_controller):
+    c = small_intercept_controller
+    grid = c.grid
+    coords = grid.coordinates()
+    k = 1234
+    x = coords[:, k]
+    assert c.expected_time(x)[0] == c.time_grid[k]
+    assert c.expected_time(x, "linear")[0] == pytest.approx(c.time_grid[k])
+    # periodic wrap: phi + 2 pi is the same state
+    y = x.copy()
+    y[1] += 2 * np.pi
+    assert c.expected_time(y, "linear")[0] == pytest.approx(c.time_grid[k])
+    # linear lookup halfway between two alpha points is their mean (multilinear)
+    step = grid.axes[2].step
+    z = x.copy()
+    z[2] += step / 2
+    nxt = grid.nearest_index(x + np.array([0, 0, step]))[0]
+    assert c.expected_time(z, "linear")[0] == pytest.approx(0.5 * (c.time_grid[k] + c.time_grid[nxt]))
+    # r beyond R_max is clipped to R_max
+    far = x.copy()
+    far[0] = 1e4
+    edge = x.copy()
+    edge[0] = grid.axes[0].hi
+    assert c.expected_time(far)[0] == c.expected_time(edge)[0]
+    # batched
+    assert c.control(coords[:, :7]).shape == (7,)
+    with pytest.raises(DimensionError):
+        c.expected_time(np.zeros(2))
+    with pytest.raises(ArgumentError, match="lookup must be one of"):
+        c.expected_time(x, "cubic")
+
+
+def test_save_load_roundtrip(tmp_path, small_intercept_controller, small_intercept):
+    c = small_intercept_controller
+    f = c.save(tmp_path / "c.npz")
+    d = SegmentController.load(f, problem=small_intercept)
+    np.testing.assert_array_equal(d.value_grid, c.value_grid)
+    np.testing.assert_array_equal(d.time_grid, c.time_grid)
+    np.testing.assert_array_equal(d.policy_grid, c.policy_grid)
+    assert d.problem_hash == small_intercept.hash
+    with pytest.raises(OutputExistsError, match="overwrite=True"):
+        c.save(f)
+
+
+def _rewrite(path, mutate):
+    with np.load(path) as data:
+        arrays = {k: data[k].copy() for k in data.files}
+    mutate(arrays)
+    np.savez(path, **arrays)
+
+
+def test_tampered_arrays_are_refused(tmp_path, small_intercept_controller):
+    f = small_intercept_controller.save(tmp_path / "c.npz")
+
+    def bump(a):
+        a["U"][10] += 1.0
+    _rewrite(f, bump)
+    with pytest.raises(ControllerFileError, match="checksum"):
+        SegmentController.load(f)
+
+
+def test_tampered_problem_is_refused(tmp_path, small_intercept_controller):
+    f = small_intercept_controller.save(tmp_path / "c.npz")
+
+    def edit(a):
+        meta = json.loads(a["meta"].tobytes())
+        meta["description"]["costs"]["penalty"] = 5.0
+        a["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    _rewrite(f, edit)
+    with pytest.raises(ControllerFileError, match="does not match its hash"):
+        SegmentController.load(f)
+
+
+def test_stale_and_corrupt_files_are_refused(tmp_path, small_intercept_controller, small_intercept):
+    f = small_intercept_controller.save(tmp_path / "c.npz")
+    other = small_intercept.with_(costs=type(small_intercept.costs)(1.0, 500.0))
+    with pytest.raises(ControllerFileError, match="stale controller"):
+        SegmentController.load(f, problem=other)
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(f.read_bytes()[:200])
+    with pytest.raises(ControllerFileError, match="not a readable"):
+        SegmentController.load(broken)
+    with pytest.raises(ControllerFileError, match="no such"):
+        SegmentController.load(tmp_path / "missing.npz")
+    assert zipfile.is_zipfile(f)
+
+
+def test_parse_state_in_file_units(small_intercept_controller):
+    c = small_intercept_controller
+    x = c.parse_state("r=100, phi=90, alpha=-45")
+    np.testing.assert_allclose(x, [100, np.pi / 2, -np.pi / 4])
+    with pytest.raises(ArgumentError, match="missing"):
+        c.parse_state("r=100")
+    with pytest.raises(ArgumentError, match="not a number"):
+        c.parse_state("r=abc,phi=0,alpha=0")

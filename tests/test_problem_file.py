@@ -1,0 +1,138 @@
+"""Problem files: the shipped ones parse to the pinned conventions; every error names file and key."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from occtoolbox import DynamicsError, ProblemFileError, build_chain, load_problem
+from occtoolbox.expressions import ExpressionError, parse
+from occtoolbox.problem_file import read_toml
+
+BASE = """
+name = "t"
+[parameters]
+a = 1.0
+b = "2*a"
+[[axis]]
+name = "x"
+lo = 0.0
+hi = 1.0
+n = 11
+[[axis]]
+name = "th"
+lo = -180
+hi = 180
+step = 30
+periodic = true
+units = "deg"
+[[control]]
+name = "u"
+lo = -1
+hi = 1
+n = 3
+[drift]
+x = "a + u"
+th = "0"
+[diffusion]
+x = "b"
+[target]
+x = [0.9, 1.0]
+[[avoid]]
+x = { le = 0.05 }
+"""
+
+
+def write(tmp_path, text):
+    f = tmp_path / "p.toml"
+    f.write_text(text)
+    return f
+
+
+def test_paper_problem_conventions(problems_dir):
+    p = load_problem(problems_dir / "multi_vehicle_intercept.toml")
+    r, phi, alpha = p.grid.axes
+    assert p.grid.shape == (100, 72, 72)
+    np.testing.assert_allclose(r.points, 5 + np.arange(100) * 199 / 99)
+    np.testing.assert_allclose(phi.points, -np.pi + np.arange(72) * np.radians(5))
+    assert phi.periodic and alpha.periodic and not r.periodic
+    np.testing.assert_allclose(p.controls.values[:, 0], [-0.05, 0.0, 0.05])
+    assert p.sde.params["sigma"] == pytest.approx(np.radians(10))
+    assert p.costs.penalty == 1000
+    # closed boxes: grid points at exactly +-10 deg and +-20 deg are inside
+    coords = p.coordinates
+    inside = p.target_mask
+    # r in {5, 7.01, 9.02, 11.03, 13.04} (15.05 > 15): 5 points; phi: 5 points; alpha: 9 points
+    assert inside.sum() == 5 * 5 * 9
+    assert np.isclose(np.abs(coords[1, inside]).max(), np.radians(10))
+    assert np.isclose(np.abs(coords[2, inside]).max(), np.radians(20))
+    # avoid: r <= 5 outside the target
+    assert (p.avoid_mask == ((coords[0] <= 5 + 1e-9) & ~inside)).all()
+
+
+def test_base_file_parses(tmp_path):
+    p = load_problem(write(tmp_path, BASE))
+    assert p.sde.params["b"] == 2.0
+    assert p.grid.axes[1].n == 12
+
+
+@pytest.mark.parametrize(
+    ("change", "key", "fix"),
+    [
+        (("x = \"a + u\"", "x = \"a + q\""), "drift.x", "unknown name 'q'"),
+        (("x = \"a + u\"", "x = \"a + (u\""), "drift.x", "bad syntax"),
+        (("x = \"a + u\"", "x = \"__import__('os')\""), "drift.x", "not allowed"),
+        (("[target]\nx = [0.9, 1.0]", ""), "target", "missing section"),
+        (("[drift]", "[drifts]"), "drifts", "unknown key"),
+        (("x = [0.9, 1.0]", "x = [1.0, 0.9]"), "target.x", "empty interval"),
+        (("lo = 0.0\nhi = 1.0\nn = 11", "lo = 1.0\nhi = 0.0\nn = 11"), "axis[0]", "inverted"),
+        (("lo = -180\nhi = 180\nstep = 30", "lo = -180\nhi = 170\nstep = 10"), "axis[1]", "full turn"),
+        (("lo = -180\nhi = 180\nstep = 30", "lo = -180\nhi = 180\nstep = 25"), "axis[1]",
+         "whole number of steps"),
+        (("x = \"b\"", "x = \"-b\""), "diffusion.x", "negative"),
+        (("x = { le = 0.05 }", "x = { below = 0.05 }"), "avoid[0].x", "le = value"),
+        (("[target]\nx = [0.9, 1.0]", "[target]\nx = [0.93, 0.97]"), "target", "no grid point"),
+        (("lo = -1\nhi = 1\nn = 3", "lo = 1\nhi = -1\nn = 3"), "control[0]", "inverted"),
+        (("b = \"2*a\"", "b = \"2*zz\""), "parameters.b", "unknown name 'zz'"),
+        (("[target]\nx = [0.9, 1.0]", "[target]\ny = [0.9, 1.0]"), "target.y", "not an axis"),
+    ],
+)
+def test_every_file_error_names_file_key_and_fix(tmp_path, change, key, fix):
+    old, new = change
+    assert old in BASE
+    f = write(tmp_path, BASE.replace(old, new, 1))
+    with pytest.raises(ProblemFileError) as info:
+        load_problem(f)
+    text = str(info.value)
+    assert str(f) in text and f"key '{key}" in text and fix in text, text
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(ProblemFileError, match="file not found"):
+        load_problem(tmp_path / "nope.toml")
+    f = write(tmp_path, "name = [unclosed")
+    with pytest.raises(ProblemFileError, match="invalid TOML"):
+        load_problem(f)
+
+
+def test_expression_language_whitelist():
+    e = parse("atan2(y, x) + max(abs(-x), 1) * pi ** 2", {"x", "y"})
+    assert e.names == {"x", "y"}
+    assert e.evaluate({"x": 1.0, "y": 0.0}) == pytest.approx(math.pi**2)
+    for bad in ("x.real", "x if y else 1", "[x]", "lambda: 1", "open('f')", "x[0]", "'s'",
+                "x < y", "sin(x, y)"):
+        with pytest.raises(ExpressionError):
+            parse(bad, {"x", "y"})
+
+
+def test_nan_in_user_dynamics_names_the_state(tmp_path):
+    text = BASE.replace('x = "a + u"', 'x = "a + u + log(x - 0.5)"')
+    problem = load_problem(write(tmp_path, text))
+    with pytest.raises(DynamicsError, match=r"drift is nan at state x=0(\.0)?, th=-180 deg"):
+        build_chain(problem)
+
+
+def test_read_toml_roundtrip(problems_dir):
+    assert read_toml(problems_dir / "brownian_exit_1d.toml")["name"] == "brownian_exit_1d"

@@ -1,0 +1,165 @@
+"""Every HJB solver and the Kolmogorov solver against closed forms and each other."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from occtoolbox.solvers.common import SolveOptions
+from reference_problems import REFERENCES, Axis, brownian_exact, brownian_exit
+
+from occtoolbox import (
+    ConvergenceError,
+    ConvergenceWarning,
+    SolverNotFoundError,
+    available_solvers,
+    get_solver,
+    load_problem,
+)
+
+HJB = available_solvers("hjb")
+TIGHT = SolveOptions(tol=1e-9, max_iterations=500_000)
+
+
+def test_registry_lists_builtin_solvers():
+    assert {"mca-vi", "mca-pi"} <= set(HJB)
+    assert "kolmogorov" in available_solvers("policy")
+    with pytest.raises(SolverNotFoundError, match="no solver named 'nope'"):
+        get_solver("nope")
+    with pytest.raises(SolverNotFoundError, match="is a 'policy' solver"):
+        get_solver("kolmogorov", kind="hjb")
+
+
+@pytest.mark.parametrize("method", HJB)
+@pytest.mark.parametrize("ref", REFERENCES, ids=lambda r: r.name)
+def test_reference_problems(method, ref):
+    solver = get_solver(method)
+    res = solver.solve(ref.problem, options=TIGHT)
+    assert res.success, res.message
+    exact = ref.exact(ref.problem.coordinates)
+    assert np.abs(res.value - exact).max() <= ref.tol
+    U = get_solver("kolmogorov").solve(ref.problem, policy=res.policy, value=res.value,
+                                       options=SolveOptions(tol=1e-11))
+    assert U.success
+    assert np.abs(U.value - exact).max() <= ref.tol
+    # the bound the solver reports really bounds its distance to the exact discrete solution
+    ref_sol = get_solver("mca-vi").solve(ref.problem, options=SolveOptions(tol=1e-12,
+                                                                           max_iterations=10**6))
+    assert np.abs(res.value - ref_sol.value).max() <= res.error_bound + 1e-12
+
+
+def test_pure_drift_is_exact():
+    ref = REFERENCES[1]
+    res = get_solver("mca-vi").solve(ref.problem, options=TIGHT)
+    np.testing.assert_allclose(res.value, ref.exact(ref.problem.coordinates), atol=1e-9, rtol=0)
+    assert (ref.problem.controls.values[res.policy[ref.problem.chain.status == 0], 0] == 0.8).all()
+
+
+@pytest.mark.parametrize("method", HJB)
+def test_first_order_convergence(method):
+    """Error at grid points shrinks like h: fitted slope of log(err) vs log(h) is about 1."""
+    hs, errs = [], []
+    for n in (21, 41, 81, 161):
+        problem = brownian_exit(n)
+        res = get_solver(method).solve(problem, options=TIGHT)
+        x = problem.coordinates[0]
+        hs.append(problem.grid.steps[0])
+        errs.append(np.abs(res.value - brownian_exact(x)).max())
+    slope = np.polyfit(np.log(hs), np.log(errs), 1)[0]
+    assert 0.85 <= slope <= 1.15, (slope, errs)
+    assert errs[-1] < errs[0] / 6
+
+
+def test_decoupled_periodic_axis_leaves_result_unchanged():
+    base = brownian_exit(41)
+    extra = Axis("theta", -np.pi, np.pi, 12, periodic=True)
+    big = brownian_exit(41, extra_axis=extra)
+    v1 = get_solver("mca-pi").solve(base, options=TIGHT).value
+    v2 = get_solver("mca-pi").solve(big, options=TIGHT).value.reshape(41, 12)
+    assert np.abs(v2 - v1[:, None]).max() < 1e-7
+
+
+@pytest.mark.parametrize("name", ["double_integrator_2d.toml", "brownian_exit_1d.toml"])
+def test_value_and_policy_iteration_agree(problems_dir, name):
+    problem = load_problem(problems_dir / name)
+    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-7, max_iterations=10**6))
+    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=1e-7))
+    assert vi.success and pi.success
+    assert np.abs(vi.value - pi.value).max() <= vi.error_bound + pi.error_bound
+    # policies agree except where two controls tie to within the solve tolerance
+    free = problem.chain.status == 0
+    differ = free & (vi.policy != pi.policy)
+    assert differ.sum() <= 0.01 * free.sum()
+
+
+def test_value_and_policy_iteration_agree_on_intercept(small_intercept):
+    vi = get_solver("mca-vi").solve(small_intercept, options=SolveOptions(tol=1e-4, max_iterations=10**6))
+    pi = get_solver("mca-pi").solve(small_intercept, options=SolveOptions(tol=1e-4))
+    assert vi.success and pi.success
+    assert np.abs(vi.value - pi.value).max() <= vi.error_bound + pi.error_bound
+
+
+def simulate_chain(chain, policy, start, runs, rng, max_steps=200_000):
+    """Monte Carlo of the chain under a fixed policy: time to reach the target from `start`."""
+    state = np.full(runs, start)
+    time = np.zeros(runs)
+    alive = chain.status[state] != 1
+    cum = np.cumsum(chain.prob, axis=2)
+    for _ in range(max_steps):
+        if not alive.any():
+            break
+        s = state[alive]
+        k = policy[s]
+        time[alive] += chain.dt[s, k]
+        draw = rng.random(s.size)
+        j = (cum[s, k] < draw[:, None]).sum(axis=1)
+        state[alive] = chain.neighbours[s, np.minimum(j, chain.neighbours.shape[1] - 1)]
+        alive = chain.status[state] != 1
+    assert not alive.any()
+    return time
+
+
+@pytest.mark.parametrize("case", ["brownian", "intercept"])
+def test_kolmogorov_agrees_with_monte_carlo(case, small_intercept_controller):
+    rng = np.random.default_rng(7)
+    if case == "brownian":
+        problem = brownian_exit(41)
+        res = get_solver("mca-pi").solve(problem, options=TIGHT)
+        U = get_solver("kolmogorov").solve(problem, policy=res.policy, value=res.value).value
+        policy, starts = res.policy, [0, 20]
+    else:
+        ctrl = small_intercept_controller
+        problem, U, policy = ctrl.problem, ctrl.time_grid, ctrl.policy_grid
+        starts = [int(np.argmax(U)), int(np.argmax(problem.avoid_mask))]
+    for s in starts:
+        t = simulate_chain(problem.chain, policy, s, 4000, rng)
+        half = 2.576 * t.std(ddof=1) / np.sqrt(t.size)  # 99% CI
+        assert abs(t.mean() - U[s]) <= half, (s, t.mean(), U[s], half)
+
+
+def test_nonconvergence_warns_or_raises():
+    problem = brownian_exit(41)
+    with pytest.warns(ConvergenceWarning, match="error bound"):
+        res = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-12, max_iterations=10,
+                                                                       check_every=5))
+    assert res.status == "max_iterations" and not res.success
+    assert "max_iterations" in res.message
+    with pytest.raises(ConvergenceError):
+        get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-12, max_iterations=10,
+                                                                 check_every=5, on_failure="raise"))
+
+
+def test_result_repr_is_readable():
+    res = get_solver("mca-pi").solve(brownian_exit(21), options=TIGHT)
+    text = repr(res)
+    for word in ("method: mca-pi", "status: converged", "iterations", "residual", "seconds"):
+        assert word in text
+
+
+def test_paper_generator_option_doubles_diffusion():
+    p = brownian_exit(41)
+    q = p.with_(generator="paper")
+    # sigma^2 d2 with sigma = 1 is 1/2 (sqrt(2))^2 d2: the Ito problem with sigma = sqrt(2)
+    r = brownian_exit(41, sigma=np.sqrt(2.0))
+    vq = get_solver("mca-pi").solve(q, options=TIGHT).value
+    vr = get_solver("mca-pi").solve(r, options=TIGHT).value
+    np.testing.assert_allclose(vq, vr, atol=1e-8)
