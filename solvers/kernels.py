@@ -246,3 +246,4 @@ def reaching_states(policy, prob, nbr, dt, free, any_action):
             break
         forward = not forward
     return reach
+

@@ -19,7 +19,7 @@ from occtoolbox.registry import Solver, register
 
 from . import kernels
 from .common import SolveOptions, finish
-from .linear import Aggregation, PolicySystem
+from .linear import Hierarchy, PolicySystem
 
 
 def kolmogorov_policy(chain, policy: np.ndarray, value: np.ndarray | None) -> np.ndarray:
@@ -53,7 +53,7 @@ class Kolmogorov(Solver):
         free = chain.free_mask(hjb=False)
         boundary = np.zeros(chain.n_states)
         system = PolicySystem(chain, full_policy, free, boundary, chain.dt, 0.0,
-                              Aggregation(chain, free))
+                              Hierarchy(chain, free))
         progress = Progress(f"bk {self.name}", options.progress)
         U, info = system.solve(value0, options.tol, options.max_iterations, progress)
         progress.close(info.iterations, info.residual)

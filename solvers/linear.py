@@ -1,12 +1,18 @@
-"""Fixed-policy linear systems of the chain, solved by GMRES with a two-level preconditioner.
+"""Fixed-policy linear systems of the chain, solved by GMRES with an aggregation multigrid
+preconditioner.
 
 The system of a policy is ``(beta - L_pi) x = c`` on the free states, with ``L_pi`` the chain's
-generator (rows of ``I - P`` divided by the holding time). Its slow error modes are smooth and
-nearly constant (see the speed issue), which local Gauss-Seidel sweeps remove slowly and a coarse
-correction on block aggregates removes at once. The preconditioner is therefore: forward Gauss-Seidel,
-aggregation coarse-grid correction with the Galerkin operator ``Z^T A Z`` (solved by sparse LU), and
-backward Gauss-Seidel. GMRES runs on top, and the stopping rule checks the true residual in the
-max-norm, computed here, not the Krylov estimate.
+generator (rows of ``I - P`` divided by the holding time). It is an M-matrix with a 2*ndim-point
+stencil. Its slow error modes are smooth and nearly constant (see the speed issue), which local
+Gauss-Seidel sweeps remove slowly and coarse-grid corrections remove at once.
+
+Coarse levels aggregate blocks of 2 cells per axis. The Galerkin operator ``Z^T A Z`` of block
+aggregates has the fine stencil's shape again (a jump along one axis leaves its block only to the
+neighbouring block along that axis), so every level is stored in the same (weights, neighbours,
+diagonal) form and uses the same numba kernels. The coarsest level is solved by sparse LU. One
+preconditioner application is a V-cycle with forward Gauss-Seidel before and backward after the
+coarse correction: a fixed linear map, as GMRES needs. The stopping rule checks the true residual in
+the max-norm, computed here, not the Krylov estimate.
 """
 
 from __future__ import annotations
@@ -24,8 +30,8 @@ from occtoolbox.progress import NO_PROGRESS, Progress
 
 from . import kernels
 
-#: Coarse grids are kept at or below this many aggregates (sparse LU stays cheap).
-MAX_COARSE = 12_000
+#: The coarsest level has at most this many cells and is factorised by sparse LU.
+COARSEST = 4_000
 
 
 @dataclass
@@ -37,39 +43,37 @@ class LinearSolveInfo:
     message: str
 
 
-def aggregate_factors(shape: tuple[int, ...], max_coarse: int = MAX_COARSE) -> tuple[int, ...]:
-    """Smallest equal-ish block sizes whose coarse grid has at most ``max_coarse`` cells."""
-    factors = [1] * len(shape)
-    while math.prod(-(-n // f) for n, f in zip(shape, factors, strict=True)) > max_coarse:
-        # grow the factor of the axis with the most coarse cells
-        d = max(range(len(shape)), key=lambda i: -(-shape[i] // factors[i]))
-        factors[d] *= 2
-    return tuple(factors)
-
-
 class Aggregation:
-    """Block aggregates of the free states and their coarse neighbour table."""
+    """Blocks of ``factors`` cells of a structured level, and the coarse level's neighbour table.
 
-    def __init__(self, chain: MarkovChain, free: np.ndarray, factors: tuple[int, ...] | None = None):
-        shape = chain.shape
-        factors = factors or aggregate_factors(shape)
+    Parameters
+    ----------
+    shape, periodic : level grid shape and periodic flags
+    multi : ndarray (ndim, n_cells)
+        Grid multi-index of each cell of the level (cells may be a subset of the grid).
+    free : ndarray of bool (n_cells,)
+        Cells taking part; others (fixed values) belong to no aggregate.
+    """
+
+    def __init__(self, shape, periodic, multi: np.ndarray, free: np.ndarray,
+                 factors: tuple[int, ...] | None = None):
+        ndim = len(shape)
+        factors = factors or tuple(2 if n > 2 else 1 for n in shape)
         coarse_shape = tuple(-(-n // f) for n, f in zip(shape, factors, strict=True))
-        idx = np.indices(shape).reshape(len(shape), -1)
-        cidx = idx // np.array(factors)[:, None]
-        raw = np.ravel_multi_index(cidx, coarse_shape)
-        raw = np.where(free, raw, -1)
+        cidx = multi // np.array(factors)[:, None]
+        raw = np.where(free, np.ravel_multi_index(cidx, coarse_shape), -1)
         used, compressed = np.unique(raw[raw >= 0], return_inverse=True)
-        agg = np.full(chain.n_states, -1, dtype=np.int64)
+        agg = np.full(multi.shape[1], -1, dtype=np.int64)
         agg[raw >= 0] = compressed
         lookup = np.full(math.prod(coarse_shape), -1, dtype=np.int64)
         lookup[used] = np.arange(used.size)
-        cmulti = np.array(np.unravel_index(used, coarse_shape))
-        cn = np.empty((used.size, 2 * len(shape)), dtype=np.int64)
+        cmulti = np.array(np.unravel_index(used, coarse_shape)).reshape(ndim, -1)
+        cn = np.empty((used.size, 2 * ndim), dtype=np.int64)
         for d, n_c in enumerate(coarse_shape):
             for col, step in ((2 * d, 1), (2 * d + 1, -1)):
                 moved = cmulti.copy()
                 k = cmulti[d] + step
-                if chain.periodic[d]:
+                if periodic[d]:
                     moved[d] = np.mod(k, n_c)
                     cn[:, col] = lookup[np.ravel_multi_index(moved, coarse_shape)]
                 else:
@@ -78,69 +82,108 @@ class Aggregation:
                     cn[:, col] = np.where(ok, lookup[np.ravel_multi_index(moved, coarse_shape)], -1)
         self.agg = agg
         self.coarse_nbr = cn
+        self.coarse_shape = coarse_shape
+        self.coarse_multi = cmulti
         self.n_coarse = int(used.size)
         self.factors = factors
 
-    def coarse_matrix(self, weights, nbr, diag) -> sp.csr_matrix:
-        J = nbr.shape[1]
-        entries = np.zeros((self.n_coarse, 1 + J))
-        kernels.coarse_entries(weights, nbr, diag, self.agg, self.coarse_nbr, entries)
-        rows = np.repeat(np.arange(self.n_coarse), 1 + J)
-        cols = np.concatenate([np.arange(self.n_coarse)[:, None], self.coarse_nbr], axis=1).ravel()
-        data = entries.ravel()
-        keep = (cols >= 0) & (data != 0)
-        return sp.csr_matrix((data[keep], (rows[keep], cols[keep])),
-                             shape=(self.n_coarse, self.n_coarse))
+
+class Hierarchy:
+    """The aggregation levels for one free-state pattern (reused across policies)."""
+
+    def __init__(self, chain: MarkovChain, free: np.ndarray, coarsest: int = COARSEST):
+        self.levels: list[Aggregation] = []
+        shape, multi, cells = chain.shape, np.indices(chain.shape).reshape(len(chain.shape), -1), free
+        while True:
+            n_cells = int(cells.sum())
+            if n_cells <= coarsest:
+                break
+            agg = Aggregation(shape, chain.periodic, multi, cells)
+            if agg.n_coarse >= n_cells:  # nothing left to coarsen
+                break
+            self.levels.append(agg)
+            shape, multi = agg.coarse_shape, agg.coarse_multi
+            cells = np.ones(agg.n_coarse, dtype=bool)
+            if all(n <= 1 for n in shape):
+                break
+
+
+def _coarsen(agg: Aggregation, weights, nbr, diag):
+    """Galerkin coarse operator, in the same (weights, neighbours, diagonal) form."""
+    J = nbr.shape[1]
+    entries = np.zeros((agg.n_coarse, 1 + J))
+    kernels.coarse_entries(weights, nbr, diag, agg.agg, agg.coarse_nbr, entries)
+    cn = agg.coarse_nbr
+    missing = cn < 0
+    c_nbr = np.where(missing, np.arange(agg.n_coarse)[:, None], cn)
+    c_weights = np.where(missing, 0.0, -entries[:, 1:])
+    return np.ascontiguousarray(c_weights), np.ascontiguousarray(c_nbr), entries[:, 0].copy()
+
+
+def _as_csc(weights, nbr, diag):
+    n, J = weights.shape
+    rows = np.repeat(np.arange(n), J)
+    off = sp.csr_matrix((-weights.ravel(), (rows, nbr.ravel())), shape=(n, n))
+    return (off + sp.diags(diag)).tocsc()
 
 
 class PolicySystem:
-    """Scaled linear system of one policy, with its preconditioner, ready to solve."""
+    """Scaled linear system of one policy, with its multigrid preconditioner, ready to solve."""
 
     def __init__(self, chain: MarkovChain, policy: np.ndarray, free: np.ndarray,
                  boundary: np.ndarray, cost_dt: np.ndarray, discount: float,
-                 aggregation: Aggregation | None):
+                 hierarchy: Hierarchy | None):
         n, J = chain.n_states, chain.neighbours.shape[1]
-        self.chain = chain
         self.free = free
         self.boundary = boundary
-        self.weights = np.empty((n, J))
-        self.diag = np.empty(n)
+        weights = np.empty((n, J))
+        diag = np.empty(n)
         self.rhs = np.empty(n)
         kernels.policy_system(policy.astype(np.int64), chain.prob, chain.neighbours, chain.dt,
-                              cost_dt, discount, free, boundary, self.weights, self.diag, self.rhs)
-        self.aggregation = aggregation
-        self.coarse_lu = None
-        if aggregation is not None and aggregation.n_coarse > 0:
-            Ac = aggregation.coarse_matrix(self.weights, chain.neighbours, self.diag).tocsc()
-            self.coarse_lu = splu(Ac)
-        self._work = np.empty(n)
-        self._coarse_r = np.empty(max(1, aggregation.n_coarse if aggregation else 1))
+                              cost_dt, discount, free, boundary, weights, diag, self.rhs)
+        # level 0 is the fine system; level k+1 the Galerkin operator of aggregation k
+        self.ops = [(weights, chain.neighbours, diag)]
+        self.aggs = hierarchy.levels if hierarchy is not None else []
+        for agg in self.aggs:
+            self.ops.append(_coarsen(agg, *self.ops[-1]))
+        self.coarse_lu = splu(_as_csc(*self.ops[-1])) if self.aggs else None
 
-    def apply(self, x: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def apply(self, x: np.ndarray, out: np.ndarray | None = None, level: int = 0) -> np.ndarray:
+        w, nbr, d = self.ops[level]
         out = np.empty_like(x) if out is None else out
-        kernels.matvec(self.weights, self.chain.neighbours, self.diag, x, out)
+        kernels.matvec(w, nbr, d, x, out)
         return out
 
-    def precondition(self, r: np.ndarray) -> np.ndarray:
-        """Two-level cycle for ``A z = r`` from ``z = 0`` (a fixed linear map of r)."""
-        nbr = self.chain.neighbours
-        z = np.zeros_like(r)
-        kernels.gs_sweep(self.weights, nbr, self.diag, r, z, True)
-        if self.coarse_lu is not None:
-            res = r - self.apply(z, self._work)
-            kernels.restrict(self.aggregation.agg, res, self.aggregation.n_coarse, self._coarse_r)
-            zc = self.coarse_lu.solve(self._coarse_r)
-            kernels.prolong_add(self.aggregation.agg, zc, z)
-        kernels.gs_sweep(self.weights, nbr, self.diag, r, z, False)
+    def _cycle(self, level: int, b: np.ndarray) -> np.ndarray:
+        if level == len(self.aggs):
+            if self.coarse_lu is None:  # single level: Gauss-Seidel only
+                z = np.zeros_like(b)
+                w, nbr, d = self.ops[level]
+                kernels.gs_sweep(w, nbr, d, b, z, True)
+                kernels.gs_sweep(w, nbr, d, b, z, False)
+                return z
+            return self.coarse_lu.solve(b)
+        w, nbr, d = self.ops[level]
+        agg = self.aggs[level]
+        z = np.zeros_like(b)
+        kernels.gs_sweep(w, nbr, d, b, z, True)
+        res = b - self.apply(z, level=level)
+        rc = np.empty(agg.n_coarse)
+        kernels.restrict(agg.agg, res, agg.n_coarse, rc)
+        kernels.prolong_add(agg.agg, self._cycle(level + 1, rc), z)
+        kernels.gs_sweep(w, nbr, d, b, z, False)
         return z
+
+    def precondition(self, r: np.ndarray) -> np.ndarray:
+        return self._cycle(0, r)
 
     def residual(self, x: np.ndarray) -> np.ndarray:
         return self.rhs - self.apply(x)
 
     def solve(self, x0: np.ndarray | None, tol: float, maxiter: int,
-              progress: Progress = NO_PROGRESS, restart: int = 40) -> tuple[np.ndarray, LinearSolveInfo]:
-        """Solve to ``max |residual| <= tol`` (cost per unit time). Returns the free-state solution
-        with fixed values added back, and the solve info."""
+              progress: Progress = NO_PROGRESS, restart: int = 30) -> tuple[np.ndarray, LinearSolveInfo]:
+        """Solve to ``max |residual| <= tol`` (cost per unit time). Returns the solution with the fixed
+        values put back, and the solve info."""
         start = time.perf_counter()
         n = self.rhs.shape[0]
         x = np.zeros(n) if x0 is None else np.where(self.free, x0, 0.0)
@@ -156,21 +199,19 @@ class PolicySystem:
             def callback(_, count=count):
                 count[0] += 1
 
-            bnorm = float(np.linalg.norm(res))
-            # Ask GMRES for a 2-norm reduction that implies the max-norm target, then verify.
-            rtol = min(0.5, 0.5 * tol / max(rnorm, 1e-300))
-            dx, info = gmres(A, res, rtol=rtol, atol=0.0, restart=restart,
-                             maxiter=max(1, min(maxiter - iterations, 200) // restart + 1), M=M,
+            # Ask GMRES for a 2-norm reduction that should imply the max-norm target, then verify.
+            rtol = min(0.5, 0.3 * tol / max(rnorm, 1e-300))
+            dx, info = gmres(A, res, rtol=rtol, atol=0.0, restart=restart, maxiter=1, M=M,
                              callback=callback, callback_type="pr_norm")
+            iterations += max(count[0], 1)
             if not np.all(np.isfinite(dx)):
                 message = "GMRES produced non-finite values; the policy may never reach the target"
                 break
-            iterations += max(count[0], 1)
             x += dx
             res = self.residual(x)
             new = float(np.abs(res).max())
             progress.update(iterations, new)
-            if new > 0.9 * rnorm and bnorm > 0 and info != 0:
+            if new > 0.9 * rnorm:
                 rnorm = new
                 message = f"GMRES stagnated (info={info})"
                 break

@@ -12,7 +12,7 @@ from occtoolbox.registry import Solver, register
 
 from . import kernels
 from .common import SolveOptions, error_bound, finish
-from .linear import Aggregation, PolicySystem
+from .linear import Hierarchy, PolicySystem
 from .mca_vi import greedy_residual, initial_value, sweep_orders
 
 
@@ -121,7 +121,7 @@ class PolicyIteration(Solver):
         for i in range(WARMUP_SWEEPS):
             kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
                                      chain.cost_dt, chain.discount, forward if i % 2 == 0 else backward)
-        aggregation = Aggregation(chain, free)
+        hierarchy = Hierarchy(chain, free)
         progress = Progress(f"hjb {self.name}", options.progress)
         policy, rate, _ = greedy_residual(chain, V)
         bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
@@ -140,7 +140,7 @@ class PolicyIteration(Solver):
             target_rho = 0.1 * options.tol * max(c_min, 1e-300) / vmax
             lin_tol = max(min(0.1 * rho, 0.1 * bound * c_min / vmax), target_rho)
             system = PolicySystem(chain, policy, free, boundary, chain.cost_dt, chain.discount,
-                                  aggregation)
+                                  hierarchy)
             V_new, info = system.solve(V, lin_tol, maxiter=2000, progress=NO_PROGRESS)
             krylov += info.iterations
             updates += 1
@@ -176,4 +176,4 @@ class PolicyIteration(Solver):
         return finish(self.name, V, policy, updates, rho, time.perf_counter() - start, converged,
                       message, options, bound, info={"krylov_iterations": krylov, "repaired_states": repaired,
                                                       "fallbacks": fallbacks,
-                                                      "aggregates": aggregation.n_coarse})
+                                                      "levels": 1 + len(hierarchy.levels)})
