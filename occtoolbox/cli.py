@@ -231,6 +231,62 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- mintime
+def cmd_mintime(args) -> int:
+    from .problem_file import load_problem
+    from .registry import get_solver
+    from .solvers.casadi_mintime import MinTimeOptions
+
+    problem = load_problem(args.problem)
+    if args.plot and Path(args.plot).exists() and not args.force:
+        raise OutputExistsError(f"{args.plot} exists; pass --force to overwrite it")
+    x0 = problem.grid.parse_state(args.state)
+    solver = get_solver("casadi-mintime", kind="mintime")
+    result = solver.solve(problem, x0=x0, options=MinTimeOptions(intervals=args.intervals))
+    trajectory = []
+    if result.success:
+        tr = result.info["trajectory"]
+        for k, t in enumerate(tr["t"]):
+            point = {"t": float(t)}
+            for axis, value in zip(problem.grid.axes, tr["x"][:, k], strict=True):
+                point[axis.name] = float(value / axis.scale)
+            u = tr["u"][:, min(k, tr["u"].shape[1] - 1)]
+            point.update({name: float(v) for name, v in zip(problem.controls.names, u, strict=True)})
+            trajectory.append(point)
+        if args.plot:
+            from .figures import mintime_plot
+
+            mintime_plot(problem, result, args.plot)
+    payload = {"T": _finite(float(result.value)), "status": result.status,
+               "converged_guesses": result.info["converged_guesses"], "message": result.message,
+               "trajectory": trajectory}
+    text = "\n".join([
+        f"problem   {problem.name}, from {args.state}",
+        f"T*        {float(result.value):.6g}" if result.success else "T*        none",
+        f"status    {result.status}: {result.message}",
+        f"guesses   {result.info['converged_guesses']} of {len(result.info['attempts'])} converged "
+        f"({', '.join(a['guess'] + ': ' + a['status'] for a in result.info['attempts'])})",
+    ] + ([f"plot      {args.plot}"] if args.plot and result.success else []))
+    _emit(args, payload, text)
+    return 0 if result.success else 1
+
+
+# --------------------------------------------------------------------------- validate
+def cmd_validate(args) -> int:
+    from . import validation
+
+    if args.plot and Path(args.plot).exists() and not args.force:
+        raise OutputExistsError(f"{args.plot} exists; pass --force to overwrite it")
+    report = validation.run(quick=args.quick)
+    if args.plot and report.convergence:
+        validation.plot_convergence(report, args.plot)
+    rows = [c.row() for c in report.checks]
+    payload = {"passed": report.passed, "quick": args.quick, "checks": rows,
+               "convergence": report.convergence}
+    _emit(args, payload, validation.format_table(report.checks))
+    return 0 if report.passed else 1
+
+
 # --------------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="occtoolbox", description=__doc__.splitlines()[0])
@@ -269,14 +325,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scenario", help="another scenario file (default: the shipped five-vehicle one)")
     p.set_defaults(func=cmd_reproduce)
 
-    for name in ("mintime", "validate"):
-        extra = _EXTRA.get(name)
-        if extra is not None:
-            extra(sub, common)
+    p = common(sub.add_parser("mintime", help="deterministic minimum time with CasADi (sigma = 0)"))
+    p.add_argument("problem", help="problem file (TOML)")
+    p.add_argument("--state", required=True, help="initial state, e.g. r=100,phi=0,alpha=180")
+    p.add_argument("--intervals", type=int, default=80, help="multiple-shooting intervals")
+    p.add_argument("--plot", help="PNG file for the state and control trajectories")
+    p.add_argument("--force", action="store_true", help="overwrite an existing plot")
+    p.set_defaults(func=cmd_mintime)
+
+    p = common(sub.add_parser("validate", help="cross-solver validation table"))
+    p.add_argument("--quick", action="store_true", help="coarser grids (about a minute)")
+    p.add_argument("--plot", help="PNG of the MCA vs CasADi convergence")
+    p.add_argument("--force", action="store_true", help="overwrite an existing plot")
+    p.set_defaults(func=cmd_validate)
     return parser
-
-
-_EXTRA: dict = {}
 
 
 def main(argv=None) -> int:

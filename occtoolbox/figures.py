@@ -95,3 +95,21 @@ def _save(fig, path: Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def mintime_plot(problem, result, path: Path) -> Path:
+    """State components and control of a minimum-time trajectory, against time."""
+    tr = result.info["trajectory"]
+    n = problem.grid.ndim
+    fig, axes = plt.subplots(n + 1, 1, figsize=(6, 1.8 * (n + 1)), sharex=True)
+    for d, axis in enumerate(problem.grid.axes):
+        axes[d].plot(tr["t"], tr["x"][d] / axis.scale, color="tab:blue")
+        axes[d].set_ylabel(f"{axis.name}{' [' + axis.units + ']' if axis.units else ''}")
+        axes[d].grid(alpha=0.3)
+    for c, name in enumerate(problem.controls.names):
+        axes[n].step(tr["t"][:-1], tr["u"][c], where="post", label=name)
+    axes[n].set_ylabel("control")
+    axes[n].set_xlabel("t")
+    axes[n].grid(alpha=0.3)
+    axes[0].set_title(f"{problem.name}: T* = {float(result.value):.4g}")
+    return _save(fig, path)

@@ -217,5 +217,27 @@ class Grid:
             out += w * values[tuple(idx)]
         return out
 
+    def parse_state(self, text_or_mapping) -> np.ndarray:
+        """A state from ``"r=204,phi=0,alpha=0"`` or a mapping, in the axes' display units."""
+        if isinstance(text_or_mapping, str):
+            items = {}
+            for part in text_or_mapping.split(","):
+                if "=" not in part:
+                    raise ArgumentError(f"bad state component {part!r}; write name=value, e.g. "
+                                        f"{','.join(n + '=0' for n in self.names)}")
+                k, v = part.split("=", 1)
+                try:
+                    items[k.strip()] = float(v)
+                except ValueError:
+                    raise ArgumentError(f"state component {k.strip()!r}: {v!r} is not a number") from None
+        else:
+            items = dict(text_or_mapping)
+        missing = [n for n in self.names if n not in items]
+        extra = [k for k in items if k not in self.names]
+        if missing or extra:
+            raise ArgumentError(f"state must name exactly the axes {list(self.names)}; "
+                                f"missing {missing}, unknown {extra}")
+        return np.array([items[a.name] * a.scale for a in self.axes])
+
     def to_dict(self) -> list[dict]:
         return [a.to_dict() for a in self.axes]

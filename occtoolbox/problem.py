@@ -91,8 +91,8 @@ class SegmentProblem:
     grid : Grid
     sde : SDE
     controls : ControlSet
-    target : Box
-        Absorbing with terminal cost 0.
+    target : Box or None
+        Absorbing with terminal cost 0. ``None`` (no target) is allowed for discounted problems.
     avoid : tuple of Box or HalfSpace
         States in any of these and not in the target are absorbing with cost ``costs.penalty``
         for the HJB. The Kolmogorov equation treats them as ordinary states.
@@ -109,7 +109,7 @@ class SegmentProblem:
     grid: Grid
     sde: SDE
     controls: ControlSet
-    target: Box
+    target: Box | None
     avoid: tuple[Region, ...] = ()
     costs: Costs = field(default_factory=Costs)
     generator: str = "ito"
@@ -124,7 +124,9 @@ class SegmentProblem:
         object.__setattr__(self, "avoid", tuple(self.avoid))
         if self.definition is not None:
             object.__setattr__(self, "definition", MappingProxyType(dict(self.definition)))
-        for region in (self.target, *self.avoid):
+        if self.target is None and self.costs.discount <= 0:
+            raise ArgumentError("a problem without a target needs a positive discount rate")
+        for region in (*([self.target] if self.target is not None else []), *self.avoid):
             names = [b[0] for b in region.bounds] if isinstance(region, Box) else [region.axis]
             for n in names:
                 self.grid.index(n)
@@ -135,6 +137,8 @@ class SegmentProblem:
 
     @cached_property
     def target_mask(self) -> np.ndarray:
+        if self.target is None:
+            return np.zeros(self.grid.size, dtype=bool)
         return self.target.contains(self.grid, self.coordinates)
 
     @cached_property
@@ -160,7 +164,7 @@ class SegmentProblem:
             "grid": self.grid.to_dict(),
             "controls": {"names": list(self.controls.names), "values": self.controls.values.tolist()},
             "dynamics": self.sde.describe(self.coordinates, self.controls),
-            "target": self.target.to_dict(),
+            "target": None if self.target is None else self.target.to_dict(),
             "avoid": [r.to_dict() for r in self.avoid],
             "costs": self.costs.describe(),
             "generator": self.generator,

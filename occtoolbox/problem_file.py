@@ -96,14 +96,16 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     diffusion = _field(path, "diffusion", diffusion_table, grid, names, required=False)
     sde = SDE.from_expressions(grid.names, controls.names, drift, diffusion, params)
 
-    target = _box(path, "target", _section(path, data, "target", dict), grid)
+    costs = _costs(path, _section(path, data, "costs", dict, required=False), names)
+    # A discounted problem may have no target (an infinite-horizon cost); otherwise it is required.
+    has_target = "target" in data or costs.discount <= 0
+    target = _box(path, "target", _section(path, data, "target", dict), grid) if has_target else None
     avoid_entries = data.get("avoid", [])
     if isinstance(avoid_entries, dict):
         avoid_entries = [avoid_entries]
     if not isinstance(avoid_entries, list):
         raise ProblemFileError(path, "avoid", "expected [[avoid]] tables")
     avoid = tuple(_avoid(path, f"avoid[{i}]", e, grid) for i, e in enumerate(avoid_entries))
-    costs = _costs(path, _section(path, data, "costs", dict, required=False), names)
     settings = _settings(path, _section(path, data, "solver", dict, required=False))
 
     try:
@@ -114,7 +116,7 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     except ArgumentError as exc:
         raise ProblemFileError(path, None, str(exc)) from None
     _check_diffusion(path, problem, diffusion_table)
-    if not problem.target_mask.any():
+    if target is not None and not problem.target_mask.any():
         raise ProblemFileError(
             path, "target", "the target box contains no grid point; widen it or refine the grid"
         )

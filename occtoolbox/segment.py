@@ -95,26 +95,8 @@ class SegmentController:
         return self.controls.values[self.policy_grid, 0]
 
     def parse_state(self, text_or_mapping) -> np.ndarray:
-        """A state from ``"r=204,phi=0,alpha=0"`` or a mapping, in the axes' display units."""
-        if isinstance(text_or_mapping, str):
-            items = {}
-            for part in text_or_mapping.split(","):
-                if "=" not in part:
-                    raise ArgumentError(f"bad state component {part!r}; write name=value, e.g. "
-                                        f"{','.join(n + '=0' for n in self.grid.names)}")
-                k, v = part.split("=", 1)
-                try:
-                    items[k.strip()] = float(v)
-                except ValueError:
-                    raise ArgumentError(f"state component {k.strip()!r}: {v!r} is not a number") from None
-        else:
-            items = dict(text_or_mapping)
-        missing = [n for n in self.grid.names if n not in items]
-        extra = [k for k in items if k not in self.grid.names]
-        if missing or extra:
-            raise ArgumentError(f"state must name exactly the axes {list(self.grid.names)}; "
-                                f"missing {missing}, unknown {extra}")
-        return np.array([items[a.name] * a.scale for a in self.grid.axes])
+        """A state in the axes' display units, e.g. ``"r=204,phi=0,alpha=0"`` (see Grid.parse_state)."""
+        return self.grid.parse_state(text_or_mapping)
 
     # ----------------------------------------------------------------- summary
     def summary(self, p: float = 0.05) -> dict:

@@ -1,3 +1,6 @@
-"""Solver backends, installed as ``occtoolbox.solvers``. Importing this package registers them."""
+"""Solver backends, installed as ``occtoolbox.solvers``. Importing this package registers them.
 
-from . import kolmogorov, mca_pi, mca_vi  # noqa: F401  (registration side effect)
+Optional dependencies (casadi, cvxpy) are imported inside the backends' ``solve`` methods only.
+"""
+
+from . import casadi_mintime, kolmogorov, mca_lp, mca_pi, mca_vi  # noqa: F401  (registration)

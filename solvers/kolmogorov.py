@@ -12,7 +12,7 @@ import time
 
 import numpy as np
 
-from occtoolbox.chain import AVOID
+from occtoolbox.chain import AVOID, TARGET
 from occtoolbox.errors import ArgumentError
 from occtoolbox.progress import Progress
 from occtoolbox.registry import Solver, register
@@ -48,6 +48,9 @@ class Kolmogorov(Solver):
             raise ArgumentError(f"policy must have shape ({chain.n_states},), got {policy.shape}")
         if policy.min() < 0 or policy.max() >= chain.n_controls:
             raise ArgumentError(f"policy entries must be in [0, {chain.n_controls})")
+        if not (chain.status == TARGET).any():
+            raise ArgumentError("the problem has no target states, so the expected time to the "
+                                "target is infinite; the Kolmogorov solve needs a target")
         start = time.perf_counter()
         full_policy = kolmogorov_policy(chain, policy, value)
         free = chain.free_mask(hjb=False)

@@ -64,7 +64,7 @@ def coarser_problem(problem):
     if grid.size == problem.grid.size:
         return None
     coarse = replace(problem, grid=grid)
-    if not coarse.target_mask.any():
+    if coarse.target is not None and not coarse.target_mask.any():
         return None
     return coarse
 
@@ -132,7 +132,8 @@ class PolicyIteration(Solver):
         repaired = 0
         fallbacks = 0
         while bound > options.tol and updates < options.max_iterations:
-            repaired += make_proper(chain, policy, free)
+            if chain.discount == 0:  # with discounting every policy has a finite cost
+                repaired += make_proper(chain, policy, free)
             vmax = max(float(np.abs(V[free]).max()), 1e-300)
             # Solve just accurately enough: a tenth of the current residual, and at the end a
             # residual whose error bound is a tenth of tol.
