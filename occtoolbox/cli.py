@@ -184,7 +184,8 @@ def cmd_reproduce(args) -> int:
     # Show a run with the typical look of the paper's Fig. 4: three switches (or the most there
     # are), and among those the capture time nearest the median.
     sw = sims["switching"]
-    want = min(3, int(sw.switches.max()))
+    seen = np.bincount(sw.switches[sw.captured], minlength=4)[:4] if sw.captured.any() else [1]
+    want = max(k for k in range(len(seen)) if seen[k] > 0)
     candidates = np.flatnonzero((sw.switches == want) & sw.captured)
     median = np.nanmedian(sw.capture_time[candidates]) if candidates.size else 0.0
     pick = int(candidates[np.argmin(np.abs(sw.capture_time[candidates] - median))]) \

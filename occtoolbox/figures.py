@@ -41,11 +41,12 @@ def fig4_trajectories(record: dict, path: Path) -> Path:
         ax.plot(vehicles[:, i, 0], vehicles[:, i, 1], color=c, lw=1, label=f"G{i + 1}")
         ax.plot(vehicles[0, i, 0], vehicles[0, i, 1], "o", color=c, ms=4)
     t = record["t"]
-    for event in record["switches"]:
+    for n, event in enumerate(record["switches"]):
         k = int(np.searchsorted(t, event["times"]))
         ax.plot(pursuer[k, 0], pursuer[k, 1], "kx", ms=9, mew=2)
-        ax.annotate(f"G{event['from_index'] + 1}→G{event['to_index'] + 1}",
-                    (pursuer[k, 0], pursuer[k, 1]), textcoords="offset points", xytext=(5, 5))
+        ax.annotate(f"t={event['times']:g}: G{event['from_index'] + 1}→G{event['to_index'] + 1}",
+                    (pursuer[k, 0], pursuer[k, 1]), textcoords="offset points",
+                    xytext=(6, 6 + 12 * n), fontsize=8)
     ax.plot(pursuer[0, 0], pursuer[0, 1], "s", color="tab:blue")
     ax.set_aspect("equal")
     ax.set_title(f"One realisation: capture at t = {t[-1]:g} (x: switches)")
