@@ -15,9 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ArgumentError, ProblemFileError
+from .intercept_kernels import advance, observe
 from .problem_file import check_keys, number, read_toml
 from .progress import Progress
 from .segment import LOOKUPS, SegmentController
+from .sets import BOUNDARY_TOLERANCE
 from .supervisor import SwitchingSupervisor, SwitchLog
 
 REQUIRED_PARAMETERS = ("v_A", "v_G", "sigma")
@@ -140,6 +142,27 @@ def histogram_ci(counts: np.ndarray, n: int, z: float = 1.96) -> tuple[np.ndarra
     return centre - half, centre + half
 
 
+def _controller_tables(controller: SegmentController) -> tuple:
+    """Grid, lookup tables and target box of a controller, as arrays for the numba kernels."""
+    grid = controller.grid
+    if grid.names != ("r", "phi", "alpha"):
+        raise ArgumentError(f"the intercept simulator needs axes (r, phi, alpha) in that order, "
+                            f"got {grid.names}")
+    axes = grid.axes
+    lo = np.array([a.lo for a in axes])
+    step = np.array([a.step for a in axes])
+    n = np.array([a.n for a in axes], dtype=np.int64)
+    periodic = np.array([a.periodic for a in axes])
+    t_lo = np.full(3, -np.inf)
+    t_hi = np.full(3, np.inf)
+    for name, a, b in controller.problem.target.bounds:
+        d = grid.index(name)
+        t_lo[d], t_hi[d] = a, b
+    tol = BOUNDARY_TOLERANCE * step
+    return (lo, step, n, periodic, np.ascontiguousarray(controller.time_grid, dtype=float),
+            np.ascontiguousarray(controller.u_values, dtype=float), t_lo, t_hi, periodic, tol)
+
+
 def simulate(controllers: SegmentController | Sequence[SegmentController], scenario: Scenario,
              options: SimulationOptions | None = None, supervisor: SwitchingSupervisor | None = None,
              progress: bool = False) -> SimulationResult:
@@ -184,15 +207,14 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     gy = np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float)
     gth = np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float)
 
-    groups: dict[int, list[int]] = {}
-    for i, c in enumerate(controllers):
-        groups.setdefault(id(c), []).append(i)
-    targets = [(controllers[idx[0]], idx) for idx in groups.values()]
-
+    tables = [_controller_tables(c) for c in controllers]
+    for c in controllers:
+        if c.problem is None:
+            raise ArgumentError("every controller must carry its problem definition")
     capture = np.full(runs, np.nan)
     captured_by = np.full(runs, -1)
     running = np.ones(runs, dtype=bool)
-    steps = math.floor(options.max_time / dt + 1e-9)
+    steps = int(math.floor(options.max_time / dt + 1e-9))
     record = None
     rec = options.record_run
     if rec is not None and not 0 <= rec < runs:
@@ -201,15 +223,19 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         record = {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
     bar = Progress("simulate", progress, quantity="runs left")
     rows = np.arange(runs)
-    u_all = np.empty((runs, n_vehicles))
+    u_all = np.zeros((runs, n_vehicles))
+    ctrl_all = np.zeros((runs, n_vehicles))
+    inside = np.zeros((runs, n_vehicles), dtype=bool)
+    linear = options.lookup == "linear"
+    # One kernel call for all vehicles when they share a controller (the paper's case), else one
+    # call per vehicle column.
+    columns = [slice(None)] if len({id(c) for c in controllers}) == 1 else \
+        [slice(j, j + 1) for j in range(n_vehicles)]
     for k in range(steps + 1):
         t = k * dt
-        rel = relative_state(px, py, pth, gx, gy, gth)
-        inside = np.zeros((runs, n_vehicles), dtype=bool)
-        for ctrl, idx in targets:
-            pts = rel[:, :, idx].reshape(3, -1)
-            inside[:, idx] = ctrl.problem.target.contains(ctrl.grid, pts).reshape(runs, len(idx))
-            u_all[:, idx] = ctrl.expected_time(pts, options.lookup).reshape(runs, len(idx))
+        for sl, tab in zip(columns, tables, strict=False):
+            observe(px, py, pth, gx[:, sl], gy[:, sl], gth[:, sl], *tab, linear, running,
+                    u_all[:, sl], ctrl_all[:, sl], inside[:, sl])
         new = running & inside.any(axis=1)
         capture[new] = t
         captured_by[new] = np.argmax(inside[new], axis=1)
@@ -227,21 +253,9 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
             record["U"].append(u_all[rec].copy())
         if not running.any() or k == steps:
             break
-        # Control of each run's active segment, looked up per controller group.
-        u = np.zeros(runs)
-        for ctrl, idx in targets:
-            sel = np.isin(active, idx)
-            if sel.any():
-                pts = rel[:, rows[sel], active[sel]]
-                u[sel] = ctrl.control(pts, options.lookup)
         noise = rng.standard_normal((runs, n_vehicles))
-        m = running
-        px[m] += v_a * np.cos(pth[m]) * dt
-        py[m] += v_a * np.sin(pth[m]) * dt
-        pth[m] += u[m] * dt
-        gx[m] += v_g * np.cos(gth[m]) * dt
-        gy[m] += v_g * np.sin(gth[m]) * dt
-        gth[m] += sigma * math.sqrt(dt) * noise[m]
+        advance(px, py, pth, gx, gy, gth, ctrl_all[rows, active], noise, running, v_a, v_g,
+                sigma * math.sqrt(dt), dt)
         bar.update(k, float(running.sum()))
     bar.close(k, float(running.sum()))
     if record is not None:
