@@ -247,3 +247,4 @@ def reaching_states(policy, prob, nbr, dt, free, any_action):
         forward = not forward
     return reach
 
+

@@ -97,6 +97,7 @@ def test_base_file_parses(tmp_path):
         (("lo = -1\nhi = 1\nn = 3", "lo = 1\nhi = -1\nn = 3"), "control[0]", "inverted"),
         (("b = \"2*a\"", "b = \"2*zz\""), "parameters.b", "unknown name 'zz'"),
         (("[target]\nx = [0.9, 1.0]", "[target]\ny = [0.9, 1.0]"), "target.y", "not an axis"),
+        (("[target]\nx = [0.9, 1.0]", "[target]"), "target", "empty box"),
     ],
 )
 def test_every_file_error_names_file_key_and_fix(tmp_path, change, key, fix):
