@@ -15,6 +15,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
+from . import __version__
 from .errors import ControllerFileError, OcctError, OutputExistsError
 
 
@@ -95,7 +96,8 @@ def _controller_for(problem_path: Path, quiet: bool):
     from .segment import SegmentController, solve_segment
 
     problem = load_problem(problem_path)
-    cache = cache_dir() / f"{problem.name}-{problem.hash[:16]}.npz"
+    # keyed by the problem and the toolbox version: another version may solve differently
+    cache = cache_dir() / f"{problem.name}-{problem.hash[:16]}-v{__version__}.npz"
     if cache.is_file():
         try:
             return SegmentController.load(cache, problem=problem), True, cache

@@ -13,27 +13,41 @@ from numba import njit, prange
 INF = np.inf
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, default_k):
+    """min over controls of ``(c dt + sum p V[nbr]) / (1 + beta dt)`` at state ``s``.
+
+    Returns the minimum, its control (``default_k`` if no control moves) and the shortest finite
+    holding time over controls.
+    """
+    K = dt.shape[1]
+    J = nbr.shape[1]
+    best = INF
+    best_k = default_k
+    dt_min = INF
+    for k in range(K):
+        if not dt[s, k] < INF:
+            continue
+        if dt[s, k] < dt_min:
+            dt_min = dt[s, k]
+        acc = cost_dt[s, k]
+        for j in range(J):
+            acc += prob[s, k, j] * V[nbr[s, j]]
+        if beta > 0.0:
+            acc /= 1.0 + beta * dt[s, k]
+        if acc < best:
+            best = acc
+            best_k = k
+    return best, best_k, dt_min
+
+
 @njit(cache=True, nogil=True)
 def bellman_gs_sweep(V, policy, prob, nbr, dt, cost_dt, beta, order):
     """One Gauss-Seidel Bellman sweep over ``order`` (free states); returns max |change|."""
-    K = dt.shape[1]
-    J = nbr.shape[1]
     change = 0.0
     for idx in range(order.shape[0]):
         s = order[idx]
-        best = INF
-        best_k = policy[s]
-        for k in range(K):
-            if not dt[s, k] < INF:
-                continue
-            acc = cost_dt[s, k]
-            for j in range(J):
-                acc += prob[s, k, j] * V[nbr[s, j]]
-            if beta > 0.0:
-                acc /= 1.0 + beta * dt[s, k]
-            if acc < best:
-                best = acc
-                best_k = k
+        best, best_k, _ = _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, policy[s])
         diff = abs(best - V[s])
         if diff > change:
             change = diff
@@ -50,28 +64,12 @@ def bellman_residual(V, prob, nbr, dt, cost_dt, beta, free, policy_out, rate_out
     is also reported w.r.t. the shortest holding time over controls, see ``error_bound``.
     Returns nothing; non-free states get rate 0.
     """
-    n, K = dt.shape
-    J = nbr.shape[1]
+    n = dt.shape[0]
     for s in prange(n):
         if not free[s]:
             rate_out[s] = 0.0
             continue
-        best = INF
-        best_k = 0
-        dt_min = INF
-        for k in range(K):
-            if not dt[s, k] < INF:
-                continue
-            if dt[s, k] < dt_min:
-                dt_min = dt[s, k]
-            acc = cost_dt[s, k]
-            for j in range(J):
-                acc += prob[s, k, j] * V[nbr[s, j]]
-            if beta > 0.0:
-                acc /= 1.0 + beta * dt[s, k]
-            if acc < best:
-                best = acc
-                best_k = k
+        best, best_k, dt_min = _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, 0)
         policy_out[s] = best_k
         r = best - V[s]
         # An increase is measured against the greedy action's holding time (upper bound), a decrease
@@ -179,24 +177,9 @@ def prolong_add(agg, xc, x):
 @njit(cache=True, parallel=True, nogil=True)
 def greedy_action_values(V, prob, nbr, dt, cost_dt, beta, states, policy_out):
     """Greedy policy at ``states`` computed as if they were interior (used for avoid states)."""
-    K = dt.shape[1]
-    J = nbr.shape[1]
     for i in prange(states.shape[0]):
         s = states[i]
-        best = INF
-        best_k = 0
-        for k in range(K):
-            if not dt[s, k] < INF:
-                continue
-            acc = cost_dt[s, k]
-            for j in range(J):
-                acc += prob[s, k, j] * V[nbr[s, j]]
-            if beta > 0.0:
-                acc /= 1.0 + beta * dt[s, k]
-            if acc < best:
-                best = acc
-                best_k = k
-        policy_out[s] = best_k
+        policy_out[s] = _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, 0)[1]
 
 
 @njit(cache=True, nogil=True)

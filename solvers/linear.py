@@ -199,8 +199,9 @@ class PolicySystem:
             def callback(_, count=count):
                 count[0] += 1
 
-            # Ask GMRES for a 2-norm reduction that should imply the max-norm target, then verify.
-            rtol = min(0.5, 0.3 * tol / max(rnorm, 1e-300))
+            r2 = float(np.linalg.norm(res))
+            # One restart cycle aimed at the max-norm target; the true residual is checked after.
+            rtol = min(0.5, 0.5 * tol / max(rnorm, 1e-300))
             dx, info = gmres(A, res, rtol=rtol, atol=0.0, restart=restart, maxiter=1, M=M,
                              callback=callback, callback_type="pr_norm")
             iterations += max(count[0], 1)
@@ -209,13 +210,12 @@ class PolicySystem:
                 break
             x += dx
             res = self.residual(x)
-            new = float(np.abs(res).max())
-            progress.update(iterations, new)
-            if new > 0.9 * rnorm:
-                rnorm = new
-                message = f"GMRES stagnated (info={info})"
+            rnorm = float(np.abs(res).max())
+            progress.update(iterations, rnorm)
+            # GMRES minimises the 2-norm; the max-norm may rise for a cycle, the 2-norm may not.
+            if float(np.linalg.norm(res)) > 0.99 * r2:
+                message = f"GMRES stagnated (2-norm of the residual fell by < 1% in a cycle, info={info})"
                 break
-            rnorm = new
         converged = rnorm <= tol
         if not converged and not message:
             message = f"stopped after {iterations} Krylov iterations"
