@@ -16,13 +16,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _machine import machine, peak_rss_mb
-from solve_paper_grid import reference_sweeps
-
 from occtoolbox import get_solver, problem_from_dict
 from occtoolbox.problem_file import read_toml
 from occtoolbox.problems import path as shipped
 from occtoolbox.solvers.common import SolveOptions
+
+from _machine import machine, peak_rss_mb
+from solve_paper_grid import reference_sweeps
 
 
 def grid_problem(n_r: int):

@@ -18,13 +18,13 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _machine import machine, peak_rss_mb
+from occtoolbox import get_solver, load_problem
 from occtoolbox.problems import path as shipped
 from occtoolbox.solvers import kernels
 from occtoolbox.solvers.common import SolveOptions
 from occtoolbox.solvers.mca_vi import sweep_orders
 
-from occtoolbox import get_solver, load_problem
+from _machine import machine, peak_rss_mb
 
 
 def reference_sweeps(chain, sweeps: int) -> float:

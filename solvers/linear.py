@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.linalg import LinearOperator, gmres, splu
+from scipy.sparse.linalg import splu
 
 from occtoolbox.chain import MarkovChain
 from occtoolbox.progress import NO_PROGRESS, Progress
@@ -187,24 +187,21 @@ class PolicySystem:
         start = time.perf_counter()
         n = self.rhs.shape[0]
         x = np.zeros(n) if x0 is None else np.where(self.free, x0, 0.0)
-        A = LinearOperator((n, n), matvec=self.apply, dtype=float)
-        M = LinearOperator((n, n), matvec=self.precondition, dtype=float)
+        basis = np.empty((restart + 1, n))
         iterations = 0
         res = self.residual(x)
         rnorm = float(np.abs(res).max())
         message = ""
+        factor = 0.5
+        stalled = 0
         while rnorm > tol and iterations < maxiter:
-            count = [0]
-
-            def callback(_, count=count):
-                count[0] += 1
-
             r2 = float(np.linalg.norm(res))
-            # One restart cycle aimed at the max-norm target; the true residual is checked after.
-            rtol = min(0.5, 0.5 * tol / max(rnorm, 1e-300))
-            dx, info = gmres(A, res, rtol=rtol, atol=0.0, restart=restart, maxiter=1, M=M,
-                             callback=callback, callback_type="pr_norm")
-            iterations += max(count[0], 1)
+            # One restart cycle aimed at the max-norm target (the 2-norm bounds the max-norm from
+            # above, so the aim starts loose and tightens 10x whenever the true max-norm is missed).
+            target = min(0.5, factor * tol / max(rnorm, 1e-300)) * r2
+            dx, used, estimate = gmres_cycle(self.apply, self.precondition, res, basis,
+                                             target, min(restart, maxiter - iterations))
+            iterations += used
             if not np.all(np.isfinite(dx)):
                 message = "GMRES produced non-finite values; the policy may never reach the target"
                 break
@@ -212,9 +209,12 @@ class PolicySystem:
             res = self.residual(x)
             rnorm = float(np.abs(res).max())
             progress.update(iterations, rnorm)
-            # GMRES minimises the 2-norm; the max-norm may rise for a cycle, the 2-norm may not.
-            if float(np.linalg.norm(res)) > 0.99 * r2:
-                message = f"GMRES stagnated (2-norm of the residual fell by < 1% in a cycle, info={info})"
+            if estimate <= target:
+                factor *= 0.1
+            # A full cycle that does not lower the 2-norm by 1%, twice running, is stagnation.
+            stalled = stalled + 1 if float(np.linalg.norm(res)) > 0.99 * r2 else 0
+            if stalled >= 2:
+                message = "GMRES stagnated (the residual's 2-norm fell by < 1% in two cycles)"
                 break
         converged = rnorm <= tol
         if not converged and not message:
@@ -222,3 +222,57 @@ class PolicySystem:
         solution = np.where(self.free, x, self.boundary)
         return solution, LinearSolveInfo(iterations, rnorm, converged,
                                          time.perf_counter() - start, message)
+
+
+def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: float,
+                steps: int) -> tuple[np.ndarray, int, float]:
+    """One cycle of right-preconditioned GMRES for ``A dx = r0`` from ``dx = 0``.
+
+    Right preconditioning makes the Givens estimate the true residual 2-norm of the unpreconditioned
+    system. Classical Gram-Schmidt runs as two matrix-vector products over the stored basis (BLAS),
+    repeated once when cancellation shows (Kahan-Parlett), which keeps the per-iteration overhead to
+    the memory traffic of the basis. Returns ``dx``, the iterations used and the final residual estimate.
+    """
+    beta = float(np.linalg.norm(r0))
+    if beta == 0.0:
+        return np.zeros_like(r0), 0, 0.0
+    H = np.zeros((steps + 1, steps))
+    cs = np.zeros(steps)
+    sn = np.zeros(steps)
+    g = np.zeros(steps + 1)
+    g[0] = beta
+    basis[0] = r0 / beta
+    k = 0
+    estimate = beta
+    while k < steps:
+        w = apply(precondition(basis[k]))
+        V = basis[: k + 1]
+        before = float(np.linalg.norm(w))
+        h = V @ w
+        w -= h @ V
+        hn = float(np.linalg.norm(w))
+        if hn < 0.7 * before:  # cancellation: orthogonalise once more ("twice is enough")
+            h2 = V @ w
+            w -= h2 @ V
+            h += h2
+            hn = float(np.linalg.norm(w))
+        H[: k + 1, k] = h
+        H[k + 1, k] = hn
+        for i in range(k):  # apply the earlier rotations to the new column
+            a, b = H[i, k], H[i + 1, k]
+            H[i, k] = cs[i] * a + sn[i] * b
+            H[i + 1, k] = -sn[i] * a + cs[i] * b
+        denom = math.hypot(H[k, k], H[k + 1, k])
+        cs[k], sn[k] = (1.0, 0.0) if denom == 0.0 else (H[k, k] / denom, H[k + 1, k] / denom)
+        H[k, k] = denom
+        H[k + 1, k] = 0.0
+        g[k + 1] = -sn[k] * g[k]
+        g[k] = cs[k] * g[k]
+        estimate = abs(float(g[k + 1]))
+        k += 1
+        if estimate <= target or hn == 0.0:
+            break
+        basis[k] = w / hn
+    y = np.linalg.solve(np.triu(H[:k, :k]) + np.diag(np.where(np.diag(H[:k, :k]) == 0, 1.0, 0.0)),
+                        g[:k])
+    return precondition(y @ basis[:k]), k, estimate

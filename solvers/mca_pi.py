@@ -83,7 +83,7 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         levels.append(coarse)
     from .mca_vi import ValueIteration
 
-    quiet = SolveOptions(tol=max(options.tol, 1e-3), max_iterations=200_000, on_failure="ignore",
+    quiet = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000, on_failure="ignore",
                          check_every=50)
     V = ValueIteration().solve(levels[-1], quiet).value
     if len(levels) == 1:

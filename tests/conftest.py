@@ -25,10 +25,9 @@ def problems_dir() -> Path:
 @pytest.fixture(scope="session")
 def small_intercept():
     """The paper's segment on a coarse grid (20 x 24 x 24): same physics, seconds to solve."""
-    from occtoolbox.problems import path
-
     from occtoolbox import problem_from_dict
     from occtoolbox.problem_file import read_toml
+    from occtoolbox.problems import path
 
     data = read_toml(path("multi_vehicle_intercept.toml"))
     data["axis"][0]["n"] = 20

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from occtoolbox.solvers.common import SolveOptions
-from reference_problems import REFERENCES, Axis, brownian_exact, brownian_exit
 
 from occtoolbox import (
     ConvergenceError,
@@ -15,6 +13,9 @@ from occtoolbox import (
     get_solver,
     load_problem,
 )
+from occtoolbox.solvers.common import SolveOptions
+
+from reference_problems import REFERENCES, Axis, brownian_exact, brownian_exit
 
 HJB = available_solvers("hjb")
 TIGHT = SolveOptions(tol=1e-9, max_iterations=500_000)
