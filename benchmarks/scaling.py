@@ -46,8 +46,8 @@ def main() -> None:
         chain = problem.chain
         t_chain = time.perf_counter() - t0
         hjb = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=1e-4, on_failure="ignore"))
-        bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy, value=hjb.value,
-                                            options=SolveOptions(tol=1e-7, on_failure="ignore"))
+        bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy,
+                                            options=SolveOptions(tol=1e-6, on_failure="ignore"))
         sweep = reference_sweeps(chain, 10)
         total = t_chain + hjb.seconds + bk.seconds
         row = {"grid": list(problem.grid.shape), "states": problem.grid.size,

@@ -47,7 +47,7 @@ def run(problem_file: str, method: str, reference: int) -> dict:
     chain = problem.chain
     t_chain = time.perf_counter() - t0
     hjb = get_solver(method).solve(problem, options=SolveOptions(tol=problem.settings.tol))
-    bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy, value=hjb.value,
+    bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy,
                                         options=SolveOptions(tol=problem.settings.bk_tol))
     per_sweep = reference_sweeps(chain, reference) if reference else None
     return {

@@ -215,8 +215,7 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
     bk_options = bk_options or SolveOptions(tol=settings.bk_tol, max_iterations=5000,
                                             progress=progress)
     hjb_result = hjb.solve(problem, options=options)
-    bk_result = bk.solve(problem, policy=hjb_result.policy, value=hjb_result.value,
-                         options=bk_options)
+    bk_result = bk.solve(problem, policy=hjb_result.policy, options=bk_options)
     controller = SegmentController(
         problem.grid, problem.controls, hjb_result.value, bk_result.policy, bk_result.value,
         problem.hash, problem.describe(), problem,

@@ -87,8 +87,7 @@ def brownian_case(quick: bool) -> list[Check]:
     exact = (L - x) / m - (np.exp(-k * x) - np.exp(-k * L)) / (m * k)
     vi = get_solver("mca-vi").solve(problem, options=_opts(1e-10))
     pi = get_solver("mca-pi").solve(problem, options=_opts(1e-10))
-    bk = get_solver("kolmogorov").solve(problem, policy=pi.policy, value=pi.value,
-                                        options=_opts(1e-12))
+    bk = get_solver("kolmogorov").solve(problem, policy=pi.policy, options=_opts(1e-12))
     h = problem.grid.steps[0]
     checks = [
         Check(case, "max |V - U_exact| (h = 0.05)", "closed form", float(exact.max()), "mca-vi",

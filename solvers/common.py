@@ -12,6 +12,8 @@ from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarnin
 from occtoolbox.result import CONVERGED, SolveResult
 
 ON_FAILURE = ("warn", "raise", "ignore")
+#: Controls whose values differ by less than this times the requested tolerance count as tied.
+TIE_FACTOR = 4.0
 
 
 @dataclass(frozen=True)
@@ -70,10 +72,33 @@ def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost:
     return rho * horizon
 
 
+def final_policy(chain, value: np.ndarray, tie: float) -> np.ndarray:
+    """Greedy policy w.r.t. ``value`` on every non-target state, with controls whose values lie within
+    ``tie`` of the best counted as tied and the lowest index chosen (see kernels.greedy_policy).
+
+    The tie width comes from the *requested* tolerance, not the achieved bound, so that two solvers
+    asked for the same tolerance apply the same rule. Avoid states get the action they would take if
+    they were interior, as the Kolmogorov equation needs."""
+    from occtoolbox.chain import TARGET
+
+    from . import kernels
+
+    policy = np.zeros(chain.n_states, dtype=np.int64)
+    states = np.flatnonzero(chain.status != TARGET).astype(np.int64)
+    kernels.greedy_policy(np.asarray(value, float), chain.prob, chain.neighbours, chain.dt,
+                          chain.cost_dt, chain.discount, states, max(tie, 1e-12), policy)
+    return policy
+
+
 def finish(method: str, value, policy, iterations: int, residual: float, seconds: float,
            converged: bool, message: str, options: SolveOptions, bound=None, info=None,
-           status: str | None = None) -> SolveResult:
-    """Assemble the result and apply ``options.on_failure`` when it did not converge."""
+           status: str | None = None, chain=None) -> SolveResult:
+    """Assemble the result and apply ``options.on_failure`` when it did not converge.
+
+    With a ``chain``, the returned policy is :func:`final_policy` of ``value``.
+    """
+    if chain is not None and value is not None and np.size(value) == chain.n_states:
+        policy = final_policy(chain, value, TIE_FACTOR * options.tol)
     result = SolveResult(
         method=method, value=value, policy=policy, iterations=int(iterations),
         residual=float(residual), seconds=float(seconds),

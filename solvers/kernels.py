@@ -175,11 +175,29 @@ def prolong_add(agg, xc, x):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def greedy_action_values(V, prob, nbr, dt, cost_dt, beta, states, policy_out):
-    """Greedy policy at ``states`` computed as if they were interior (used for avoid states)."""
+def greedy_policy(V, prob, nbr, dt, cost_dt, beta, states, delta, policy_out):
+    """Greedy control at ``states``, with ties within ``delta`` going to the lowest index.
+
+    Controls whose values differ by less than the solve's error bound are equally optimal as far as
+    the solve can tell; a fixed tie rule makes the policy, and hence U, independent of which solver
+    produced V. Used for the final policy of every HJB solver and for avoid states in Kolmogorov.
+    """
+    K = dt.shape[1]
+    J = nbr.shape[1]
     for i in prange(states.shape[0]):
         s = states[i]
-        policy_out[s] = _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, 0)[1]
+        best = _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, 0)[0]
+        for k in range(K):
+            if not dt[s, k] < INF:
+                continue
+            acc = cost_dt[s, k]
+            for j in range(J):
+                acc += prob[s, k, j] * V[nbr[s, j]]
+            if beta > 0.0:
+                acc /= 1.0 + beta * dt[s, k]
+            if acc <= best + delta:
+                policy_out[s] = k
+                break
 
 
 @njit(cache=True, nogil=True)

@@ -1,7 +1,8 @@
 """``kolmogorov``: expected time to the target under a fixed policy, eq. (25).
 
 Solves ``(I - P_pi) U = dt_pi`` with only the target absorbing. Avoid states are ordinary states;
-their action is the one-step greedy action w.r.t. V computed as if they were interior. The stopping
+their action is the one-step greedy action w.r.t. V computed as if they were interior, which the HJB
+solvers' policies already hold (solvers.common.final_policy). The stopping
 rule is the scaled residual ``rho = max |((I - P) U - dt) / dt|``, which bounds the relative error:
 ``max |U - U*| <= rho * max U*`` (the residual integrates along the chain for at most U* time).
 """
@@ -12,24 +13,13 @@ import time
 
 import numpy as np
 
-from occtoolbox.chain import AVOID, TARGET
+from occtoolbox.chain import TARGET
 from occtoolbox.errors import ArgumentError
 from occtoolbox.progress import Progress
 from occtoolbox.registry import Solver, register
 
-from . import kernels
 from .common import SolveOptions, finish
 from .linear import Hierarchy, PolicySystem
-
-
-def kolmogorov_policy(chain, policy: np.ndarray, value: np.ndarray | None) -> np.ndarray:
-    """The HJB policy, with avoid states given the greedy action w.r.t. ``value``."""
-    full = np.array(policy, dtype=np.int64)
-    avoid = np.flatnonzero(chain.status == AVOID)
-    if avoid.size and value is not None:
-        kernels.greedy_action_values(np.asarray(value, float), chain.prob, chain.neighbours,
-                                     chain.dt, chain.cost_dt, chain.discount, avoid, full)
-    return full
 
 
 @register
@@ -37,8 +27,10 @@ class Kolmogorov(Solver):
     name = "kolmogorov"
     kind = "policy"
 
-    def solve(self, problem, policy=None, value=None, options: SolveOptions | None = None,
-              chain=None, value0=None):
+    def solve(self, problem, policy=None, options: SolveOptions | None = None, chain=None,
+              value0=None):
+        """U for ``policy`` (a control index per state, avoid states included: the HJB solvers
+        return the greedy action there, computed as if the state were interior)."""
         options = options or SolveOptions(tol=1e-6)
         chain = chain or problem.chain
         if policy is None:
@@ -52,7 +44,7 @@ class Kolmogorov(Solver):
             raise ArgumentError("the problem has no target states, so the expected time to the "
                                 "target is infinite; the Kolmogorov solve needs a target")
         start = time.perf_counter()
-        full_policy = kolmogorov_policy(chain, policy, value)
+        full_policy = policy.astype(np.int64)
         free = chain.free_mask(hjb=False)
         boundary = np.zeros(chain.n_states)
         system = PolicySystem(chain, full_policy, free, boundary, chain.dt, 0.0,

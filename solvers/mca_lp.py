@@ -94,5 +94,5 @@ class LinearProgram(Solver):
         message = (f"{solver} status {lp.status}; Bellman residual {residual:.3g}, error bound "
                    f"{bound:.3g}" + ("" if converged else "; the LP was not solved to optimality"))
         return finish(self.name, value, policy, 1, residual, time.perf_counter() - start, converged,
-                      message, options, bound, info={"lp_solver": solver, "rows": r},
+                      message, options, bound, chain=chain, info={"lp_solver": solver, "rows": r},
                       status=None if converged else "failed")

@@ -175,6 +175,6 @@ class PolicyIteration(Solver):
                        f"updates. {message} Raise max_iterations, or check that every state can "
                        "reach the target (an improper policy has infinite cost)").strip()
         return finish(self.name, V, policy, updates, rho, time.perf_counter() - start, converged,
-                      message, options, bound, info={"krylov_iterations": krylov, "repaired_states": repaired,
-                                                      "fallbacks": fallbacks,
-                                                      "levels": 1 + len(hierarchy.levels)})
+                      message, options, bound, chain=chain,
+                      info={"krylov_iterations": krylov, "repaired_states": repaired,
+                            "fallbacks": fallbacks, "levels": 1 + len(hierarchy.levels)})

@@ -79,4 +79,4 @@ class ValueIteration(Solver):
                    f"error bound {bound:.3g} > tol {options.tol:g} after {sweeps} sweeps; raise "
                    "max_iterations, loosen tol, or use method='mca-pi'")
         return finish(self.name, V, policy, sweeps, residual, time.perf_counter() - start,
-                      converged, message, options, bound)
+                      converged, message, options, bound, chain=chain)

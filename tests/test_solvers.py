@@ -38,7 +38,7 @@ def test_reference_problems(method, ref):
     assert res.success, res.message
     exact = ref.exact(ref.problem.coordinates)
     assert np.abs(res.value - exact).max() <= ref.tol
-    U = get_solver("kolmogorov").solve(ref.problem, policy=res.policy, value=res.value,
+    U = get_solver("kolmogorov").solve(ref.problem, policy=res.policy,
                                        options=SolveOptions(tol=1e-11))
     assert U.success
     assert np.abs(U.value - exact).max() <= ref.tol
@@ -125,7 +125,7 @@ def test_kolmogorov_agrees_with_monte_carlo(case, small_intercept_controller):
     if case == "brownian":
         problem = brownian_exit(41)
         res = get_solver("mca-pi").solve(problem, options=TIGHT)
-        U = get_solver("kolmogorov").solve(problem, policy=res.policy, value=res.value).value
+        U = get_solver("kolmogorov").solve(problem, policy=res.policy).value
         policy, starts = res.policy, [0, 20]
     else:
         ctrl = small_intercept_controller
@@ -164,3 +164,43 @@ def test_paper_generator_option_doubles_diffusion():
     vq = get_solver("mca-pi").solve(q, options=TIGHT).value
     vr = get_solver("mca-pi").solve(r, options=TIGHT).value
     np.testing.assert_allclose(vq, vr, atol=1e-8)
+
+
+def test_fast_solver_matches_reference_on_medium_grid():
+    """mca-pi against the Gauss-Seidel reference on 50 x 36 x 36 (64,800 states): the speed issue's
+    tolerances, max |dV| <= 1e-3 and max |dU| / max U <= 1e-4.
+
+    U depends on the policy, and near-tied controls (value gaps of 1e-4 exist here) may trade time
+    against avoid risk, so both solvers are asked for 1e-6, which leaves no gap ambiguous."""
+    from occtoolbox import problem_from_dict
+    from occtoolbox.problem_file import read_toml
+    from occtoolbox.problems import path
+
+    data = read_toml(path("multi_vehicle_intercept.toml"))
+    data["axis"][0]["n"] = 50
+    data["axis"][1]["step"] = 10
+    data["axis"][2]["step"] = 10
+    problem = problem_from_dict(data)
+    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-6, max_iterations=10**6))
+    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=1e-6))
+    assert vi.success and pi.success
+    assert np.abs(vi.value - pi.value).max() <= 1e-3
+    bk = get_solver("kolmogorov")
+    u_vi = bk.solve(problem, policy=vi.policy, options=SolveOptions(tol=1e-8)).value
+    u_pi = bk.solve(problem, policy=pi.policy, options=SolveOptions(tol=1e-8)).value
+    assert np.abs(u_vi - u_pi).max() / u_vi.max() <= 1e-4
+
+
+@pytest.mark.slow
+def test_fast_solver_matches_reference_on_paper_grid(problems_dir):
+    """The paper grid (518,400 states): mca-pi against the Gauss-Seidel reference, same tolerances."""
+    problem = load_problem(problems_dir / "multi_vehicle_intercept.toml")
+    tol = problem.settings.tol
+    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=tol, max_iterations=10**6))
+    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=tol))
+    assert vi.success and pi.success
+    assert np.abs(vi.value - pi.value).max() <= 1e-3
+    bk = get_solver("kolmogorov")
+    u_vi = bk.solve(problem, policy=vi.policy, options=SolveOptions(tol=1e-8)).value
+    u_pi = bk.solve(problem, policy=pi.policy, options=SolveOptions(tol=1e-8)).value
+    assert np.abs(u_vi - u_pi).max() / u_vi.max() <= 1e-4
