@@ -1,19 +1,21 @@
-"""``mca-pi``: policy iteration with GMRES + two-level preconditioned policy evaluation."""
+"""``mca-pi``: inexact policy iteration; policies are evaluated by multigrid-preconditioned GMRES."""
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 
 import numpy as np
 
 from occtoolbox.errors import DynamicsError
+from occtoolbox.grid import Axis, Grid
 from occtoolbox.progress import NO_PROGRESS, Progress
 from occtoolbox.registry import Solver, register
 
 from . import kernels
 from .common import SolveOptions, error_bound, finish
 from .linear import Hierarchy, PolicySystem
-from .mca_vi import greedy_residual, initial_value, sweep_orders
+from .mca_vi import ValueIteration, greedy_residual, initial_value, sweep_orders
 
 
 def make_proper(chain, policy: np.ndarray, free: np.ndarray) -> int:
@@ -38,6 +40,7 @@ def make_proper(chain, policy: np.ndarray, free: np.ndarray) -> int:
         )
     return int((before != policy).sum())
 
+
 #: Gauss-Seidel value-iteration sweeps after each interpolation from the coarser level.
 WARMUP_SWEEPS = 4
 #: The cascade solves grids of at most this many states by value iteration.
@@ -49,10 +52,6 @@ MAX_FALLBACKS = 20
 
 def coarser_problem(problem):
     """The same problem on a grid with every axis halved, or None if that would lose the target."""
-    from dataclasses import replace
-
-    from occtoolbox.grid import Axis, Grid
-
     axes = []
     for a in problem.grid.axes:
         if a.periodic:
@@ -81,8 +80,6 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         if coarse is None:
             break
         levels.append(coarse)
-    from .mca_vi import ValueIteration
-
     quiet = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000, on_failure="ignore",
                          check_every=50)
     V = ValueIteration().solve(levels[-1], quiet).value
