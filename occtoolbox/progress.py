@@ -23,7 +23,7 @@ class Progress:
         self.interval = interval if self.tty else 10 * interval
         self._last = 0.0
         self._start = time.perf_counter()
-        self._shown = False
+        self._last_iteration = None
 
     def update(self, iteration: int, residual: float, extra: str = "") -> None:
         if not self.enabled:
@@ -35,7 +35,7 @@ class Progress:
         self._write(iteration, residual, extra, final=False)
 
     def close(self, iteration: int, residual: float, extra: str = "") -> None:
-        if self.enabled:
+        if self.enabled and (self.tty or iteration != self._last_iteration):
             self._write(iteration, residual, extra, final=True)
 
     def _write(self, iteration, residual, extra, final) -> None:
@@ -48,7 +48,7 @@ class Progress:
         else:
             self.stream.write(text + "\n")
         self.stream.flush()
-        self._shown = True
+        self._last_iteration = iteration
 
 
 NO_PROGRESS = Progress("", enabled=False)

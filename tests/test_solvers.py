@@ -180,9 +180,13 @@ def test_fast_solver_matches_reference_on_medium_grid():
     data["axis"][0]["n"] = 50
     data["axis"][1]["step"] = 10
     data["axis"][2]["step"] = 10
-    problem = problem_from_dict(data)
-    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-6, max_iterations=10**6))
-    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=1e-6))
+    assert_fast_matches_reference(problem_from_dict(data), tol=1e-6)
+
+
+def assert_fast_matches_reference(problem, tol):
+    """mca-pi vs the Gauss-Seidel reference: max |dV| <= 1e-3 and max |dU| / max U <= 1e-4."""
+    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=tol, max_iterations=10**6))
+    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=tol))
     assert vi.success and pi.success
     assert np.abs(vi.value - pi.value).max() <= 1e-3
     bk = get_solver("kolmogorov")
@@ -195,12 +199,4 @@ def test_fast_solver_matches_reference_on_medium_grid():
 def test_fast_solver_matches_reference_on_paper_grid(problems_dir):
     """The paper grid (518,400 states): mca-pi against the Gauss-Seidel reference, same tolerances."""
     problem = load_problem(problems_dir / "multi_vehicle_intercept.toml")
-    tol = problem.settings.tol
-    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=tol, max_iterations=10**6))
-    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=tol))
-    assert vi.success and pi.success
-    assert np.abs(vi.value - pi.value).max() <= 1e-3
-    bk = get_solver("kolmogorov")
-    u_vi = bk.solve(problem, policy=vi.policy, options=SolveOptions(tol=1e-8)).value
-    u_pi = bk.solve(problem, policy=pi.policy, options=SolveOptions(tol=1e-8)).value
-    assert np.abs(u_vi - u_pi).max() / u_vi.max() <= 1e-4
+    assert_fast_matches_reference(problem, tol=problem.settings.tol)
