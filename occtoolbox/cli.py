@@ -2,6 +2,7 @@
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
+Each command imports what it needs when it runs, so ``occtoolbox --help`` starts at once.
 """
 
 from __future__ import annotations

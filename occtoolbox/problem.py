@@ -6,7 +6,7 @@ import hashlib
 import json
 import math
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from types import MappingProxyType
 
@@ -178,6 +178,4 @@ class SegmentProblem:
 
     def with_(self, **changes) -> SegmentProblem:
         """A copy with fields replaced (dataclasses.replace, keeping validation)."""
-        from dataclasses import replace
-
         return replace(self, **changes)

@@ -16,8 +16,10 @@ from .dynamics import ControlSet
 from .errors import ArgumentError, ControllerFileError, OutputExistsError
 from .grid import Axis, Grid
 from .problem import SegmentProblem
+from .problem_file import problem_from_dict
 from .registry import get_solver
 from .result import SolveResult
+from .supervisor import conservative_switch_bound
 
 FORMAT = "occtoolbox-controller"
 FORMAT_VERSION = 1
@@ -101,8 +103,6 @@ class SegmentController:
     # ----------------------------------------------------------------- summary
     def summary(self, p: float = 0.05) -> dict:
         """States, U range outside the target, and the conservative switch bound of Fig. 3."""
-        from .supervisor import conservative_switch_bound
-
         outside = self.time_grid > 0
         u_max = float(self.time_grid.max())
         u_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
@@ -178,8 +178,6 @@ class SegmentController:
         controls = ControlSet(tuple(description["controls"]["names"]),
                               np.array(description["controls"]["values"], dtype=float))
         if problem is None and meta.get("definition") is not None:
-            from .problem_file import problem_from_dict
-
             problem = problem_from_dict(meta["definition"], meta.get("source") or path)
         return cls(grid, controls, arrays["V"], arrays["policy"].astype(np.int64), arrays["U"],
                    meta["problem_hash"], description, problem, meta.get("stages", {}))

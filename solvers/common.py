@@ -8,8 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from occtoolbox.chain import TARGET
 from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning
 from occtoolbox.result import CONVERGED, SolveResult
+
+from . import kernels
 
 ON_FAILURE = ("warn", "raise", "ignore")
 #: Controls whose values differ by less than this times the requested tolerance count as tied.
@@ -79,10 +82,6 @@ def final_policy(chain, value: np.ndarray, tie: float) -> np.ndarray:
     The tie width comes from the *requested* tolerance, not the achieved bound, so that two solvers
     asked for the same tolerance apply the same rule. Avoid states get the action they would take if
     they were interior, as the Kolmogorov equation needs."""
-    from occtoolbox.chain import TARGET
-
-    from . import kernels
-
     policy = np.zeros(chain.n_states, dtype=np.int64)
     states = np.flatnonzero(chain.status != TARGET).astype(np.int64)
     kernels.greedy_policy(np.asarray(value, float), chain.prob, chain.neighbours, chain.dt,
