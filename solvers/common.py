@@ -110,11 +110,3 @@ def finish(method: str, value, policy, iterations: int, residual: float, seconds
         if options.on_failure == "warn":
             warnings.warn(f"{method}: {message}", ConvergenceWarning, stacklevel=3)
     return result
-
-
-def options_from(options: SolveOptions | None, **overrides) -> SolveOptions:
-    from dataclasses import replace
-
-    options = options or SolveOptions()
-    overrides = {k: v for k, v in overrides.items() if v is not None}
-    return replace(options, **overrides) if overrides else options

@@ -114,3 +114,15 @@ def test_python_dash_m_entry_point(problems_dir):
 
 def test_read_toml_sees_shipped_scenario(problems_dir):
     assert read_toml(problems_dir / "five_vehicle_scenario.toml")["switching"]["p"] == 0.05
+
+
+def test_bad_command_arguments_give_one_line_errors(small_files, capsys, problems_dir, tmp_path,
+                                                   monkeypatch):
+    monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
+    _, scenario = small_files
+    assert main(["simulate", str(scenario), "--runs", "0", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "runs must be a positive integer" in err
+    assert main(["mintime", str(problems_dir / "double_integrator_2d.toml"), "--state", "x=1"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "missing ['v']" in err

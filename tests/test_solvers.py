@@ -200,3 +200,19 @@ def test_fast_solver_matches_reference_on_paper_grid(problems_dir):
     """The paper grid (518,400 states): mca-pi against the Gauss-Seidel reference, same tolerances."""
     problem = load_problem(problems_dir / "multi_vehicle_intercept.toml")
     assert_fast_matches_reference(problem, tol=problem.settings.tol)
+
+
+def test_bad_solver_arguments_are_refused():
+    from occtoolbox import ArgumentError
+
+    problem = brownian_exit(11)
+    bk = get_solver("kolmogorov")
+    with pytest.raises(ArgumentError, match="needs the policy"):
+        bk.solve(problem)
+    with pytest.raises(ArgumentError, match=r"shape \(11,\)"):
+        bk.solve(problem, policy=np.zeros(5, dtype=int))
+    with pytest.raises(ArgumentError, match=r"in \[0, 3\)"):
+        bk.solve(problem, policy=np.full(11, 7))
+    for bad in ({"tol": -1}, {"max_iterations": 0}, {"on_failure": "shout"}):
+        with pytest.raises(ArgumentError):
+            SolveOptions(**bad)
