@@ -186,11 +186,10 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         controllers = [controllers] * n_vehicles
     if len(controllers) != n_vehicles:
         raise ArgumentError(f"got {len(controllers)} controllers for {n_vehicles} vehicles")
-    problem = controllers[0].problem
-    if problem is None:
-        raise ArgumentError("the controller carries no problem definition (target, parameters); "
+    if any(c.problem is None for c in controllers):
+        raise ArgumentError("a controller carries no problem definition (target, parameters); "
                             "solve it from a problem file")
-    params = problem.sde.params
+    params = controllers[0].problem.sde.params
     missing = [k for k in REQUIRED_PARAMETERS if k not in params]
     if missing:
         raise ArgumentError(f"the intercept simulator needs parameters {list(REQUIRED_PARAMETERS)} "
@@ -207,10 +206,13 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     gy = np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float)
     gth = np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float)
 
-    tables = [_controller_tables(c) for c in controllers]
-    for c in controllers:
-        if c.problem is None:
-            raise ArgumentError("every controller must carry its problem definition")
+    # One kernel call for all vehicles when they share a controller (the paper's case), else one
+    # call per vehicle column.
+    if len({id(c) for c in controllers}) == 1:
+        columns, tables = [slice(None)], [_controller_tables(controllers[0])]
+    else:
+        columns = [slice(j, j + 1) for j in range(n_vehicles)]
+        tables = [_controller_tables(c) for c in controllers]
     capture = np.full(runs, np.nan)
     captured_by = np.full(runs, -1)
     running = np.ones(runs, dtype=bool)
@@ -227,13 +229,9 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     ctrl_all = np.zeros((runs, n_vehicles))
     inside = np.zeros((runs, n_vehicles), dtype=bool)
     linear = options.lookup == "linear"
-    # One kernel call for all vehicles when they share a controller (the paper's case), else one
-    # call per vehicle column.
-    columns = [slice(None)] if len({id(c) for c in controllers}) == 1 else \
-        [slice(j, j + 1) for j in range(n_vehicles)]
     for k in range(steps + 1):
         t = k * dt
-        for sl, tab in zip(columns, tables, strict=False):
+        for sl, tab in zip(columns, tables, strict=True):
             observe(px, py, pth, gx[:, sl], gy[:, sl], gth[:, sl], *tab, linear, running,
                     u_all[:, sl], ctrl_all[:, sl], inside[:, sl])
         new = running & inside.any(axis=1)
