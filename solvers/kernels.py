@@ -119,16 +119,239 @@ def matvec(weights, nbr, diag, x, out):
         out[s] = acc
 
 
-@njit(cache=True, nogil=True)
-def gs_sweep(weights, nbr, diag, b, x, forward):
-    """Gauss-Seidel sweep for ``diag*x - W x = b`` in flat order (forward) or reverse."""
-    n, J = weights.shape
-    for i in range(n):
-        s = i if forward else n - 1 - i
+@njit(cache=True, nogil=True, inline="always")
+def _gs_range(weights, nbr, inv_diag, b, x, lo, hi, forward):
+    J = weights.shape[1]
+    for i in range(hi - lo):
+        s = lo + i if forward else hi - 1 - i
         acc = b[s]
         for j in range(J):
             acc += weights[s, j] * x[nbr[s, j]]
-        x[s] = acc / diag[s]
+        x[s] = acc * inv_diag[s]
+
+
+@njit(cache=True, nogil=True)
+def gs_sweep(weights, nbr, inv_diag, b, x, forward):
+    """Gauss-Seidel sweep for ``diag*x - W x = b`` in flat order (forward) or reverse."""
+    _gs_range(weights, nbr, inv_diag, b, x, 0, b.shape[0], forward)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def gs_sweep_blocks(weights, nbr, inv_diag, b, x, starts, forward):
+    """Gauss-Seidel over contiguous blocks ``starts[i]:starts[i+1]`` in two colours.
+
+    The caller guarantees that a state's neighbours lie in its own block or a cyclically adjacent
+    one, and that the number of blocks is even. Blocks of one colour then never read each other's
+    values, so they run in parallel and the result does not depend on the thread count. Within a
+    block the sweep is ordinary Gauss-Seidel; the backward sweep reverses the block order and the
+    colour order, so a forward-backward pair is symmetric in the Gauss-Seidel sense.
+    """
+    pairs = (starts.shape[0] - 1) // 2
+    for phase in range(2):
+        colour = phase if forward else 1 - phase
+        for k in prange(pairs):
+            blk = 2 * k + colour
+            _gs_range(weights, nbr, inv_diag, b, x, starts[blk], starts[blk + 1], forward)
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def line_factor(weights, nbr, diag, line_start, stride, length, col, lower, inv_m, upper_c, sm_q,
+                sm_corner, sm_denom):
+    """Factor the tridiagonal (cyclic where periodic) line blocks of ``diag*x - W x`` along one axis.
+
+    Line ``L`` holds states ``line_start[L] + a*stride``, ``a < length``; ``col`` is the stencil
+    column of the ``+1`` neighbour and ``col + 1`` that of the ``-1`` one. Couplings to the state
+    itself (walls) join the diagonal. A periodic line's corner couplings are handled by
+    Sherman-Morrison with ``gamma = -d_0``: ``sm_q`` solves the modified system for the rank-one
+    vector and ``sm_denom`` is ``1 + v.q``. Per state the factors are the lower coefficient, the
+    inverse pivot and the Thomas upper ratio.
+    """
+    J = weights.shape[1]
+    for L in prange(line_start.shape[0]):
+        base = line_start[L]
+        d0 = 0.0
+        corner_lo = 0.0
+        corner_up = 0.0
+        prev_c = 0.0
+        for a in range(length):
+            s = base + a * stride
+            dd = diag[s]
+            for j in range(J):
+                if nbr[s, j] == s:
+                    dd -= weights[s, j]
+            lo = 0.0 if nbr[s, col + 1] == s else -weights[s, col + 1]
+            up = 0.0 if nbr[s, col] == s else -weights[s, col]
+            if a == 0:
+                corner_lo = lo  # couples to the line's last state (periodic wrap)
+                lo = 0.0
+                d0 = dd
+                dd = 2.0 * dd  # d_0 - gamma with gamma = -d_0
+            if a == length - 1:
+                corner_up = up  # couples to the line's first state
+                up = 0.0
+                dd -= corner_lo * corner_up / (-d0)
+            m = dd - lo * prev_c
+            lower[s] = lo
+            inv_m[s] = 1.0 / m
+            prev_c = up / m
+            upper_c[s] = prev_c
+        # q solves the modified system for u = (gamma, 0, ..., 0, corner_up)
+        gamma = -d0
+        prev = 0.0
+        for a in range(length):
+            s = base + a * stride
+            u = gamma if a == 0 else (corner_up if a == length - 1 else 0.0)
+            prev = (u - lower[s] * prev) * inv_m[s]
+            sm_q[s] = prev
+        for a in range(length - 2, -1, -1):
+            s = base + a * stride
+            sm_q[s] -= upper_c[s] * sm_q[s + stride]
+        last = base + (length - 1) * stride
+        sm_corner[L] = corner_lo / gamma
+        sm_denom[L] = 1.0 + sm_q[base] + sm_corner[L] * sm_q[last]
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _line_solve(weights, nbr, b, x, base, stride, length, col, lower, inv_m, upper_c, sm_q,
+                corner, denom, y):
+    J = weights.shape[1]
+    prev = 0.0
+    for a in range(length):
+        s = base + a * stride
+        acc = b[s]
+        for j in range(J):
+            if j == col or j == col + 1:
+                continue
+            t = nbr[s, j]
+            if t != s:
+                acc += weights[s, j] * x[t]
+        prev = (acc - lower[s] * prev) * inv_m[s]
+        y[a] = prev
+    for a in range(length - 2, -1, -1):
+        y[a] -= upper_c[base + a * stride] * y[a + 1]
+    f = (y[0] + corner * y[length - 1]) / denom
+    for a in range(length):
+        s = base + a * stride
+        x[s] = y[a] - f * sm_q[s]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def line_gs_sweep(weights, nbr, b, x, line_start, stride, length, col, lower, inv_m, upper_c, sm_q,
+                  sm_corner, sm_denom, blocks, forward):
+    """Line Gauss-Seidel: solve each line exactly with the others' latest values.
+
+    ``blocks`` are line-index starts of an even number of blocks (see :func:`gs_sweep_blocks`); the
+    two colours run in turn, the blocks of a colour in parallel.
+    """
+    n_blocks = blocks.shape[0] - 1
+    pairs = max(n_blocks // 2, 1)
+    colours = 2 if n_blocks >= 2 else 1
+    for phase in range(colours):
+        colour = phase if forward else colours - 1 - phase
+        for k in prange(pairs):
+            blk = 2 * k + colour if colours == 2 else 0
+            lo = blocks[blk]
+            hi = blocks[blk + 1]
+            y = np.empty(length)
+            for i in range(hi - lo):
+                L = lo + i if forward else hi - 1 - i
+                _line_solve(weights, nbr, b, x, line_start[L], stride, length, col, lower, inv_m,
+                            upper_c, sm_q, sm_corner[L], sm_denom[L], y)
+
+
+#: Chunk length of the deterministic reductions: partial sums per chunk, then summed in order, so the
+#: result does not depend on the thread count.
+CHUNK = 16_384
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def basis_dots(basis, k, w, out):
+    """``out[:k] = basis[:k] @ w`` (the Gram-Schmidt coefficients), deterministic."""
+    n = w.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    part = np.zeros((chunks, k))
+    for c in prange(chunks):
+        lo = c * CHUNK
+        hi = min(n, lo + CHUNK)
+        for i in range(k):
+            acc = 0.0
+            for s in range(lo, hi):
+                acc += basis[i, s] * w[s]
+            part[c, i] = acc
+    for i in range(k):
+        acc = 0.0
+        for c in range(chunks):
+            acc += part[c, i]
+        out[i] = acc
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def basis_subtract(basis, k, h, w):
+    """``w -= h[:k] @ basis[:k]``; returns the new ``|w|^2``, deterministic."""
+    n = w.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    part = np.zeros(chunks)
+    for c in prange(chunks):
+        lo = c * CHUNK
+        hi = min(n, lo + CHUNK)
+        for i in range(k):
+            hi_ = h[i]
+            for s in range(lo, hi):
+                w[s] -= hi_ * basis[i, s]
+        acc = 0.0
+        for s in range(lo, hi):
+            acc += w[s] * w[s]
+        part[c] = acc
+    total = 0.0
+    for c in range(chunks):
+        total += part[c]
+    return total
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def norm2(w):
+    """``|w|^2``, deterministic."""
+    n = w.shape[0]
+    chunks = (n + CHUNK - 1) // CHUNK
+    part = np.zeros(chunks)
+    for c in prange(chunks):
+        acc = 0.0
+        for s in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            acc += w[s] * w[s]
+        part[c] = acc
+    total = 0.0
+    for c in range(chunks):
+        total += part[c]
+    return total
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def basis_combine(basis, y, out):
+    """``out = y @ basis[:len(y)]``."""
+    k = y.shape[0]
+    n = out.shape[0]
+    for s in prange(n):
+        acc = 0.0
+        for i in range(k):
+            acc += y[i] * basis[i, s]
+        out[s] = acc
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def scale_into(w, factor, out):
+    for s in prange(w.shape[0]):
+        out[s] = w[s] * factor
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def residual(weights, nbr, diag, b, x, out):
+    """``out = b - (diag*x - W x)``."""
+    n, J = weights.shape
+    for s in prange(n):
+        acc = b[s] - diag[s] * x[s]
+        for j in range(J):
+            acc += weights[s, j] * x[nbr[s, j]]
+        out[s] = acc
 
 
 @njit(cache=True, nogil=True)

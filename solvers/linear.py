@@ -32,6 +32,7 @@ from . import kernels
 
 #: The coarsest level has at most this many cells and is factorised by sparse LU.
 COARSEST = 4_000
+REORTH = 0.1
 
 
 @dataclass
@@ -50,9 +51,10 @@ class Aggregation:
     ----------
     shape, periodic : level grid shape and periodic flags
     multi : ndarray (ndim, n_cells)
-        Grid multi-index of each cell of the level (cells may be a subset of the grid).
+        Grid multi-index of each cell of the level (every cell of the grid, in C order).
     free : ndarray of bool (n_cells,)
-        Cells taking part; others (fixed values) belong to no aggregate.
+        Cells taking part; others (fixed values, or coarse cells with no free fine cell) belong to
+        no aggregate.
     """
 
     def __init__(self, shape, periodic, multi: np.ndarray, free: np.ndarray,
@@ -61,14 +63,15 @@ class Aggregation:
         factors = factors or tuple(2 if n > 2 else 1 for n in shape)
         coarse_shape = tuple(-(-n // f) for n, f in zip(shape, factors, strict=True))
         cidx = multi // np.array(factors)[:, None]
-        raw = np.where(free, np.ravel_multi_index(cidx, coarse_shape), -1)
-        used, compressed = np.unique(raw[raw >= 0], return_inverse=True)
-        agg = np.full(multi.shape[1], -1, dtype=np.int64)
-        agg[raw >= 0] = compressed
-        lookup = np.full(math.prod(coarse_shape), -1, dtype=np.int64)
-        lookup[used] = np.arange(used.size)
-        cmulti = np.array(np.unravel_index(used, coarse_shape)).reshape(ndim, -1)
-        cn = np.empty((used.size, 2 * ndim), dtype=np.int64)
+        n_coarse = math.prod(coarse_shape)
+        # Every coarse cell exists, so each level is a full grid (line smoothing needs whole lines);
+        # cells with no free fine cell are inactive: identity rows outside every aggregate.
+        agg = np.where(free, np.ravel_multi_index(cidx, coarse_shape), -1).astype(np.int64)
+        active = np.zeros(n_coarse, dtype=bool)
+        active[agg[agg >= 0]] = True
+        cmulti = np.array(np.unravel_index(np.arange(n_coarse), coarse_shape)).reshape(ndim, -1)
+        lookup = np.arange(n_coarse)
+        cn = np.empty((n_coarse, 2 * ndim), dtype=np.int64)
         for d, n_c in enumerate(coarse_shape):
             for col, step in ((2 * d, 1), (2 * d + 1, -1)):
                 moved = cmulti.copy()
@@ -84,40 +87,81 @@ class Aggregation:
         self.coarse_nbr = cn
         self.coarse_shape = coarse_shape
         self.coarse_multi = cmulti
-        self.n_coarse = int(used.size)
+        self.active = active
+        self.n_coarse = n_coarse
         self.factors = factors
 
 
+#: Levels with at least this many cells are smoothed by the two-colour block Gauss-Seidel in
+#: parallel; smaller ones serially (thread start-up would cost more than the sweep).
+PARALLEL_CELLS = 20_000
+#: Number of blocks (slabs along the first axis) of the parallel smoother. Fixed, not the thread
+#: count, so that results do not depend on how many threads run.
+SMOOTHER_BLOCKS = 8
+
+
+def smoother_blocks(first_index: np.ndarray, n_first: int, nbr: np.ndarray) -> np.ndarray | None:
+    """Block starts for :func:`kernels.gs_sweep_blocks`, or None where the level is smoothed serially.
+
+    Blocks are slabs of whole planes along the first axis (cells are ordered by it). They are valid
+    only if every neighbour lies in the same or a cyclically adjacent block, which is checked here.
+    """
+    n = first_index.shape[0]
+    if n < PARALLEL_CELLS or n_first < 4 or np.any(np.diff(first_index) < 0):
+        return None
+    blocks = SMOOTHER_BLOCKS if n_first >= SMOOTHER_BLOCKS else 4
+    edges = np.round(np.linspace(0, n_first, blocks + 1)).astype(np.int64)
+    starts = np.searchsorted(first_index, edges, side="left").astype(np.int64)
+    starts[-1] = n
+    block_of = np.searchsorted(starts, np.arange(n), side="right") - 1
+    step = np.mod(block_of[nbr] - block_of[:, None], blocks)
+    if not np.all((step == 0) | (step == 1) | (step == blocks - 1)):
+        return None
+    return starts
+
+
 class Hierarchy:
-    """The aggregation levels for one free-state pattern (reused across policies)."""
+    """The aggregation levels for one free-state pattern (reused across policies).
+
+    Holds, per level, the neighbour table (int32, halving the smoother's index traffic) and the
+    parallel smoother's blocks.
+    """
 
     def __init__(self, chain: MarkovChain, free: np.ndarray, coarsest: int = COARSEST):
         self.levels: list[Aggregation] = []
         shape, multi, cells = chain.shape, np.indices(chain.shape).reshape(len(chain.shape), -1), free
+        self.neighbours = [chain.neighbours.astype(np.int32)]
+        self.blocks = [smoother_blocks(multi[0], shape[0], chain.neighbours)]
+        # level 0 holds every grid state (fixed ones as identity rows), so it is a full grid
+        self.shapes: list[tuple[int, ...]] = [tuple(chain.shape)]
         while True:
             n_cells = int(cells.sum())
             if n_cells <= coarsest:
                 break
             agg = Aggregation(shape, chain.periodic, multi, cells)
-            if agg.n_coarse >= n_cells:  # nothing left to coarsen
+            if int(agg.active.sum()) >= n_cells:  # nothing left to coarsen
                 break
             self.levels.append(agg)
+            cn = agg.coarse_nbr
+            # a missing neighbour points at the cell itself, with weight 0
+            c_nbr = np.where(cn < 0, np.arange(agg.n_coarse)[:, None], cn).astype(np.int32)
+            self.neighbours.append(np.ascontiguousarray(c_nbr))
             shape, multi = agg.coarse_shape, agg.coarse_multi
-            cells = np.ones(agg.n_coarse, dtype=bool)
+            self.blocks.append(smoother_blocks(multi[0], shape[0], c_nbr))
+            self.shapes.append(shape)
+            cells = agg.active
             if all(n <= 1 for n in shape):
                 break
 
 
-def _coarsen(agg: Aggregation, weights, nbr, diag):
+def _coarsen(agg: Aggregation, weights, nbr, diag, coarse_nbr):
     """Galerkin coarse operator, in the same (weights, neighbours, diagonal) form."""
     J = nbr.shape[1]
     entries = np.zeros((agg.n_coarse, 1 + J))
     kernels.coarse_entries(weights, nbr, diag, agg.agg, agg.coarse_nbr, entries)
-    cn = agg.coarse_nbr
-    missing = cn < 0
-    c_nbr = np.where(missing, np.arange(agg.n_coarse)[:, None], cn)
-    c_weights = np.where(missing, 0.0, -entries[:, 1:])
-    return np.ascontiguousarray(c_weights), np.ascontiguousarray(c_nbr), entries[:, 0].copy()
+    c_weights = np.where(agg.coarse_nbr < 0, 0.0, -entries[:, 1:])
+    diag = np.where(agg.active, entries[:, 0], 1.0)  # inactive cells: identity rows
+    return np.ascontiguousarray(c_weights), coarse_nbr, diag
 
 
 def _as_csc(weights, nbr, diag):
@@ -125,6 +169,47 @@ def _as_csc(weights, nbr, diag):
     rows = np.repeat(np.arange(n), J)
     off = sp.csr_matrix((-weights.ravel(), (rows, nbr.ravel())), shape=(n, n))
     return (off + sp.diags(diag)).tocsc()
+
+
+class LineSmoother:
+    """Line Gauss-Seidel along one axis of a full-grid level (see :func:`kernels.line_factor`).
+
+    Strong coupling along one axis (the paper problem's heading diffusion is 8-14 times its other
+    couplings) makes point Gauss-Seidel a poor smoother; solving whole lines along that axis removes
+    the anisotropy, which roughly halves the Krylov iterations.
+    """
+
+    def __init__(self, weights, nbr, diag, shape: tuple[int, ...], axis: int,
+                 state_blocks: np.ndarray | None):
+        n = diag.shape[0]
+        idx = np.arange(n).reshape(shape)
+        self.line_start = np.ascontiguousarray(np.take(idx, 0, axis=axis).ravel().astype(np.int64))
+        self.stride = math.prod(shape[axis + 1:])
+        self.length = shape[axis]
+        self.col = 2 * axis
+        if state_blocks is None or axis == 0:
+            self.blocks = np.array([0, self.line_start.size], dtype=np.int64)
+        else:
+            self.blocks = np.searchsorted(self.line_start, state_blocks).astype(np.int64)
+        self.lower, self.inv_m, self.upper, self.q = (np.empty(n) for _ in range(4))
+        self.corner, self.denom = np.empty(self.line_start.size), np.empty(self.line_start.size)
+        kernels.line_factor(weights, nbr, diag, self.line_start, self.stride, self.length, self.col,
+                            self.lower, self.inv_m, self.upper, self.q, self.corner, self.denom)
+
+    def sweep(self, weights, nbr, b, x, forward: bool) -> None:
+        kernels.line_gs_sweep(weights, nbr, b, x, self.line_start, self.stride, self.length,
+                              self.col, self.lower, self.inv_m, self.upper, self.q, self.corner,
+                              self.denom, self.blocks, forward)
+
+
+def strongest_axis(weights: np.ndarray) -> int:
+    """The axis whose stencil couplings (columns 2d and 2d+1) carry the largest total weight."""
+    per_column = weights.sum(axis=0)
+    return int(np.argmax(per_column[0::2] + per_column[1::2]))
+
+
+#: Lines shorter than this are smoothed point-wise.
+MIN_LINE = 3
 
 
 class PolicySystem:
@@ -142,11 +227,26 @@ class PolicySystem:
         kernels.policy_system(policy.astype(np.int64), chain.prob, chain.neighbours, chain.dt,
                               cost_dt, discount, free, boundary, weights, diag, self.rhs)
         # level 0 is the fine system; level k+1 the Galerkin operator of aggregation k
-        self.ops = [(weights, chain.neighbours, diag)]
-        self.aggs = hierarchy.levels if hierarchy is not None else []
-        for agg in self.aggs:
-            self.ops.append(_coarsen(agg, *self.ops[-1]))
+        if hierarchy is None:
+            self.ops = [(weights, chain.neighbours, diag)]
+            self.aggs, self.blocks = [], [None]
+        else:
+            self.ops = [(weights, hierarchy.neighbours[0], diag)]
+            self.aggs, self.blocks = hierarchy.levels, hierarchy.blocks
+            for agg, c_nbr in zip(self.aggs, hierarchy.neighbours[1:], strict=True):
+                self.ops.append(_coarsen(agg, *self.ops[-1], c_nbr))
+        self.inv_diag = [1.0 / d for _, _, d in self.ops]
+        self.lines: list[LineSmoother | None] = [None] * len(self.ops)
+        if hierarchy is not None:
+            axis = strongest_axis(weights)
+            for level, shape in enumerate(hierarchy.shapes):
+                if shape[axis] >= MIN_LINE:
+                    w, nbr, d = self.ops[level]
+                    self.lines[level] = LineSmoother(w, nbr, d, shape, axis, self.blocks[level])
         self.coarse_lu = splu(_as_csc(*self.ops[-1])) if self.aggs else None
+        # per level: right-hand side, solution and residual work arrays (level 0's first two are
+        # the caller's)
+        self._work = [tuple(np.empty(len(d)) for _ in range(3)) for _, _, d in self.ops]
 
     def apply(self, x: np.ndarray, out: np.ndarray | None = None, level: int = 0) -> np.ndarray:
         w, nbr, d = self.ops[level]
@@ -154,31 +254,46 @@ class PolicySystem:
         kernels.matvec(w, nbr, d, x, out)
         return out
 
-    def _cycle(self, level: int, b: np.ndarray) -> np.ndarray:
+    def _smooth(self, level: int, b: np.ndarray, z: np.ndarray, forward: bool) -> None:
+        w, nbr, _ = self.ops[level]
+        starts = self.blocks[level]
+        if self.lines[level] is not None:
+            self.lines[level].sweep(w, nbr, b, z, forward)
+        elif starts is None:
+            kernels.gs_sweep(w, nbr, self.inv_diag[level], b, z, forward)
+        else:
+            kernels.gs_sweep_blocks(w, nbr, self.inv_diag[level], b, z, starts, forward)
+
+    def _cycle(self, level: int, b: np.ndarray, z: np.ndarray) -> np.ndarray:
+        """V-cycle for ``A_level z = b`` from ``z = 0``, written into ``z``."""
         if level == len(self.aggs):
             if self.coarse_lu is None:  # single level: Gauss-Seidel only
-                z = np.zeros_like(b)
-                w, nbr, d = self.ops[level]
-                kernels.gs_sweep(w, nbr, d, b, z, True)
-                kernels.gs_sweep(w, nbr, d, b, z, False)
+                z[:] = 0.0
+                self._smooth(level, b, z, True)
+                self._smooth(level, b, z, False)
                 return z
-            return self.coarse_lu.solve(b)
+            z[:] = self.coarse_lu.solve(b)
+            return z
         w, nbr, d = self.ops[level]
         agg = self.aggs[level]
-        z = np.zeros_like(b)
-        kernels.gs_sweep(w, nbr, d, b, z, True)
-        res = b - self.apply(z, level=level)
-        rc = np.empty(agg.n_coarse)
+        z[:] = 0.0
+        self._smooth(level, b, z, True)
+        res = self._work[level][2]
+        kernels.residual(w, nbr, d, b, z, res)
+        rc, zc, _ = self._work[level + 1]
         kernels.restrict(agg.agg, res, agg.n_coarse, rc)
-        kernels.prolong_add(agg.agg, self._cycle(level + 1, rc), z)
-        kernels.gs_sweep(w, nbr, d, b, z, False)
+        kernels.prolong_add(agg.agg, self._cycle(level + 1, rc, zc), z)
+        self._smooth(level, b, z, False)
         return z
 
-    def precondition(self, r: np.ndarray) -> np.ndarray:
-        return self._cycle(0, r)
+    def precondition(self, r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        return self._cycle(0, r, np.empty_like(r) if out is None else out)
 
     def residual(self, x: np.ndarray) -> np.ndarray:
-        return self.rhs - self.apply(x)
+        w, nbr, d = self.ops[0]
+        out = np.empty_like(x)
+        kernels.residual(w, nbr, d, self.rhs, x, out)
+        return out
 
     def solve(self, x0: np.ndarray | None, tol: float, maxiter: int,
               progress: Progress = NO_PROGRESS, restart: int = 30) -> tuple[np.ndarray, LinearSolveInfo]:
@@ -195,7 +310,7 @@ class PolicySystem:
         factor = 0.5
         stalled = 0
         while rnorm > tol and iterations < maxiter:
-            r2 = float(np.linalg.norm(res))
+            r2 = math.sqrt(kernels.norm2(res))
             # One restart cycle aimed at the max-norm target (the 2-norm bounds the max-norm from
             # above, so the aim starts loose and tightens 10x whenever the true max-norm is missed).
             target = min(0.5, factor * tol / max(rnorm, 1e-300)) * r2
@@ -212,7 +327,7 @@ class PolicySystem:
             if estimate <= target:
                 factor *= 0.1
             # A full cycle that does not lower the 2-norm by 1%, twice running, is stagnation.
-            stalled = stalled + 1 if float(np.linalg.norm(res)) > 0.99 * r2 else 0
+            stalled = stalled + 1 if math.sqrt(kernels.norm2(res)) > 0.99 * r2 else 0
             if stalled >= 2:
                 message = "GMRES stagnated (the residual's 2-norm fell by < 1% in two cycles)"
                 break
@@ -229,11 +344,12 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
     """One cycle of right-preconditioned GMRES for ``A dx = r0`` from ``dx = 0``.
 
     Right preconditioning makes the Givens estimate the true residual 2-norm of the unpreconditioned
-    system. Classical Gram-Schmidt runs as two matrix-vector products over the stored basis (BLAS),
-    repeated once when cancellation shows (Kahan-Parlett), which keeps the per-iteration overhead to
-    the memory traffic of the basis. Returns ``dx``, the iterations used and the final residual estimate.
+    system. Classical Gram-Schmidt runs as two passes over the stored basis (numba kernels with
+    fixed-order reductions, so results do not depend on the thread count, and no BLAS threads compete
+    with numba's), repeated once when cancellation shows (Kahan-Parlett). Returns ``dx``, the
+    iterations used and the final residual estimate.
     """
-    beta = float(np.linalg.norm(r0))
+    beta = math.sqrt(kernels.norm2(r0))
     if beta == 0.0:
         return np.zeros_like(r0), 0, 0.0
     H = np.zeros((steps + 1, steps))
@@ -241,22 +357,22 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
     sn = np.zeros(steps)
     g = np.zeros(steps + 1)
     g[0] = beta
-    basis[0] = r0 / beta
+    kernels.scale_into(r0, 1.0 / beta, basis[0])
+    z = np.empty_like(r0)
+    h = np.empty(steps + 1)
+    h2 = np.empty(steps + 1)
     k = 0
     estimate = beta
     while k < steps:
-        w = apply(precondition(basis[k]))
-        V = basis[: k + 1]
-        before = float(np.linalg.norm(w))
-        h = V @ w
-        w -= h @ V
-        hn = float(np.linalg.norm(w))
-        if hn < 0.7 * before:  # cancellation: orthogonalise once more ("twice is enough")
-            h2 = V @ w
-            w -= h2 @ V
-            h += h2
-            hn = float(np.linalg.norm(w))
-        H[: k + 1, k] = h
+        w = apply(precondition(basis[k], z), basis[k + 1])
+        before = math.sqrt(kernels.norm2(w))
+        kernels.basis_dots(basis, k + 1, w, h)
+        hn = math.sqrt(kernels.basis_subtract(basis, k + 1, h, w))
+        if hn < REORTH * before:  # cancellation: orthogonalise once more ("twice is enough")
+            kernels.basis_dots(basis, k + 1, w, h2)
+            hn = math.sqrt(kernels.basis_subtract(basis, k + 1, h2, w))
+            h[: k + 1] += h2[: k + 1]
+        H[: k + 1, k] = h[: k + 1]
         H[k + 1, k] = hn
         for i in range(k):  # apply the earlier rotations to the new column
             a, b = H[i, k], H[i + 1, k]
@@ -272,7 +388,9 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
         k += 1
         if estimate <= target or hn == 0.0:
             break
-        basis[k] = w / hn
+        kernels.scale_into(w, 1.0 / hn, w)
     y = np.linalg.solve(np.triu(H[:k, :k]) + np.diag(np.where(np.diag(H[:k, :k]) == 0, 1.0, 0.0)),
                         g[:k])
-    return precondition(y @ basis[:k]), k, estimate
+    combined = np.empty_like(r0)
+    kernels.basis_combine(basis, y, combined)
+    return precondition(combined), k, estimate
