@@ -35,6 +35,10 @@ class SolveOptions:
         Show a progress line on stderr.
     check_every : int
         Value iteration computes the error bound every this many sweeps.
+    rel_tol : float
+        HJB solvers also stop once the bound is at most ``rel_tol * max |V|``. The default 0 makes
+        ``tol`` the only criterion; the coarse-to-fine start uses a relative one, because its
+        coarse grids need only give a good first policy, not an accurate value.
     """
 
     tol: float = 1e-4
@@ -42,6 +46,7 @@ class SolveOptions:
     on_failure: str = "warn"
     progress: bool = False
     check_every: int = 25
+    rel_tol: float = 0.0
 
     def __post_init__(self) -> None:
         if not (isinstance(self.tol, (int, float)) and self.tol > 0 and math.isfinite(self.tol)):
@@ -52,6 +57,14 @@ class SolveOptions:
             raise ArgumentError(f"on_failure must be one of {ON_FAILURE}, got {self.on_failure!r}")
         if self.check_every < 1:
             raise ArgumentError("check_every must be >= 1")
+        if not (isinstance(self.rel_tol, (int, float)) and 0 <= self.rel_tol < 1):
+            raise ArgumentError(f"rel_tol must be a number in [0, 1), got {self.rel_tol!r}")
+
+    def limit(self, value: np.ndarray, free: np.ndarray) -> float:
+        """The error bound at which an HJB solve stops: ``max(tol, rel_tol * max |V|)``."""
+        if self.rel_tol == 0 or not free.any():
+            return self.tol
+        return max(self.tol, self.rel_tol * float(np.max(np.abs(value[free]))))
 
 
 def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost: float,

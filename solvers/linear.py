@@ -33,6 +33,13 @@ from . import kernels
 #: The coarsest level has at most this many cells and is factorised by sparse LU.
 COARSEST = 4_000
 REORTH = 0.1
+#: Smoothing sweeps before and after the coarse correction, on the finest level and on the others.
+#: Measured on the paper grid's Kolmogorov system: 1/1 sweeps need 29 GMRES iterations (0.95 s),
+#: 2/2 need 18 (0.60 s) and 2 fine / 3 coarse need 14 (0.46 s).
+FINE_SWEEPS = 2
+COARSE_SWEEPS = 3
+AIM0 = 0.5
+TIGHTEN = 0.1
 
 
 @dataclass
@@ -152,6 +159,15 @@ class Hierarchy:
             cells = agg.active
             if all(n <= 1 for n in shape):
                 break
+        self._basis: np.ndarray | None = None
+        self.line_axis = strongest_axis(chain)
+
+    def krylov_basis(self, rows: int, n: int) -> np.ndarray:
+        """A (rows, n) work array kept across the solves of one hierarchy: a fresh 100 MB array costs
+        page faults on first touch (measured 40-380 ms here), once per solve otherwise."""
+        if self._basis is None or self._basis.shape[0] < rows or self._basis.shape[1] != n:
+            self._basis = np.empty((rows, n))
+        return self._basis
 
 
 def _coarsen(agg: Aggregation, weights, nbr, diag, coarse_nbr):
@@ -202,9 +218,12 @@ class LineSmoother:
                               self.denom, self.blocks, forward)
 
 
-def strongest_axis(weights: np.ndarray) -> int:
-    """The axis whose stencil couplings (columns 2d and 2d+1) carry the largest total weight."""
-    per_column = weights.sum(axis=0)
+def strongest_axis(chain: MarkovChain) -> int:
+    """The axis whose jump rates (stencil columns 2d and 2d+1, summed over states and controls) are
+    largest: the direction the line smoother solves exactly."""
+    with np.errstate(divide="ignore"):
+        inv_dt = np.where(np.isfinite(chain.dt), 1.0 / chain.dt, 0.0)
+    per_column = np.einsum("nkj,nk->j", chain.prob, inv_dt)
     return int(np.argmax(per_column[0::2] + per_column[1::2]))
 
 
@@ -235,10 +254,11 @@ class PolicySystem:
             self.aggs, self.blocks = hierarchy.levels, hierarchy.blocks
             for agg, c_nbr in zip(self.aggs, hierarchy.neighbours[1:], strict=True):
                 self.ops.append(_coarsen(agg, *self.ops[-1], c_nbr))
+        self.hierarchy = hierarchy
         self.inv_diag = [1.0 / d for _, _, d in self.ops]
         self.lines: list[LineSmoother | None] = [None] * len(self.ops)
         if hierarchy is not None:
-            axis = strongest_axis(weights)
+            axis = hierarchy.line_axis
             for level, shape in enumerate(hierarchy.shapes):
                 if shape[axis] >= MIN_LINE:
                     w, nbr, d = self.ops[level]
@@ -277,13 +297,16 @@ class PolicySystem:
         w, nbr, d = self.ops[level]
         agg = self.aggs[level]
         z[:] = 0.0
-        self._smooth(level, b, z, True)
+        sweeps = FINE_SWEEPS if level == 0 else COARSE_SWEEPS
+        for _ in range(sweeps):
+            self._smooth(level, b, z, True)
         res = self._work[level][2]
         kernels.residual(w, nbr, d, b, z, res)
         rc, zc, _ = self._work[level + 1]
         kernels.restrict(agg.agg, res, agg.n_coarse, rc)
         kernels.prolong_add(agg.agg, self._cycle(level + 1, rc, zc), z)
-        self._smooth(level, b, z, False)
+        for _ in range(sweeps):
+            self._smooth(level, b, z, False)
         return z
 
     def precondition(self, r: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -302,12 +325,13 @@ class PolicySystem:
         start = time.perf_counter()
         n = self.rhs.shape[0]
         x = np.zeros(n) if x0 is None else np.where(self.free, x0, 0.0)
-        basis = np.empty((restart + 1, n))
+        basis = (np.empty((restart + 1, n)) if self.hierarchy is None
+                 else self.hierarchy.krylov_basis(restart + 1, n))
         iterations = 0
         res = self.residual(x)
         rnorm = float(np.abs(res).max())
         message = ""
-        factor = 0.5
+        factor = AIM0
         stalled = 0
         while rnorm > tol and iterations < maxiter:
             r2 = math.sqrt(kernels.norm2(res))
@@ -315,7 +339,7 @@ class PolicySystem:
             # above, so the aim starts loose and tightens 10x whenever the true max-norm is missed).
             target = min(0.5, factor * tol / max(rnorm, 1e-300)) * r2
             dx, used, estimate = gmres_cycle(self.apply, self.precondition, res, basis,
-                                             target, min(restart, maxiter - iterations))
+                                             target, min(restart, maxiter - iterations), 0.9 * tol)
             iterations += used
             if not np.all(np.isfinite(dx)):
                 message = "GMRES produced non-finite values; the policy may never reach the target"
@@ -325,7 +349,7 @@ class PolicySystem:
             rnorm = float(np.abs(res).max())
             progress.update(iterations, rnorm)
             if estimate <= target:
-                factor *= 0.1
+                factor *= TIGHTEN
             # A full cycle that does not lower the 2-norm by 1%, twice running, is stagnation.
             stalled = stalled + 1 if math.sqrt(kernels.norm2(res)) > 0.99 * r2 else 0
             if stalled >= 2:
@@ -340,19 +364,25 @@ class PolicySystem:
 
 
 def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: float,
-                steps: int) -> tuple[np.ndarray, int, float]:
+                steps: int, max_tol: float | None = None) -> tuple[np.ndarray, int, float]:
     """One cycle of right-preconditioned GMRES for ``A dx = r0`` from ``dx = 0``.
 
     Right preconditioning makes the Givens estimate the true residual 2-norm of the unpreconditioned
     system. Classical Gram-Schmidt runs as two passes over the stored basis (numba kernels with
     fixed-order reductions, so results do not depend on the thread count, and no BLAS threads compete
-    with numba's), repeated once when cancellation shows (Kahan-Parlett). Returns ``dx``, the
-    iterations used and the final residual estimate.
+    with numba's), repeated once on severe cancellation.
+
+    The cycle stops when the estimate reaches ``target``. With ``max_tol`` it then also forms the
+    residual vector ``V (beta e1 - H y)`` and goes on, with a tighter target, until that vector's
+    max-norm is at most ``max_tol``: the max-norm is what the caller's stopping rule tests, and
+    continuing keeps the Krylov space a restart would discard. Returns ``dx``, the iterations used
+    and the final residual estimate.
     """
     beta = math.sqrt(kernels.norm2(r0))
     if beta == 0.0:
         return np.zeros_like(r0), 0, 0.0
     H = np.zeros((steps + 1, steps))
+    raw = np.zeros((steps + 1, steps))  # H before the rotations, for the residual vector
     cs = np.zeros(steps)
     sn = np.zeros(steps)
     g = np.zeros(steps + 1)
@@ -368,12 +398,13 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
         before = math.sqrt(kernels.norm2(w))
         kernels.basis_dots(basis, k + 1, w, h)
         hn = math.sqrt(kernels.basis_subtract(basis, k + 1, h, w))
-        if hn < REORTH * before:  # cancellation: orthogonalise once more ("twice is enough")
+        if hn < REORTH * before:  # severe cancellation: orthogonalise once more
             kernels.basis_dots(basis, k + 1, w, h2)
             hn = math.sqrt(kernels.basis_subtract(basis, k + 1, h2, w))
             h[: k + 1] += h2[: k + 1]
         H[: k + 1, k] = h[: k + 1]
         H[k + 1, k] = hn
+        raw[: k + 2, k] = H[: k + 2, k]
         for i in range(k):  # apply the earlier rotations to the new column
             a, b = H[i, k], H[i + 1, k]
             H[i, k] = cs[i] * a + sn[i] * b
@@ -386,11 +417,28 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
         g[k] = cs[k] * g[k]
         estimate = abs(float(g[k + 1]))
         k += 1
-        if estimate <= target or hn == 0.0:
+        if hn == 0.0:
             break
         kernels.scale_into(w, 1.0 / hn, w)
-    y = np.linalg.solve(np.triu(H[:k, :k]) + np.diag(np.where(np.diag(H[:k, :k]) == 0, 1.0, 0.0)),
-                        g[:k])
+        if estimate <= target:
+            if max_tol is None:
+                break
+            y = _least_squares(H, g, k)
+            coeffs = -raw[: k + 1, :k] @ y
+            coeffs[0] += beta
+            res = np.empty_like(r0)
+            kernels.basis_combine(basis, coeffs, res)
+            worst = float(np.abs(res).max())
+            if worst <= max_tol:
+                break
+            target = estimate * max(max_tol / worst, 1e-3)
+    y = _least_squares(H, g, k)
     combined = np.empty_like(r0)
     kernels.basis_combine(basis, y, combined)
     return precondition(combined), k, estimate
+
+
+def _least_squares(H: np.ndarray, g: np.ndarray, k: int) -> np.ndarray:
+    """The GMRES coefficients from the rotated (upper-triangular) Hessenberg matrix."""
+    R = np.triu(H[:k, :k])
+    return np.linalg.solve(R + np.diag(np.where(np.diag(R) == 0, 1.0, 0.0)), g[:k])

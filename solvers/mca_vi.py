@@ -69,14 +69,15 @@ class ValueIteration(Solver):
             progress.update(sweeps, float(np.abs(rate).max()), f"bound {bound:.2e}")
             if not np.all(np.isfinite(V[free])):
                 break
-            if bound <= options.tol:
+            if bound <= options.limit(V, free):
                 break
         residual = float(np.abs(rate[free]).max()) if free.any() else 0.0
         progress.close(sweeps, residual, f"bound {bound:.2e}")
-        converged = bound <= options.tol
-        message = (f"error bound {bound:.3g} <= tol {options.tol:g} after {sweeps} sweeps"
+        limit = options.limit(V, free)
+        converged = bound <= limit
+        message = (f"error bound {bound:.3g} <= tol {limit:g} after {sweeps} sweeps"
                    if converged else
-                   f"error bound {bound:.3g} > tol {options.tol:g} after {sweeps} sweeps; raise "
+                   f"error bound {bound:.3g} > tol {limit:g} after {sweeps} sweeps; raise "
                    "max_iterations, loosen tol, or use method='mca-pi'")
         return finish(self.name, V, policy, sweeps, residual, time.perf_counter() - start,
                       converged, message, options, bound, chain=chain)
