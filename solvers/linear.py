@@ -9,10 +9,14 @@ Gauss-Seidel sweeps remove slowly and coarse-grid corrections remove at once.
 Coarse levels aggregate blocks of 2 cells per axis. The Galerkin operator ``Z^T A Z`` of block
 aggregates has the fine stencil's shape again (a jump along one axis leaves its block only to the
 neighbouring block along that axis), so every level is stored in the same (weights, neighbours,
-diagonal) form and uses the same numba kernels. The coarsest level is solved by sparse LU. One
-preconditioner application is a V-cycle with forward Gauss-Seidel before and backward after the
-coarse correction: a fixed linear map, as GMRES needs. The stopping rule checks the true residual in
-the max-norm, computed here, not the Krylov estimate.
+diagonal) form and uses the same numba kernels. Every level is a full grid (cells without free fine
+cells are identity rows), and the coarsest is solved by sparse LU.
+
+One preconditioner application is a V-cycle: forward line Gauss-Seidel sweeps along the most strongly
+coupled axis (the paper problem's heading diffusion), the coarse correction, then as many backward
+sweeps. It is a fixed linear map, as GMRES needs. Smoothing runs in parallel over slabs of planes in
+two colours, so results do not depend on the thread count. The stopping rule checks the true
+residual in the max-norm, computed here, not the Krylov estimate.
 """
 
 from __future__ import annotations
@@ -32,14 +36,16 @@ from . import kernels
 
 #: The coarsest level has at most this many cells and is factorised by sparse LU.
 COARSEST = 4_000
+#: Gram-Schmidt runs a second pass only when the new vector's norm fell below this fraction of its
+#: norm before orthogonalisation. Kahan's 1/sqrt(2) triggered on nearly every step here and cost a
+#: third of the solve (3.5 s vs 2.5 s before the line smoother) with the same iterations; GMRES
+#: tolerates the small loss of orthogonality because every cycle ends on the true residual.
 REORTH = 0.1
 #: Smoothing sweeps before and after the coarse correction, on the finest level and on the others.
 #: Measured on the paper grid's Kolmogorov system: 1/1 sweeps need 29 GMRES iterations (0.95 s),
 #: 2/2 need 18 (0.60 s) and 2 fine / 3 coarse need 14 (0.46 s).
 FINE_SWEEPS = 2
 COARSE_SWEEPS = 3
-AIM0 = 0.5
-TIGHTEN = 0.1
 
 
 @dataclass
@@ -331,7 +337,7 @@ class PolicySystem:
         res = self.residual(x)
         rnorm = float(np.abs(res).max())
         message = ""
-        factor = AIM0
+        factor = 0.5
         stalled = 0
         while rnorm > tol and iterations < maxiter:
             r2 = math.sqrt(kernels.norm2(res))
@@ -349,7 +355,7 @@ class PolicySystem:
             rnorm = float(np.abs(res).max())
             progress.update(iterations, rnorm)
             if estimate <= target:
-                factor *= TIGHTEN
+                factor *= 0.1
             # A full cycle that does not lower the 2-norm by 1%, twice running, is stagnation.
             stalled = stalled + 1 if math.sqrt(kernels.norm2(res)) > 0.99 * r2 else 0
             if stalled >= 2:

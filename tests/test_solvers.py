@@ -193,6 +193,11 @@ def assert_fast_matches_reference(problem, tol):
     u_vi = bk.solve(problem, policy=vi.policy, options=SolveOptions(tol=1e-8)).value
     u_pi = bk.solve(problem, policy=pi.policy, options=SolveOptions(tol=1e-8)).value
     assert np.abs(u_vi - u_pi).max() / u_vi.max() <= 1e-4
+    # the fast Kolmogorov solve at the file's tolerance against the tight one, and its own bound
+    fast = bk.solve(problem, policy=pi.policy, options=SolveOptions(tol=problem.settings.bk_tol))
+    assert fast.success
+    assert np.abs(fast.value - u_pi).max() <= fast.error_bound + 1e-8 * u_pi.max()
+    assert np.abs(fast.value - u_pi).max() / u_pi.max() <= 1e-4
 
 
 @pytest.mark.slow
