@@ -269,7 +269,9 @@ class PolicySystem:
                 if shape[axis] >= MIN_LINE:
                     w, nbr, d = self.ops[level]
                     self.lines[level] = LineSmoother(w, nbr, d, shape, axis, self.blocks[level])
-        self.coarse_lu = splu(_as_csc(*self.ops[-1])) if self.aggs else None
+        # the coarsest level is factorised; with a hierarchy but no coarse level (a small problem)
+        # that is the fine system itself, and the preconditioner is a direct solve
+        self.coarse_lu = splu(_as_csc(*self.ops[-1])) if hierarchy is not None else None
         # per level: right-hand side, solution and residual work arrays (level 0's first two are
         # the caller's)
         self._work = [tuple(np.empty(len(d)) for _ in range(3)) for _, _, d in self.ops]
