@@ -22,6 +22,7 @@ residual in the max-norm, computed here, not the Krylov estimate.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass
 
@@ -46,6 +47,39 @@ REORTH = 0.1
 #: 2/2 need 18 (0.60 s) and 2 fine / 3 coarse need 14 (0.46 s).
 FINE_SWEEPS = 2
 COARSE_SWEEPS = 3
+
+
+class KrylovWorkspace:
+    """One Krylov basis kept between solves in this process.
+
+    A fresh 100 MB array costs page faults on first touch: measured 0.15-0.2 s of a 0.7 s Kolmogorov
+    solve on the paper grid. Successive solves of the same size (policy iteration's evaluations, the
+    Kolmogorov solve after the HJB, a parameter sweep) reuse one basis instead. A solve takes the
+    basis and gives it back; a concurrent solve in another thread gets a fresh array. Call
+    :meth:`release` to return the memory.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._basis: np.ndarray | None = None
+
+    def take(self, rows: int, n: int) -> np.ndarray:
+        with self._lock:
+            basis, self._basis = self._basis, None
+        if basis is None or basis.shape[0] < rows or basis.shape[1] != n:
+            basis = np.empty((rows, n))
+        return basis
+
+    def give(self, basis: np.ndarray) -> None:
+        with self._lock:
+            self._basis = basis
+
+    def release(self) -> None:
+        with self._lock:
+            self._basis = None
+
+
+KRYLOV_WORKSPACE = KrylovWorkspace()
 
 
 @dataclass
@@ -165,15 +199,7 @@ class Hierarchy:
             cells = agg.active
             if all(n <= 1 for n in shape):
                 break
-        self._basis: np.ndarray | None = None
         self.line_axis = strongest_axis(chain)
-
-    def krylov_basis(self, rows: int, n: int) -> np.ndarray:
-        """A (rows, n) work array kept across the solves of one hierarchy: a fresh 100 MB array costs
-        page faults on first touch (measured 40-380 ms here), once per solve otherwise."""
-        if self._basis is None or self._basis.shape[0] < rows or self._basis.shape[1] != n:
-            self._basis = np.empty((rows, n))
-        return self._basis
 
 
 def _coarsen(agg: Aggregation, weights, nbr, diag, coarse_nbr):
@@ -333,8 +359,7 @@ class PolicySystem:
         start = time.perf_counter()
         n = self.rhs.shape[0]
         x = np.zeros(n) if x0 is None else np.where(self.free, x0, 0.0)
-        basis = (np.empty((restart + 1, n)) if self.hierarchy is None
-                 else self.hierarchy.krylov_basis(restart + 1, n))
+        basis = KRYLOV_WORKSPACE.take(restart + 1, n)
         iterations = 0
         res = self.residual(x)
         rnorm = float(np.abs(res).max())
@@ -363,6 +388,7 @@ class PolicySystem:
             if stalled >= 2:
                 message = "GMRES stagnated (the residual's 2-norm fell by < 1% in two cycles)"
                 break
+        KRYLOV_WORKSPACE.give(basis)
         converged = rnorm <= tol
         if not converged and not message:
             message = f"stopped after {iterations} Krylov iterations"
