@@ -285,6 +285,22 @@ def basis_dots(basis, k, w, out):
         out[i] = acc
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _square_sum(w, lo, hi):
+    acc = 0.0
+    for s in range(lo, hi):
+        acc += w[s] * w[s]
+    return acc
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ordered_sum(part):
+    total = 0.0
+    for c in range(part.shape[0]):
+        total += part[c]
+    return total
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def basis_subtract(basis, k, h, w):
     """``w -= h[:k] @ basis[:k]``; returns the new ``|w|^2``, deterministic."""
@@ -295,17 +311,11 @@ def basis_subtract(basis, k, h, w):
         lo = c * CHUNK
         hi = min(n, lo + CHUNK)
         for i in range(k):
-            hi_ = h[i]
+            coefficient = h[i]
             for s in range(lo, hi):
-                w[s] -= hi_ * basis[i, s]
-        acc = 0.0
-        for s in range(lo, hi):
-            acc += w[s] * w[s]
-        part[c] = acc
-    total = 0.0
-    for c in range(chunks):
-        total += part[c]
-    return total
+                w[s] -= coefficient * basis[i, s]
+        part[c] = _square_sum(w, lo, hi)
+    return _ordered_sum(part)
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -315,14 +325,8 @@ def norm2(w):
     chunks = (n + CHUNK - 1) // CHUNK
     part = np.zeros(chunks)
     for c in prange(chunks):
-        acc = 0.0
-        for s in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-            acc += w[s] * w[s]
-        part[c] = acc
-    total = 0.0
-    for c in range(chunks):
-        total += part[c]
-    return total
+        part[c] = _square_sum(w, c * CHUNK, min(n, (c + 1) * CHUNK))
+    return _ordered_sum(part)
 
 
 @njit(cache=True, parallel=True, nogil=True)

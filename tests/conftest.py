@@ -25,17 +25,9 @@ def problems_dir() -> Path:
 @pytest.fixture(scope="session")
 def small_intercept():
     """The paper's segment on a coarse grid (20 x 24 x 24): same physics, seconds to solve."""
-    from occtoolbox import problem_from_dict
-    from occtoolbox.problem_file import read_toml
-    from occtoolbox.problems import path
+    from reference_problems import coarse_intercept
 
-    data = read_toml(path("multi_vehicle_intercept.toml"))
-    data["axis"][0]["n"] = 20
-    data["axis"][1]["step"] = 15
-    data["axis"][2]["step"] = 15
-    data["target"]["phi"] = [-15, 15]
-    data["target"]["alpha"] = [-30, 30]
-    return problem_from_dict(data, "small_intercept")
+    return coarse_intercept(20, "small_intercept")
 
 
 @pytest.fixture(scope="session")

@@ -64,3 +64,19 @@ REFERENCES = [
     Reference("brownian-1d", brownian_exit(81), lambda c: brownian_exact(c[0]), 0.01),
     Reference("pure-drift", pure_drift(), lambda c: (3.0 - c[0]) / 0.8, 1e-9),
 ]
+
+
+def coarse_intercept(n_r: int, name: str, step: float = 15) -> SegmentProblem:
+    """The paper's segment on a coarse grid (``n_r`` ranges, ``step`` degrees in both angles), with
+    the target widened to two angle steps so that it still holds grid points."""
+    from occtoolbox import problem_from_dict
+    from occtoolbox.problem_file import read_toml
+    from occtoolbox.problems import path
+
+    data = read_toml(path("multi_vehicle_intercept.toml"))
+    data["axis"][0]["n"] = n_r
+    data["axis"][1]["step"] = step
+    data["axis"][2]["step"] = step
+    data["target"]["phi"] = [-step, step]
+    data["target"]["alpha"] = [-2 * step, 2 * step]
+    return problem_from_dict(data, name)

@@ -107,18 +107,12 @@ def test_gmres_matches_direct_solve(small_intercept_controller, small_intercept)
 def test_parallel_solve_is_deterministic():
     """The two-colour block smoothers and the chunked Gram-Schmidt reductions give bitwise-equal
     solutions at 1 and 2 threads, on a grid large enough (23,040 states) to use the parallel paths."""
-    from occtoolbox import get_solver, problem_from_dict
-    from occtoolbox.problem_file import read_toml
-    from occtoolbox.problems import path
+    from occtoolbox import get_solver
     from occtoolbox.solvers.common import SolveOptions
 
-    data = read_toml(path("multi_vehicle_intercept.toml"))
-    data["axis"][0]["n"] = 40
-    data["axis"][1]["step"] = 15
-    data["axis"][2]["step"] = 15
-    data["target"]["phi"] = [-15, 15]
-    data["target"]["alpha"] = [-30, 30]
-    problem = problem_from_dict(data, "parallel_check")
+    from reference_problems import coarse_intercept
+
+    problem = coarse_intercept(40, "parallel_check")
     chain = problem.chain
     hierarchy = Hierarchy(chain, chain.free_mask(hjb=True))
     assert hierarchy.blocks[0] is not None and kernels.CHUNK < chain.n_states
