@@ -259,6 +259,32 @@ def line_gs_sweep(weights, nbr, b, x, line_start, stride, length, col, lower, in
                             upper_c, sm_q, sm_corner[L], sm_denom[L], y)
 
 
+@njit(cache=True, nogil=True)
+def blocks_are_adjacent(block_of, nbr, n_blocks):
+    """True if every neighbour of every cell lies in the cell's block or a cyclically adjacent one."""
+    n, J = nbr.shape
+    for s in range(n):
+        b = block_of[s]
+        for j in range(J):
+            step = (block_of[nbr[s, j]] - b) % n_blocks
+            if step != 0 and step != 1 and step != n_blocks - 1:
+                return False
+    return True
+
+
+@njit(cache=True, nogil=True)
+def column_rates(prob, dt, out):
+    """``out[j] = sum over states and usable controls of prob[s, k, j] / dt[s, k]``."""
+    n, K, J = prob.shape
+    out[:] = 0.0
+    for s in range(n):
+        for k in range(K):
+            if dt[s, k] < INF:
+                inv = 1.0 / dt[s, k]
+                for j in range(J):
+                    out[j] += prob[s, k, j] * inv
+
+
 #: Chunk length of the deterministic reductions: partial sums per chunk, then summed in order, so the
 #: result does not depend on the thread count.
 CHUNK = 16_384

@@ -161,10 +161,7 @@ def smoother_blocks(first_index: np.ndarray, n_first: int, nbr: np.ndarray) -> n
     starts = np.searchsorted(first_index, edges, side="left").astype(np.int64)
     starts[-1] = n
     block_of = np.searchsorted(starts, np.arange(n), side="right") - 1
-    step = np.mod(block_of[nbr] - block_of[:, None], blocks)
-    if not np.all((step == 0) | (step == 1) | (step == blocks - 1)):
-        return None
-    return starts
+    return starts if kernels.blocks_are_adjacent(block_of, nbr, blocks) else None
 
 
 class Hierarchy:
@@ -253,9 +250,8 @@ class LineSmoother:
 def strongest_axis(chain: MarkovChain) -> int:
     """The axis whose jump rates (stencil columns 2d and 2d+1, summed over states and controls) are
     largest: the direction the line smoother solves exactly."""
-    with np.errstate(divide="ignore"):
-        inv_dt = np.where(np.isfinite(chain.dt), 1.0 / chain.dt, 0.0)
-    per_column = np.einsum("nkj,nk->j", chain.prob, inv_dt)
+    per_column = np.empty(chain.neighbours.shape[1])
+    kernels.column_rates(chain.prob, chain.dt, per_column)
     return int(np.argmax(per_column[0::2] + per_column[1::2]))
 
 
