@@ -2,9 +2,10 @@
 
     python benchmarks/scaling.py [--grids 50,100,200] [--json]
 
-For each grid: states, HJB and Kolmogorov seconds and iterations, and the growth factor against the
-previous grid (8x the states each). The reference Gauss-Seidel kernel is timed for a fixed number of
-sweeps on each grid in the same run, so ratios are measured side by side.
+For each grid: states, HJB and Kolmogorov seconds and iterations (policy updates, GMRES iterations),
+and the growth factor against the previous grid (8x the states each). The reference Gauss-Seidel
+kernel is timed for a fixed number of sweeps on each grid in the same run, so ratios are measured
+side by side.
 """
 
 from __future__ import annotations
@@ -66,12 +67,13 @@ def main() -> None:
         return
     m = result["machine"]
     print(f"machine {m['cores']} cores, {m['cpu']}")
-    print(f"{'grid':>14s} {'states':>10s} {'chain':>7s} {'HJB':>8s} {'BK':>8s} {'total':>8s} "
-          f"{'growth':>7s} {'GS sweep':>9s} {'peak RSS':>9s}")
+    print(f"{'grid':>14s} {'states':>10s} {'chain':>7s} {'HJB':>8s} {'(PI)':>5s} {'BK':>8s} {'(it)':>5s} "
+          f"{'total':>8s} {'growth':>7s} {'GS sweep':>9s} {'peak RSS':>9s}")
     for r in rows:
         g = "x".join(map(str, r["grid"]))
-        print(f"{g:>14s} {r['states']:>10,d} {r['chain_s']:>6.2f}s {r['hjb_s']:>7.2f}s {r['bk_s']:>7.2f}s "
-              f"{r['total_s']:>7.2f}s {r['growth'] or '-':>7} {r['reference_sweep_ms']:>7.1f}ms "
+        print(f"{g:>14s} {r['states']:>10,d} {r['chain_s']:>6.2f}s {r['hjb_s']:>7.2f}s "
+              f"{r['hjb_iterations']:>5d} {r['bk_s']:>7.2f}s {r['bk_iterations']:>5d} {r['total_s']:>7.2f}s "
+              f"{r['growth'] or '-':>7} {r['reference_sweep_ms']:>7.1f}ms "
               f"{r['peak_rss_mb']:>7.0f}MB")
 
 
