@@ -218,6 +218,21 @@ def test_bad_solver_arguments_are_refused():
         bk.solve(problem, policy=np.zeros(5, dtype=int))
     with pytest.raises(ArgumentError, match=r"in \[0, 3\)"):
         bk.solve(problem, policy=np.full(11, 7))
-    for bad in ({"tol": -1}, {"max_iterations": 0}, {"on_failure": "shout"}):
+    for bad in ({"tol": -1}, {"max_iterations": 0}, {"on_failure": "shout"}, {"rel_tol": 1.5}):
         with pytest.raises(ArgumentError):
             SolveOptions(**bad)
+
+
+def test_relative_tolerance_stops_at_a_fraction_of_max_value():
+    """rel_tol (used by the coarse-to-fine start) stops at max(tol, rel_tol * max V), and the bound
+    still holds against a tight solve."""
+    problem = brownian_exit(41)
+    tight = get_solver("mca-vi").solve(problem, options=TIGHT)
+    loose = SolveOptions(tol=1e-12, rel_tol=1e-2, max_iterations=10**6)
+    for method in ("mca-vi", "mca-pi"):
+        result = get_solver(method).solve(problem, options=loose)
+        assert result.success
+        assert result.error_bound <= 1e-2 * np.abs(result.value).max()
+        assert np.abs(result.value - tight.value).max() <= result.error_bound + tight.error_bound
+        if method == "mca-vi":  # stopped on the relative limit, far above tol
+            assert result.error_bound > 1e3 * loose.tol
