@@ -117,7 +117,6 @@ class Aggregation:
         active = np.zeros(n_coarse, dtype=bool)
         active[agg[agg >= 0]] = True
         cmulti = np.array(np.unravel_index(np.arange(n_coarse), coarse_shape)).reshape(ndim, -1)
-        lookup = np.arange(n_coarse)
         cn = np.empty((n_coarse, 2 * ndim), dtype=np.int64)
         for d, n_c in enumerate(coarse_shape):
             for col, step in ((2 * d, 1), (2 * d + 1, -1)):
@@ -125,11 +124,11 @@ class Aggregation:
                 k = cmulti[d] + step
                 if periodic[d]:
                     moved[d] = np.mod(k, n_c)
-                    cn[:, col] = lookup[np.ravel_multi_index(moved, coarse_shape)]
+                    cn[:, col] = np.ravel_multi_index(moved, coarse_shape)
                 else:
                     ok = (k >= 0) & (k < n_c)
                     moved[d] = np.clip(k, 0, n_c - 1)
-                    cn[:, col] = np.where(ok, lookup[np.ravel_multi_index(moved, coarse_shape)], -1)
+                    cn[:, col] = np.where(ok, np.ravel_multi_index(moved, coarse_shape), -1)
         self.agg = agg
         self.coarse_nbr = cn
         self.coarse_shape = coarse_shape
@@ -282,7 +281,6 @@ class PolicySystem:
             self.aggs, self.blocks = hierarchy.levels, hierarchy.blocks
             for agg, c_nbr in zip(self.aggs, hierarchy.neighbours[1:], strict=True):
                 self.ops.append(_coarsen(agg, *self.ops[-1], c_nbr))
-        self.hierarchy = hierarchy
         self.inv_diag = [1.0 / d for _, _, d in self.ops]
         self.lines: list[LineSmoother | None] = [None] * len(self.ops)
         if hierarchy is not None:
@@ -294,9 +292,10 @@ class PolicySystem:
         # the coarsest level is factorised; with a hierarchy but no coarse level (a small problem)
         # that is the fine system itself, and the preconditioner is a direct solve
         self.coarse_lu = splu(_as_csc(*self.ops[-1])) if hierarchy is not None else None
-        # per level: right-hand side, solution and residual work arrays (level 0's first two are
-        # the caller's)
-        self._work = [tuple(np.empty(len(d)) for _ in range(3)) for _, _, d in self.ops]
+        # per level: right-hand side, solution and residual work arrays; level 0's right-hand side
+        # and solution are the caller's
+        self._work = [(None, None, np.empty(n))] + [tuple(np.empty(len(d)) for _ in range(3))
+                                                      for _, _, d in self.ops[1:]]
 
     def apply(self, x: np.ndarray, out: np.ndarray | None = None, level: int = 0) -> np.ndarray:
         w, nbr, d = self.ops[level]
