@@ -5,6 +5,7 @@ controller and its backward Kolmogorov equation for the expected time to target,
 many such controllers with the Markov-inequality rule of Theorem 1.
 """
 
+from ._version import __version__
 from .chain import MarkovChain, build_chain
 from .dynamics import SDE, ControlSet
 from .errors import (
@@ -16,8 +17,11 @@ from .errors import (
     DynamicsError,
     OcctError,
     OutputExistsError,
+    OutputPathError,
     ProblemFileError,
+    ResourceError,
     SolverNotFoundError,
+    UnusableResultError,
 )
 from .grid import Axis, Grid
 from .intercept import Pose, Scenario, SimulationOptions, load_scenario, simulate
@@ -28,8 +32,6 @@ from .result import SolveResult
 from .segment import SegmentController, solve_segment
 from .sets import Box, HalfSpace
 from .supervisor import SwitchingSupervisor, conservative_switch_bound, switch_bound
-
-__version__ = "0.1.0"
 
 
 def __getattr__(name):
@@ -42,11 +44,47 @@ def __getattr__(name):
 
 
 __all__ = [
-    "SDE", "ArgumentError", "Axis", "Box", "ControlSet", "ControllerFileError", "ConvergenceError",
-    "ConvergenceWarning", "Costs", "DimensionError", "DynamicsError", "Grid", "HalfSpace",
-    "MarkovChain", "OcctError", "OutputExistsError", "Pose", "ProblemFileError", "Scenario",
-    "SegmentController", "SegmentProblem", "SimulationOptions", "SolveOptions", "SolveResult",
-    "Solver", "SolverNotFoundError", "SolverSettings", "SwitchingSupervisor", "available_solvers",
-    "build_chain", "conservative_switch_bound", "get_solver", "load_problem", "load_scenario",
-    "problem_from_dict", "register", "simulate", "solve_segment", "switch_bound",
+    "SDE",
+    "ArgumentError",
+    "Axis",
+    "Box",
+    "ControlSet",
+    "ControllerFileError",
+    "ConvergenceError",
+    "ConvergenceWarning",
+    "Costs",
+    "DimensionError",
+    "DynamicsError",
+    "Grid",
+    "HalfSpace",
+    "MarkovChain",
+    "OcctError",
+    "OutputExistsError",
+    "OutputPathError",
+    "Pose",
+    "ProblemFileError",
+    "ResourceError",
+    "Scenario",
+    "SegmentController",
+    "SegmentProblem",
+    "SimulationOptions",
+    "SolveOptions",
+    "SolveResult",
+    "Solver",
+    "SolverNotFoundError",
+    "SolverSettings",
+    "SwitchingSupervisor",
+    "UnusableResultError",
+    "__version__",
+    "available_solvers",
+    "build_chain",
+    "conservative_switch_bound",
+    "get_solver",
+    "load_problem",
+    "load_scenario",
+    "problem_from_dict",
+    "register",
+    "simulate",
+    "solve_segment",
+    "switch_bound",
 ]

@@ -1,10 +1,16 @@
-"""Keep stdout for the one JSON object: route native libraries' stdout banners to stderr."""
+"""Safe output: paths checked before work starts, atomic and create-exclusive writes, and stdout
+kept for the one JSON object."""
 
 from __future__ import annotations
 
 import contextlib
+import io
 import os
 import sys
+import tempfile
+from pathlib import Path
+
+from .errors import OutputExistsError, OutputPathError
 
 
 @contextlib.contextmanager
@@ -19,3 +25,111 @@ def stdout_to_stderr():
         sys.stdout.flush()
         os.dup2(saved, 1)
         os.close(saved)
+
+
+def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force") -> Path:
+    """Check, before any work, that ``path`` can be written as a file.
+
+    Raises
+    ------
+    OutputPathError
+        If the path is a folder, its folder does not exist, or the folder is not writable.
+    OutputExistsError
+        If the file exists and ``overwrite`` is false.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(f"{path} is a folder; give a file name inside it, such as "
+                              f"{path / 'controller.npz'}")
+    parent = path.parent
+    if not parent.is_dir():
+        raise OutputPathError(f"{path}: the folder {parent} does not exist; create it first or "
+                              "choose another path")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise OutputPathError(f"{path}: the folder {parent} is not writable; choose another path")
+    if path.exists() and not overwrite:
+        raise OutputExistsError(f"{path} exists; pass {hint} to overwrite it or choose another file")
+    return path
+
+
+def check_output_folder(path: str | Path, names, overwrite: bool) -> Path:
+    """Check, before any work, that the folder ``path`` can hold the files ``names``."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{path} exists and is not a folder; give a folder for the outputs")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise OutputPathError(f"{path}: {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK) and not path.exists():
+                raise OutputPathError(f"{path}: cannot create it inside {parent} (not writable)")
+            break
+    if path.is_dir():
+        if not os.access(path, os.W_OK | os.X_OK):
+            raise OutputPathError(f"{path} is not writable; choose another folder")
+        existing = [n for n in names if (path / n).exists()]
+        if existing and not overwrite:
+            raise OutputExistsError(f"{path} already holds {', '.join(existing)}; pass --force to "
+                                    "overwrite or --out to choose another folder")
+        folders = [n for n in names if (path / n).is_dir()]
+        if folders:
+            raise OutputPathError(f"{path / folders[0]} is a folder; move it away")
+    return path
+
+
+def write_atomic(path: str | Path, data: bytes, overwrite: bool = False) -> Path:
+    """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never part.
+
+    The bytes go to a uniquely named temporary file in the same folder, are flushed to disk
+    (fsync), and then take the final name. Without ``overwrite`` the final step is a hard link,
+    which fails if the name exists: of two racing writers exactly one wins and the other gets
+    :class:`OutputExistsError`. A user's own ``<name>.tmp`` is never touched.
+    """
+    path = check_output_file(path, overwrite)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        if overwrite:
+            os.replace(tmp, path)
+        else:
+            _link_exclusive(tmp, path)
+        _fsync_folder(path.parent)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+    return path
+
+
+def _link_exclusive(tmp: str, path: Path) -> None:
+    try:
+        os.link(tmp, path)
+    except FileExistsError:
+        raise OutputExistsError(f"{path} exists (another process wrote it first); pass --force to "
+                                "overwrite it or choose another file") from None
+    except OSError:  # a file system without hard links: claim the name exclusively, then replace
+        try:
+            os.close(os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644))
+        except FileExistsError:
+            raise OutputExistsError(f"{path} exists (another process wrote it first); pass --force "
+                                    "to overwrite it or choose another file") from None
+        os.replace(tmp, path)
+
+
+def _fsync_folder(folder: Path) -> None:
+    with contextlib.suppress(OSError):  # not every platform can open a folder
+        fd = os.open(folder, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Render a matplotlib figure to PNG bytes, then write them atomically (the caller has already
+    checked whether an existing file may be replaced)."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=getattr(fig, "_occt_dpi", 110))
+    return write_atomic(path, buffer.getvalue(), overwrite=True)

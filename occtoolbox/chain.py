@@ -159,6 +159,9 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
             prob[:, k, :] = np.where(moving[:, None], rates / total[:, None], 0.0)
         cost_dt[:, k] = np.where(moving, c * np.where(moving, dt[:, k], 0.0), np.inf)
 
+    if chain_cost_is_zero(cost_dt) and problem.costs.discount <= 0:
+        raise DynamicsError("the running cost is 0 at every state and control and there is no "
+                            "discount, so every policy costs 0; use running = 1 for minimum time")
     status = np.zeros(n, dtype=np.int8)
     status[problem.avoid_mask] = AVOID
     status[problem.target_mask] = TARGET
@@ -169,6 +172,11 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
     )
     check_consistency(chain, problem)
     return chain
+
+
+def chain_cost_is_zero(cost_dt: np.ndarray) -> bool:
+    finite = np.isfinite(cost_dt)
+    return bool(finite.any() and not np.any(cost_dt[finite] > 0))
 
 
 def _min_running_cost(problem: SegmentProblem, cost_dt: np.ndarray, dt: np.ndarray) -> float:

@@ -10,59 +10,67 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from . import __version__
-from .errors import ControllerFileError, OcctError, OutputExistsError
+from ._io import check_output_file, check_output_folder, write_atomic
+from ._version import __version__
+from .checks import MAX_SEED
+from .errors import OcctError, OutputPathError, UnusableResultError
+
+
+def strict_json(obj):
+    """``obj`` as plain JSON data: numpy scalars and arrays become numbers and lists, and every
+    non-finite number (NaN, +-inf) becomes ``null``, so that any JSON reader accepts the output."""
+    if isinstance(obj, dict):
+        return {str(k): strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):  # numpy scalars and arrays
+        return strict_json(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)
+
+
+def dumps(payload, **kwargs) -> str:
+    return json.dumps(strict_json(payload), allow_nan=False, **kwargs)
 
 
 def _emit(args, payload: dict, text: str) -> None:
-    if args.json:
-        print(json.dumps(payload, default=_json_default))
-    else:
-        print(text)
+    print(dumps(payload) if args.json else text)
 
 
-def _json_default(obj):
-    import numpy as np
-
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
-def _finite(x):
-    return None if x is None or (isinstance(x, float) and not math.isfinite(x)) else x
 
 
 # --------------------------------------------------------------------------- solve
 def cmd_solve(args) -> int:
     from .problem_file import load_problem
-    from .segment import solve_segment
+    from .segment import solve_segment, unusable_reasons
 
     problem = load_problem(args.problem)
     out = Path(args.out) if args.out else Path(args.problem).with_suffix(".npz")
-    if out.exists() and not args.force:
-        raise OutputExistsError(f"{out} exists; pass --force to overwrite it or --out to choose "
-                                "another file")
+    check_output_file(out, args.force)  # before the solve, not after it
     controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet)
-    for stage, res in (("HJB", hjb), ("Kolmogorov", bk)):
-        if not res.success:
-            print(f"warning: {stage} did not converge: {res.message}", file=sys.stderr)
+    reasons = unusable_reasons(controller, hjb, bk)
+    if reasons and not args.allow_unconverged:
+        raise UnusableResultError(f"{'; '.join(reasons)}. Nothing was written; pass "
+                                  "--allow-unconverged to save it anyway")
+    for reason in reasons:
+        print(f"warning: {reason} (saved because of --allow-unconverged)", file=sys.stderr)
     controller.save(out, overwrite=args.force)
     summary = controller.summary(p=0.05)
-    payload = {**summary, "file": str(out), "hjb_status": hjb.status, "bk_status": bk.status}
+    payload = {**summary, "file": str(out), "hjb_status": hjb.status, "bk_status": bk.status,
+               "usable": not reasons}
     text = "\n".join([
         f"problem      {problem.name} ({args.problem})",
         f"states       {summary['states']:,}",
         f"HJB          {hjb.method}: {hjb.iterations} iterations, residual {hjb.residual:.3g}, "
-        f"error bound {hjb.error_bound:.3g}, {hjb.seconds:.2f} s [{hjb.status}]",
+        f"error bound {_number(hjb.error_bound)}, {hjb.seconds:.2f} s [{hjb.status}]",
         f"Kolmogorov   {bk.method}: {bk.iterations} iterations, residual {bk.residual:.3g}, "
         f"{bk.seconds:.2f} s [{bk.status}]",
         f"U_max        {summary['U_max']:.4g}",
@@ -71,7 +79,11 @@ def cmd_solve(args) -> int:
         f"saved        {out}",
     ])
     _emit(args, payload, text)
-    return 0 if hjb.success and bk.success else 1
+    return 0 if not reasons else 1
+
+
+def _number(x) -> str:
+    return "n/a" if x is None else f"{x:.3g}"
 
 
 # --------------------------------------------------------------------------- query
@@ -93,28 +105,10 @@ def cmd_query(args) -> int:
 # --------------------------------------------------------------------------- simulate
 def _controller_for(problem_path: Path, quiet: bool):
     """Solve the segment problem or load it from the user cache keyed by its hash."""
+    from .cache import cached_controller
     from .problem_file import load_problem
-    from .segment import SegmentController, solve_segment
 
-    problem = load_problem(problem_path)
-    # keyed by the problem and the toolbox version: another version may solve differently
-    cache = cache_dir() / f"{problem.name}-{problem.hash[:16]}-v{__version__}.npz"
-    if cache.is_file():
-        try:
-            return SegmentController.load(cache, problem=problem), True, cache
-        except ControllerFileError as exc:
-            print(f"note: cached controller unusable ({exc}); solving again", file=sys.stderr)
-    controller, hjb, bk = solve_segment(problem, progress=not quiet)
-    if not (hjb.success and bk.success):
-        raise OcctError(f"solving {problem_path} did not converge: {hjb.message}; {bk.message}")
-    cache.parent.mkdir(parents=True, exist_ok=True)
-    controller.save(cache, overwrite=True)  # the cache is ours; a user's files are never touched
-    return controller, False, cache
-
-
-def cache_dir() -> Path:
-    base = os.environ.get("OCCTOOLBOX_CACHE") or os.environ.get("XDG_CACHE_HOME")
-    return Path(base) / "occtoolbox" if base else Path.home() / ".cache" / "occtoolbox"
+    return cached_controller(load_problem(problem_path), progress=not quiet)
 
 
 def _scenario_options(args, scenario):
@@ -169,11 +163,7 @@ def cmd_reproduce(args) -> int:
     from .problems import path as shipped
     from .supervisor import conservative_switch_bound
 
-    out = Path(args.out)
-    existing = [f for f in FIGURES if (out / f).exists()]
-    if existing and not args.force:
-        raise OutputExistsError(f"{out} already holds {', '.join(existing)}; pass --force to "
-                                "overwrite or --out to choose another folder")
+    out = check_output_folder(args.out, FIGURES, args.force)  # before any work
     start = time.perf_counter()
     scenario = load_scenario(args.scenario or shipped("five_vehicle_scenario.toml"))
     controller, cached, cache = _controller_for(scenario.problem, args.quiet)
@@ -194,9 +184,13 @@ def cmd_reproduce(args) -> int:
     pick = int(candidates[np.argmin(np.abs(sw.capture_time[candidates] - median))]) \
         if candidates.size else 0
     shown = simulate(controller, scenario, replace(options, record_run=pick))
+    shown.record["captured"] = bool(shown.captured[pick])
     summary = controller.summary(p=0.05)
     u_min, u_max = summary["U_min"], summary["U_max"]
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputPathError(f"cannot create the folder {out}: {exc.strerror}") from None
     figures.fig3_switch_bound(u_min, u_max, out / FIGURES[0])
     figures.fig4_trajectories(shown.record, out / FIGURES[1])
     figures.fig5_expected_times(shown.record, out / FIGURES[2])
@@ -214,7 +208,7 @@ def cmd_reproduce(args) -> int:
         "seconds": {"controller": round(t_solve, 2), "total": round(time.perf_counter() - start, 2)},
         "figures": [str(out / f) for f in FIGURES[:4]],
     }
-    (out / FIGURES[4]).write_text(json.dumps(results, indent=2, default=_json_default))
+    write_atomic(out / FIGURES[4], dumps(results, indent=2).encode(), overwrite=True)
     sw, ns = results["switching"], results["no_switching"]
     text = "\n".join([
         f"{'':22s}{'occtoolbox':>30s}   {'paper':>26s}",
@@ -242,8 +236,8 @@ def cmd_mintime(args) -> int:
     from .solvers.casadi_mintime import MinTimeOptions
 
     problem = load_problem(args.problem)
-    if args.plot and Path(args.plot).exists() and not args.force:
-        raise OutputExistsError(f"{args.plot} exists; pass --force to overwrite it")
+    if args.plot:
+        check_output_file(args.plot, args.force)
     x0 = problem.grid.parse_state(args.state)
     solver = get_solver("casadi-mintime", kind="mintime")
     result = solver.solve(problem, x0=x0, options=MinTimeOptions(intervals=args.intervals))
@@ -261,7 +255,7 @@ def cmd_mintime(args) -> int:
             from .figures import mintime_plot
 
             mintime_plot(problem, result, args.plot)
-    payload = {"T": _finite(float(result.value)), "status": result.status,
+    payload = {"T": float(result.value), "status": result.status,
                "converged_guesses": result.info["converged_guesses"], "message": result.message,
                "trajectory": trajectory}
     text = "\n".join([
@@ -279,8 +273,8 @@ def cmd_mintime(args) -> int:
 def cmd_validate(args) -> int:
     from . import validation
 
-    if args.plot and Path(args.plot).exists() and not args.force:
-        raise OutputExistsError(f"{args.plot} exists; pass --force to overwrite it")
+    if args.plot:
+        check_output_file(args.plot, args.force)
     report = validation.run(quick=args.quick)
     if args.plot and report.convergence:
         validation.plot_convergence(report, args.plot)
@@ -292,8 +286,34 @@ def cmd_validate(args) -> int:
 
 
 # --------------------------------------------------------------------------- parser
+def _bounded_int(minimum: int, maximum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not minimum <= value <= maximum:
+            raise argparse.ArgumentTypeError(f"{value} is outside [{minimum}, {maximum:,}]")
+        return value
+
+    parse.__name__ = "integer"
+    return parse
+
+
+RUNS = _bounded_int(1, 10**9)
+SEED = _bounded_int(0, MAX_SEED)
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors, like every other error of the command line."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="occtoolbox", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="occtoolbox", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"occtoolbox {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     def common(p):
@@ -306,6 +326,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="controller file to write (default: PROBLEM.npz)")
     p.add_argument("--method", help="HJB solver (default from the file: mca-pi)")
     p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--allow-unconverged", action="store_true",
+                   help="save the controller even if a solve did not converge or it is unusable")
     p.set_defaults(func=cmd_solve)
 
     p = common(sub.add_parser("query", help="V, U and u of a saved controller at a state"))
@@ -316,15 +338,15 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = common(sub.add_parser("simulate", help="Monte Carlo of a multi-vehicle scenario"))
     p.add_argument("scenario", help="scenario file (TOML)")
-    p.add_argument("--runs", type=int)
-    p.add_argument("--seed", type=int)
+    p.add_argument("--runs", type=RUNS)
+    p.add_argument("--seed", type=SEED)
     p.add_argument("--no-switching", action="store_true", help="keep the initial segment")
     p.set_defaults(func=cmd_simulate)
 
     p = common(sub.add_parser("reproduce", help="the paper's section 4 study: table and figures"))
     p.add_argument("--out", default="occtoolbox-reproduce", help="folder for figures and JSON")
-    p.add_argument("--runs", type=int, help="runs per mode (default 1000, from the scenario)")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--runs", type=RUNS, help="runs per mode (default 1000, from the scenario)")
+    p.add_argument("--seed", type=SEED)
     p.add_argument("--force", action="store_true", help="overwrite existing files in --out")
     p.add_argument("--scenario", help="another scenario file (default: the shipped five-vehicle one)")
     p.set_defaults(func=cmd_reproduce)
@@ -332,7 +354,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = common(sub.add_parser("mintime", help="deterministic minimum time with CasADi (sigma = 0)"))
     p.add_argument("problem", help="problem file (TOML)")
     p.add_argument("--state", required=True, help="initial state, e.g. r=100,phi=0,alpha=180")
-    p.add_argument("--intervals", type=int, default=80, help="multiple-shooting intervals")
+    p.add_argument("--intervals", type=_bounded_int(2, 100_000), default=80,
+                   help="multiple-shooting intervals")
     p.add_argument("--plot", help="PNG file for the state and control trajectories")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_mintime)
@@ -353,6 +376,10 @@ def main(argv=None) -> int:
     except OcctError as exc:
         print(f"occtoolbox {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # every write is atomic, so nothing is left half-written
+        print(f"\nocctoolbox {args.command}: interrupted; no output was written or changed "
+              "after the last complete file", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -8,13 +8,14 @@ and one control vector ``u`` of shape ``(m,)``, and returns an array broadcastab
 from __future__ import annotations
 
 import hashlib
-import itertools
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
 
 import numpy as np
 
+from .checks import integer, real, require_memory
 from .errors import ArgumentError, DimensionError
 from .expressions import Expression
 
@@ -29,7 +30,12 @@ class ControlSet:
     values: np.ndarray
 
     def __post_init__(self) -> None:
-        values = np.atleast_2d(np.asarray(self.values, dtype=float))
+        if isinstance(self.names, str) or not all(isinstance(n, str) for n in self.names):
+            raise ArgumentError(f"control names must be a tuple of strings, got {self.names!r}")
+        try:
+            values = np.atleast_2d(np.asarray(self.values, dtype=float))
+        except (TypeError, ValueError):
+            raise ArgumentError("control values must be an array of numbers, shape (K, m)") from None
         if values.shape[1] != len(self.names):
             raise DimensionError(
                 f"control values have {values.shape[1]} components but names are {self.names}"
@@ -43,15 +49,19 @@ class ControlSet:
     @classmethod
     def from_bounds(cls, bounds: Mapping[str, tuple[float, float, int]]) -> ControlSet:
         """Tensor grid of ``n`` evenly spaced values in ``[lo, hi]`` for each named component."""
-        axes = []
+        counts = []
         for name, (lo, hi, n) in bounds.items():
-            if int(n) != n or n < 1:
-                raise ArgumentError(f"control '{name}': n must be a positive integer, got {n}")
+            counts.append(integer(f"control '{name}': n", n, minimum=1))
+            lo, hi = real(f"control '{name}': lo", lo), real(f"control '{name}': hi", hi)
             if hi < lo:
                 raise ArgumentError(f"control '{name}': bounds inverted (lo={lo} > hi={hi})")
-            axes.append(np.linspace(lo, hi, int(n)) if n > 1 else np.array([0.5 * (lo + hi)]))
-        values = np.array(list(itertools.product(*axes)), dtype=float)
-        return cls(tuple(bounds), values)
+        total = math.prod(counts)
+        require_memory(f"a control set of {total:,} values", 8.0 * total * len(counts) * 4,
+                       "use fewer control values (n)")
+        axes = [np.linspace(float(lo), float(hi), int(n)) if n > 1 else np.array([0.5 * (lo + hi)])
+                for lo, hi, n in bounds.values()]
+        mesh = np.meshgrid(*axes, indexing="ij")
+        return cls(tuple(bounds), np.stack([m.ravel() for m in mesh], axis=1))
 
     @property
     def size(self) -> int:

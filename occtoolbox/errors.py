@@ -51,3 +51,16 @@ class ControllerFileError(OcctError, OSError):
 
 class OutputExistsError(OcctError, FileExistsError):
     """Refusing to overwrite a user's existing output without --force / overwrite=True."""
+
+
+class OutputPathError(OcctError, OSError):
+    """An output path cannot be written (missing folder, a folder where a file is wanted, ...)."""
+
+
+class ResourceError(OcctError, MemoryError):
+    """A computation would need more memory or time than is available; the message says how to
+    shrink it. Raised before anything is allocated."""
+
+
+class UnusableResultError(OcctError, RuntimeError):
+    """A solve finished but its result must not be used (not converged, target unreachable)."""

@@ -12,12 +12,20 @@ import ast
 import math
 import operator
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from .errors import ArgumentError
+
 FUNCTIONS = ("sin", "cos", "tan", "atan2", "sqrt", "exp", "log", "abs", "min", "max")
 CONSTANTS = {"pi": math.pi}
+#: Names a problem may not give to an axis, control or parameter: they would shadow a constant or a
+#: function of the language (an axis called ``pi`` would read as 3.14159 everywhere).
+RESERVED = frozenset(CONSTANTS) | frozenset(FUNCTIONS)
+#: Longest expression accepted, in characters (a guard against pathological input, far above any
+#: real drift).
+MAX_LENGTH = 20_000
 
 _BINARY = {
     ast.Add: operator.add,
@@ -30,7 +38,7 @@ _UNARY = {ast.USub: operator.neg, ast.UAdd: operator.pos}
 _ARITY = {"atan2": 2, "min": 2, "max": 2}
 
 
-class ExpressionError(ValueError):
+class ExpressionError(ArgumentError):
     """An expression is malformed or uses a name or construct outside the language."""
 
 
@@ -51,18 +59,30 @@ def _casadi_library() -> dict[str, Callable]:
     }
 
 
+# Postfix program instructions: (CONST, value), (NAME, name), (BINARY, op), (UNARY, op), (CALL, name).
+CONST, NAME, BINARY, UNARY, CALL = range(5)
+
+
 @dataclass(frozen=True)
 class Expression:
-    """A validated expression and the free names it uses."""
+    """A validated expression, the free names it uses, and its compiled postfix program.
+
+    Evaluation runs the program on an explicit stack, so a long sum needs no recursion, and numeric
+    evaluation is in float64 under ``errstate(all='ignore')``: ``1/0`` or ``10**10**10`` give inf
+    or NaN, which the callers report with the state where it happened, never a Python exception.
+    """
 
     source: str
-    tree: ast.Expression
+    tree: ast.Expression = field(repr=False, compare=False)
     names: frozenset[str]
+    program: tuple = field(default=(), repr=False, compare=False)
 
     def evaluate(self, env: Mapping[str, object], library: Mapping[str, Callable] | None = None):
         """Evaluate with ``env`` binding every free name (arrays, floats or CasADi symbols)."""
-        lib = _numpy_library() if library is None else library
-        return _walk(self.tree.body, env, lib)
+        if library is None:
+            with np.errstate(all="ignore"):
+                return _run(self.program, env, _numpy_library(), numeric=True)
+        return _run(self.program, env, library, numeric=False)
 
     def to_casadi(self, env: Mapping[str, object]):
         """Evaluate on CasADi symbols (requires casadi)."""
@@ -81,65 +101,131 @@ def parse(source: str, allowed: Iterable[str]) -> Expression:
         source = repr(float(source))
     if not isinstance(source, str):
         raise ExpressionError(f"expected an expression string or a number, got {type(source).__name__}")
+    if len(source) > MAX_LENGTH:
+        raise ExpressionError(f"expression of {len(source):,} characters is longer than the "
+                              f"{MAX_LENGTH:,} allowed; introduce parameters for repeated parts")
     try:
         tree = ast.parse(source.strip(), mode="eval")
     except SyntaxError as exc:
-        raise ExpressionError(f"bad syntax in {source!r}: {exc.msg}") from None
+        raise ExpressionError(f"bad syntax in {_short(source)}: {exc.msg}") from None
+    except (ValueError, RecursionError, MemoryError) as exc:  # null bytes, absurd nesting
+        raise ExpressionError(f"cannot parse {_short(source)}: {type(exc).__name__}: {exc}") from None
     allowed = frozenset(allowed)
     names: set[str] = set()
-    _check(tree.body, allowed, names, source)
-    return Expression(source, tree, frozenset(names))
+    pending = [tree.body]  # an explicit stack: no recursion limit on long expressions
+    while pending:
+        node = pending.pop()
+        _check(node, allowed, names, source)
+        if isinstance(node, ast.BinOp):
+            pending += [node.left, node.right]
+        elif isinstance(node, ast.UnaryOp):
+            pending.append(node.operand)
+        elif isinstance(node, ast.Call):
+            pending += node.args
+    return Expression(source, tree, frozenset(names), _compile(tree.body))
+
+
+def _short(source: str, limit: int = 80) -> str:
+    text = repr(source)
+    return text if len(text) <= limit else text[:limit] + "...'"
+
+
+def _unparse(node: ast.AST) -> str:
+    try:
+        text = ast.unparse(node)
+    except (RecursionError, ValueError):
+        return type(node).__name__
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _check(node: ast.AST, allowed: frozenset[str], names: set[str], source: str) -> None:
+    """Check one node of the tree (the caller visits its operands)."""
     if isinstance(node, ast.Constant):
         if isinstance(node.value, bool) or not isinstance(node.value, (int, float)):
-            raise ExpressionError(f"only numeric constants are allowed in {source!r}")
+            raise ExpressionError(f"only numeric constants are allowed in {_short(source)}")
     elif isinstance(node, ast.Name):
         if node.id in CONSTANTS:
             return
         if node.id not in allowed:
             raise ExpressionError(
-                f"unknown name '{node.id}' in {source!r}; allowed names are "
+                f"unknown name '{node.id}' in {_short(source)}; allowed names are "
                 f"{sorted(allowed | CONSTANTS.keys())}"
             )
         names.add(node.id)
     elif isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
-        _check(node.left, allowed, names, source)
-        _check(node.right, allowed, names, source)
+        return
     elif isinstance(node, ast.UnaryOp) and type(node.op) in _UNARY:
-        _check(node.operand, allowed, names, source)
+        return
     elif isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
-            called = ast.unparse(node.func)
             raise ExpressionError(
-                f"function '{called}' is not allowed in {source!r}; use one of {list(FUNCTIONS)}"
+                f"function '{_unparse(node.func)}' is not allowed in {_short(source)}; use one of "
+                f"{list(FUNCTIONS)}"
             )
         if node.keywords:
-            raise ExpressionError(f"keyword arguments are not allowed in {source!r}")
+            raise ExpressionError(f"keyword arguments are not allowed in {_short(source)}")
         arity = _ARITY.get(node.func.id, 1)
         if len(node.args) != arity:
             raise ExpressionError(
-                f"'{node.func.id}' takes {arity} argument(s), got {len(node.args)} in {source!r}"
+                f"'{node.func.id}' takes {arity} argument(s), got {len(node.args)} in {_short(source)}"
             )
-        for arg in node.args:
-            _check(arg, allowed, names, source)
     else:
         raise ExpressionError(
-            f"construct '{ast.unparse(node)}' is not allowed in {source!r}; use numbers, names, "
+            f"construct '{_unparse(node)}' is not allowed in {_short(source)}; use numbers, names, "
             f"+ - * / **, and {list(FUNCTIONS)}"
         )
 
 
-def _walk(node: ast.AST, env: Mapping[str, object], lib: Mapping[str, Callable]):
-    if isinstance(node, ast.Constant):
-        return float(node.value)
-    if isinstance(node, ast.Name):
-        return CONSTANTS[node.id] if node.id in CONSTANTS else env[node.id]
-    if isinstance(node, ast.BinOp):
-        return _BINARY[type(node.op)](_walk(node.left, env, lib), _walk(node.right, env, lib))
-    if isinstance(node, ast.UnaryOp):
-        return _UNARY[type(node.op)](_walk(node.operand, env, lib))
-    if isinstance(node, ast.Call):
-        return lib[node.func.id](*[_walk(a, env, lib) for a in node.args])
-    raise ExpressionError(f"unexpected node {ast.dump(node)}")  # unreachable after _check
+def _compile(root: ast.AST) -> tuple:
+    """Post-order program of a checked tree, built without recursion."""
+    program = []
+    stack: list[tuple[ast.AST, bool]] = [(root, False)]
+    while stack:
+        node, expanded = stack.pop()
+        if isinstance(node, ast.Constant):
+            program.append((CONST, float(node.value)))
+        elif isinstance(node, ast.Name):
+            program.append((NAME, node.id))
+        elif expanded:
+            if isinstance(node, ast.BinOp):
+                program.append((BINARY, _BINARY[type(node.op)]))
+            elif isinstance(node, ast.UnaryOp):
+                program.append((UNARY, _UNARY[type(node.op)]))
+            else:
+                program.append((CALL, node.func.id, len(node.args)))
+        else:
+            stack.append((node, True))
+            if isinstance(node, ast.BinOp):
+                children = [node.left, node.right]
+            elif isinstance(node, ast.UnaryOp):
+                children = [node.operand]
+            else:
+                children = list(node.args)
+            stack.extend((child, False) for child in reversed(children))
+    return tuple(program)
+
+
+def _run(program: tuple, env: Mapping[str, object], lib: Mapping[str, Callable], numeric: bool):
+    stack: list = []
+    push = stack.append
+    for instruction in program:
+        code = instruction[0]
+        if code == CONST:
+            push(np.float64(instruction[1]) if numeric else instruction[1])
+        elif code == NAME:
+            name = instruction[1]
+            value = CONSTANTS[name] if name in CONSTANTS else env[name]
+            if numeric and isinstance(value, (int, float)):
+                value = np.float64(value)  # float64 arithmetic overflows to inf, never raises
+            push(value)
+        elif code == BINARY:
+            right = stack.pop()
+            push(instruction[1](stack.pop(), right))
+        elif code == UNARY:
+            push(instruction[1](stack.pop()))
+        else:
+            arity = instruction[2]
+            args = stack[-arity:]
+            del stack[-arity:]
+            push(lib[instruction[1]](*args))
+    return stack[0]

@@ -10,6 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from ._io import save_figure
 from .intercept import SimulationResult, histogram_ci
 from .supervisor import conservative_switch_bound
 
@@ -49,10 +50,15 @@ def fig4_trajectories(record: dict, path: Path) -> Path:
                     xytext=(6, 6 + 12 * n), fontsize=8)
     ax.plot(pursuer[0, 0], pursuer[0, 1], "s", color="tab:blue")
     ax.set_aspect("equal")
-    ax.set_title(f"One realisation: capture at t = {t[-1]:g} (x: switches)")
+    ax.set_title(f"One realisation: {_ending(record)} (x: switches)")
     ax.legend(fontsize=8, loc="best")
     ax.grid(alpha=0.3)
     return _save(fig, path)
+
+
+def _ending(record: dict) -> str:
+    t = record["t"][-1]
+    return f"capture at t = {t:g}" if record.get("captured", True) else f"not captured by t = {t:g}"
 
 
 def fig5_expected_times(record: dict, path: Path) -> Path:
@@ -70,32 +76,37 @@ def fig5_expected_times(record: dict, path: Path) -> Path:
     a2.set_xlabel("t")
     a2.set_ylabel("expected time $U_i(t)$")
     a2.legend(fontsize=8, ncol=3)
-    a1.set_title(f"Active segment and expected times, capture at t = {t[-1]:g}")
+    a1.set_title(f"Active segment and expected times, {_ending(record)}")
     return _save(fig, path)
 
 
 def fig6_histogram(result: SimulationResult, path: Path) -> Path:
     counts = result.switch_histogram()
     n = int(result.captured.sum())
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.set_xlabel("number of switches")
+    ax.set_ylabel("empirical probability")
+    if n == 0:  # nothing to count: say so on the figure rather than fail
+        ax.text(0.5, 0.5, f"no run of {result.capture_time.size} was captured by t = "
+                f"{result.max_time:g}", ha="center", va="center", transform=ax.transAxes)
+        ax.set_title("Switch counts: no captured run")
+        return _save(fig, path)
     freq = counts / n
     lo, hi = histogram_ci(counts, n)
     k = np.arange(counts.size)
-    fig, ax = plt.subplots(figsize=(6, 3.5))
     ax.bar(k, freq, color="tab:blue", alpha=0.7)
     ax.errorbar(k, freq, yerr=[freq - lo, hi - freq], fmt="none", ecolor="black", capsize=3)
-    ax.set_xlabel("number of switches")
-    ax.set_ylabel("empirical probability")
     ax.set_xticks(k)
-    ax.set_title(f"Switch counts over {n} runs (95% Wilson CIs)")
+    ax.set_title(f"Switch counts over {n} captured runs (95% Wilson CIs)")
     return _save(fig, path)
 
 
 def _save(fig, path: Path) -> Path:
-    path = Path(path)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    try:
+        return save_figure(fig, path)
+    finally:
+        plt.close(fig)
 
 
 def mintime_plot(problem, result, path: Path) -> Path:

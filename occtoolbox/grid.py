@@ -2,14 +2,47 @@
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import ArgumentError, DimensionError
+from .checks import finite_points, integer, real
+from .errors import ArgumentError
+from .expressions import RESERVED
 
-ANGLE_UNITS = {"deg": math.pi / 180.0, "rad": 1.0}
+#: The closed list of axis units and their factor to internal units. Angles are radians inside the
+#: library; ``""`` is a plain number (a length, a speed), stored as given.
+UNITS = {"": 1.0, "rad": 1.0, "deg": math.pi / 180.0}
+ANGLE_UNITS = {k: v for k, v in UNITS.items() if k}
+_UNIT_ALIASES = {"degree": "deg", "degrees": "deg", "°": "deg", "radian": "rad", "radians": "rad",
+                 "none": "", "1": ""}
+
+
+def check_units(units, where: str) -> str:
+    """``units`` if it is in :data:`UNITS`, else an error that suggests the nearest one."""
+    if not isinstance(units, str):
+        raise ArgumentError(f"{where}: units must be a string, one of {sorted(UNITS)}")
+    if units in UNITS:
+        return units
+    guess = _UNIT_ALIASES.get(units.strip().lower())
+    if guess is None:
+        close = difflib.get_close_matches(units.strip().lower(), [u for u in UNITS if u], n=1)
+        guess = close[0] if close else None
+    hint = f"; did you mean {guess!r}?" if guess is not None else ""
+    raise ArgumentError(f"{where}: unknown units {units!r}; use one of {sorted(UNITS)} "
+                        f"(\"\" for plain numbers){hint}")
+
+
+def check_name(name, what: str) -> str:
+    """An identifier that shadows no constant or function of the expression language."""
+    if not isinstance(name, str) or not name.isidentifier():
+        raise ArgumentError(f"{what} name {name!r} must be an identifier (letters, digits, _)")
+    if name in RESERVED:
+        raise ArgumentError(f"{what} name {name!r} is reserved by the expression language "
+                            f"({sorted(RESERVED)}); rename it")
+    return name
 
 
 @dataclass(frozen=True)
@@ -38,17 +71,18 @@ class Axis:
     units: str = ""
 
     def __post_init__(self) -> None:
-        if not self.name.isidentifier():
-            raise ArgumentError(f"axis name {self.name!r} must be an identifier")
-        if not (math.isfinite(self.lo) and math.isfinite(self.hi)):
-            raise ArgumentError(f"axis '{self.name}': bounds must be finite")
+        check_name(self.name, "axis")
+        object.__setattr__(self, "lo", real(f"axis '{self.name}': lo", self.lo))
+        object.__setattr__(self, "hi", real(f"axis '{self.name}': hi", self.hi))
         if self.hi <= self.lo:
             raise ArgumentError(
                 f"axis '{self.name}': bounds are inverted or empty (lo={self.lo}, hi={self.hi}); "
                 "give lo < hi"
             )
-        if int(self.n) != self.n or self.n < 2:
-            raise ArgumentError(f"axis '{self.name}': n must be an integer >= 2, got {self.n}")
+        object.__setattr__(self, "n", integer(f"axis '{self.name}': n", self.n, minimum=2))
+        if not isinstance(self.periodic, bool):
+            raise ArgumentError(f"axis '{self.name}': periodic must be True or False")
+        check_units(self.units, f"axis '{self.name}'")
         if self.periodic and self.units in ANGLE_UNITS:
             span = self.hi - self.lo
             if abs(span - 2 * math.pi) > 1e-9 * 2 * math.pi:
@@ -70,7 +104,8 @@ class Axis:
         units: str = "",
     ) -> Axis:
         """Build an axis from bounds in ``units`` and either ``n`` or ``step``."""
-        scale = ANGLE_UNITS.get(units, 1.0)
+        scale = UNITS[check_units(units, f"axis '{name}'")]
+        lo, hi = real(f"axis '{name}': lo", lo), real(f"axis '{name}': hi", hi)
         if (n is None) == (step is None):
             raise ArgumentError(f"axis '{name}': give exactly one of n or step")
         if hi <= lo:
@@ -78,8 +113,7 @@ class Axis:
                 f"axis '{name}': bounds are inverted or empty (lo={lo}, hi={hi}); give lo < hi"
             )
         if step is not None:
-            if step <= 0:
-                raise ArgumentError(f"axis '{name}': step must be positive, got {step}")
+            step = real(f"axis '{name}': step", step, positive=True)
             cells = (hi - lo) / step
             if abs(cells - round(cells)) > 1e-9 * max(1.0, cells):
                 raise ArgumentError(
@@ -102,7 +136,7 @@ class Axis:
     @property
     def scale(self) -> float:
         """Factor from display units to internal units."""
-        return ANGLE_UNITS.get(self.units, 1.0)
+        return UNITS[self.units]
 
     def wrap(self, x: np.ndarray) -> np.ndarray:
         """Map coordinates of a periodic axis into ``[lo, hi)``; identity otherwise."""
@@ -126,9 +160,11 @@ class Grid:
     _names: tuple[str, ...] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        if not self.axes:
+        if not isinstance(self.axes, (tuple, list)) or not self.axes:
             raise ArgumentError("a grid needs at least one axis")
         object.__setattr__(self, "axes", tuple(self.axes))
+        if not all(isinstance(a, Axis) for a in self.axes):
+            raise ArgumentError("grid axes must be Axis objects")
         names = tuple(a.name for a in self.axes)
         if len(set(names)) != len(names):
             raise ArgumentError(f"axis names must be unique, got {names}")
@@ -148,7 +184,7 @@ class Grid:
 
     @property
     def size(self) -> int:
-        return int(np.prod(self.shape))
+        return math.prod(self.shape)  # exact: numpy's int64 product could overflow
 
     @property
     def steps(self) -> np.ndarray:
@@ -170,16 +206,11 @@ class Grid:
         return np.stack([m.ravel() for m in mesh])
 
     def as_points(self, x) -> np.ndarray:
-        """Validate a batch of states: returns shape ``(ndim, n)`` (a single state gives n = 1)."""
-        x = np.asarray(x, dtype=float)
-        if x.ndim == 1:
-            x = x[:, None]
-        if x.ndim != 2 or x.shape[0] != self.ndim:
-            raise DimensionError(
-                f"states must have shape ({self.ndim},) or ({self.ndim}, n) for axes {self.names}, "
-                f"got {x.shape}"
-            )
-        return x
+        """Validate a batch of states: returns shape ``(ndim, n)`` (a single state gives n = 1).
+
+        Raises DimensionError for a wrong shape and ArgumentError, naming the axis, for a NaN or
+        infinite component: a non-finite state has no nearest grid point."""
+        return finite_points(x, self.names)
 
     def nearest_index(self, x) -> np.ndarray:
         """Flat index of the nearest grid point; bounded axes are clipped, periodic ones wrap."""
@@ -219,25 +250,36 @@ class Grid:
 
     def parse_state(self, text_or_mapping) -> np.ndarray:
         """A state from ``"r=204,phi=0,alpha=0"`` or a mapping, in the axes' display units."""
+        example = ",".join(n + "=0" for n in self.names)
         if isinstance(text_or_mapping, str):
             items = {}
             for part in text_or_mapping.split(","):
                 if "=" not in part:
-                    raise ArgumentError(f"bad state component {part!r}; write name=value, e.g. "
-                                        f"{','.join(n + '=0' for n in self.names)}")
-                k, v = part.split("=", 1)
+                    raise ArgumentError(f"bad state component {part[:40]!r}; write name=value, e.g. "
+                                        f"{example}")
+                k, v = (t.strip() for t in part.split("=", 1))
+                if k in items:
+                    raise ArgumentError(f"state component {k[:40]!r} is given twice; e.g. {example}")
                 try:
-                    items[k.strip()] = float(v)
+                    items[k] = float(v)
                 except ValueError:
-                    raise ArgumentError(f"state component {k.strip()!r}: {v!r} is not a number") from None
-        else:
+                    raise ArgumentError(f"state component {k[:40]!r}: {v[:40]!r} is not a number") \
+                        from None
+        elif hasattr(text_or_mapping, "items"):
             items = dict(text_or_mapping)
+        else:
+            raise ArgumentError(f"a state is a string such as {example!r} or a mapping, got "
+                                f"{type(text_or_mapping).__name__}")
         missing = [n for n in self.names if n not in items]
-        extra = [k for k in items if k not in self.names]
+        extra = [str(k)[:40] for k in items if k not in self.names]
         if missing or extra:
             raise ArgumentError(f"state must name exactly the axes {list(self.names)}; "
                                 f"missing {missing}, unknown {extra}")
-        return np.array([items[a.name] * a.scale for a in self.axes])
+        values = []
+        for a in self.axes:
+            v = real(f"state component '{a.name}'", items[a.name])  # refuses nan, inf, 1e400
+            values.append(v * a.scale)
+        return np.array(values)
 
     def to_dict(self) -> list[dict]:
         return [a.to_dict() for a in self.axes]

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ArgumentError, ProblemFileError
+from .checks import boolean, choice, integer, probability, real, require_memory, seed
+from .errors import ArgumentError, ProblemFileError, ResourceError
 from .intercept_kernels import advance, observe
 from .problem_file import check_keys, number, read_toml
 from .progress import Progress
@@ -33,6 +34,17 @@ class Pose:
     y: float
     heading: float
 
+    def __post_init__(self) -> None:
+        for name in ("x", "y", "heading"):
+            object.__setattr__(self, name, real(f"pose {name}", getattr(self, name)))
+
+
+#: Longest simulation accepted, in time steps (max_time / dt).
+MAX_STEPS = 10_000_000
+#: Largest Monte Carlo accepted, in vehicle-steps (runs x vehicles x steps, an upper bound since
+#: captured runs stop): about an hour on 2 cores. Split bigger studies into several seeds.
+MAX_WORK = 1e11
+
 
 @dataclass(frozen=True)
 class SimulationOptions:
@@ -46,14 +58,22 @@ class SimulationOptions:
     record_run: int | None = 0
 
     def __post_init__(self) -> None:
-        if not (self.dt > 0 and math.isfinite(self.dt)):
-            raise ArgumentError(f"dt must be positive, got {self.dt!r}")
-        if int(self.runs) != self.runs or self.runs < 1:
-            raise ArgumentError(f"runs must be a positive integer, got {self.runs!r}")
-        if not self.max_time > 0:
-            raise ArgumentError(f"max_time must be positive, got {self.max_time!r}")
-        if self.lookup not in LOOKUPS:
-            raise ArgumentError(f"lookup must be one of {LOOKUPS}, got {self.lookup!r}")
+        object.__setattr__(self, "dt", real("dt", self.dt, positive=True))
+        object.__setattr__(self, "runs", integer("runs", self.runs, minimum=1, maximum=10**9))
+        object.__setattr__(self, "seed", seed("seed", self.seed))
+        object.__setattr__(self, "max_time", real("max_time", self.max_time, positive=True))
+        choice("lookup", self.lookup, LOOKUPS)
+        if self.record_run is not None:
+            object.__setattr__(self, "record_run", integer("record_run", self.record_run, minimum=0))
+        if self.steps > MAX_STEPS:
+            raise ResourceError(f"max_time / dt = {self.max_time:g} / {self.dt:g} = {self.steps:,} "
+                                f"steps, more than the {MAX_STEPS:,} allowed; raise dt or lower "
+                                "max_time")
+
+    @property
+    def steps(self) -> int:
+        """Time steps after the start: ``floor(max_time / dt)``."""
+        return int(math.floor(self.max_time / self.dt + 1e-9))
 
 
 @dataclass(frozen=True)
@@ -68,6 +88,17 @@ class Scenario:
     switching: bool = True
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     source: str | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.pursuer, Pose) or not all(isinstance(v, Pose) for v in self.vehicles):
+            raise ArgumentError("the pursuer and every vehicle must be Pose objects")
+        object.__setattr__(self, "vehicles", tuple(self.vehicles))
+        object.__setattr__(self, "p", probability("switching p", self.p))
+        if self.threshold is not None:
+            object.__setattr__(self, "threshold", real("threshold", self.threshold, positive=True))
+        boolean("switching", self.switching)
+        if not isinstance(self.simulation, SimulationOptions):
+            raise ArgumentError("simulation must be a SimulationOptions")
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -198,6 +229,16 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
     runs, dt = options.runs, options.dt
+    steps = options.steps
+    work = float(runs) * n_vehicles * (steps + 1)
+    if work > MAX_WORK:
+        raise ResourceError(
+            f"{runs:,} runs x {n_vehicles} vehicles x {steps + 1:,} steps = {work:.3g} vehicle-steps, "
+            f"more than the {MAX_WORK:.0e} allowed (about an hour); use fewer runs (several seeds), "
+            "a larger dt or a smaller max_time")
+    # positions, headings, lookups, noise and masks: about 8 arrays per (run, vehicle), 12 per run
+    require_memory(f"a Monte Carlo of {runs:,} runs x {n_vehicles} vehicles",
+                   8.0 * runs * (8 * n_vehicles + 12), "use fewer runs and combine several seeds")
     rng = np.random.default_rng(options.seed)
     px = np.full(runs, scenario.pursuer.x)
     py = np.full(runs, scenario.pursuer.y)
@@ -216,7 +257,6 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     capture = np.full(runs, np.nan)
     captured_by = np.full(runs, -1)
     running = np.ones(runs, dtype=bool)
-    steps = int(math.floor(options.max_time / dt + 1e-9))
     record = None
     rec = options.record_run
     if rec is not None and not 0 <= rec < runs:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from functools import cached_property
@@ -12,13 +11,37 @@ from types import MappingProxyType
 
 import numpy as np
 
+from .checks import format_bytes, integer, real, require_memory
 from .dynamics import SDE, ControlSet
 from .errors import ArgumentError
 from .expressions import Expression
-from .grid import Grid
+from .grid import Grid, check_name
 from .sets import Box, Region, union_contains
 
 GENERATORS = ("ito", "paper")
+
+
+def solve_bytes(n_states: int, ndim: int, n_controls: int) -> int:
+    """Estimated peak memory of building the chain and solving the HJB and Kolmogorov equations.
+
+    The chain stores ``(2 ndim + 2)`` float64 per state and control (probabilities, holding time,
+    cost); the neighbour table, the policy system and its multigrid copies about four tables of
+    ``2 ndim`` entries per state; the Krylov basis 31 vectors and the solvers' work arrays about a
+    dozen more; the build evaluates drift and diffusion (``2 ndim`` values) per state several times.
+    On the paper grid (518,400 states, 3 controls) this gives 0.45 GB against a measured peak of
+    0.53-0.57 GB with the interpreter and libraries.
+    """
+    per_state = n_controls * (2 * ndim + 2) * 8 + 4 * 2 * ndim * 8 + 43 * 8 + 6 * ndim * 8
+    return int(n_states) * per_state
+
+
+def check_resources(grid: Grid, n_controls: int) -> None:
+    """Refuse, before any allocation, a problem whose solve would not fit in memory."""
+    needed = solve_bytes(grid.size, grid.ndim, n_controls)
+    require_memory(
+        f"a grid of {grid.size:,} states x {n_controls:,} controls "
+        f"(chain {format_bytes(grid.size * n_controls * (2 * grid.ndim + 2) * 8)})", needed,
+        "use fewer grid points (n or a larger step) or fewer control values")
 
 
 @dataclass(frozen=True)
@@ -34,12 +57,10 @@ class Costs:
     discount: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.penalty) and self.penalty >= 0):
-            raise ArgumentError(f"penalty M must be finite and >= 0, got {self.penalty}")
-        if not (math.isfinite(self.discount) and self.discount >= 0):
-            raise ArgumentError(f"discount rate must be finite and >= 0, got {self.discount}")
-        if isinstance(self.running, (int, float)) and not self.running >= 0:
-            raise ArgumentError(f"running cost must be >= 0, got {self.running}")
+        object.__setattr__(self, "penalty", real("penalty M", self.penalty, nonnegative=True))
+        object.__setattr__(self, "discount", real("discount rate", self.discount, nonnegative=True))
+        if not (isinstance(self.running, Expression) or callable(self.running)):
+            object.__setattr__(self, "running", real("running cost", self.running, nonnegative=True))
 
     def running_values(self, sde: SDE, names, controls, x: np.ndarray, u: np.ndarray) -> np.ndarray:
         n = x.shape[1]
@@ -61,6 +82,18 @@ class Costs:
         return {"running": running, "penalty": self.penalty, "discount": self.discount}
 
 
+def _check_names(axes: tuple[str, ...], controls: tuple[str, ...], params: tuple[str, ...]) -> None:
+    """Axis, control and parameter names must be distinct and shadow nothing in the language."""
+    seen: dict[str, str] = {}
+    for kind, names in (("axis", axes), ("control", controls), ("parameter", params)):
+        for name in names:
+            check_name(name, kind)
+            if name in seen:
+                raise ArgumentError(f"{kind} name '{name}' is also a {seen[name]} name; every axis, "
+                                    "control and parameter needs its own name")
+            seen[name] = kind
+
+
 @dataclass(frozen=True)
 class SolverSettings:
     """Default solver choices and stopping rules stored with a problem (overridable per call).
@@ -76,10 +109,12 @@ class SolverSettings:
     max_iterations: int = 100_000
 
     def __post_init__(self) -> None:
-        if not (self.tol > 0 and self.bk_tol > 0):
-            raise ArgumentError("tolerances must be positive")
-        if self.max_iterations < 1:
-            raise ArgumentError("max_iterations must be >= 1")
+        real("tol", self.tol, positive=True)
+        real("bk_tol", self.bk_tol, positive=True)
+        integer("max_iterations", self.max_iterations, minimum=1)
+        for name in ("hjb_method", "bk_method"):
+            if not isinstance(getattr(self, name), str):
+                raise ArgumentError(f"{name} must be a solver name (a string)")
 
 
 @dataclass(frozen=True)
@@ -119,8 +154,16 @@ class SegmentProblem:
     definition: Mapping | None = None
 
     def __post_init__(self) -> None:
-        if self.generator not in GENERATORS:
+        for name, kind in (("grid", Grid), ("sde", SDE), ("controls", ControlSet), ("costs", Costs),
+                           ("settings", SolverSettings)):
+            if not isinstance(getattr(self, name), kind):
+                raise ArgumentError(f"{name} must be a {kind.__name__}, got "
+                                    f"{type(getattr(self, name)).__name__}")
+        if not isinstance(self.generator, str) or self.generator not in GENERATORS:
             raise ArgumentError(f"generator must be one of {GENERATORS}, got {self.generator!r}")
+        if not isinstance(self.name, str):
+            raise ArgumentError(f"name must be a string, got {self.name!r}")
+        _check_names(self.grid.names, self.controls.names, tuple(self.sde.params))
         object.__setattr__(self, "avoid", tuple(self.avoid))
         if self.definition is not None:
             object.__setattr__(self, "definition", MappingProxyType(dict(self.definition)))
@@ -133,6 +176,7 @@ class SegmentProblem:
 
     @cached_property
     def coordinates(self) -> np.ndarray:
+        check_resources(self.grid, self.controls.size)
         return self.grid.coordinates()
 
     @cached_property

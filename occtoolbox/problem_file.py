@@ -13,11 +13,14 @@ from pathlib import Path
 import numpy as np
 
 from .dynamics import SDE, ControlSet
-from .errors import ArgumentError, ProblemFileError
-from .expressions import ExpressionError, parse
-from .grid import ANGLE_UNITS, Axis, Grid
-from .problem import GENERATORS, Costs, SegmentProblem, SolverSettings
+from .errors import ArgumentError, OcctError, ProblemFileError
+from .expressions import RESERVED, ExpressionError, parse
+from .grid import Axis, Grid, check_name, check_units
+from .problem import GENERATORS, Costs, SegmentProblem, SolverSettings, check_resources
 from .sets import Box, HalfSpace
+
+#: Largest problem or scenario file read, in bytes: real files are a few KB.
+MAX_FILE_BYTES = 1_000_000
 
 TOP_KEYS = {
     "name", "description", "generator", "parameters", "axis", "control", "drift", "diffusion",
@@ -33,12 +36,27 @@ def read_toml(path: Path) -> dict:
     """Read a TOML file, turning I/O and syntax errors into one clear message."""
     path = Path(path)
     if not path.is_file():
-        raise ProblemFileError(path, None, "file not found; check the path")
+        raise ProblemFileError(path, None, "file not found (or not a regular file); check the path")
     try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ProblemFileError(path, None, f"file of {size:,} bytes is larger than the "
+                                   f"{MAX_FILE_BYTES:,} a problem file may have; is it the right file?")
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            raw = fh.read()
+    except OSError as exc:
+        raise ProblemFileError(path, None, f"cannot read the file: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ProblemFileError(path, None, f"not UTF-8 text (byte {exc.start}); TOML files must be "
+                               "UTF-8: save it as UTF-8 without a byte-order mark") from None
+    try:
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ProblemFileError(path, None, f"invalid TOML: {exc}") from None
+    except RecursionError:
+        raise ProblemFileError(path, None, "invalid TOML: nesting too deep") from None
 
 
 def check_keys(path, section: str, table: Mapping, allowed: set[str]) -> None:
@@ -80,15 +98,24 @@ def load_problem(path: str | Path) -> SegmentProblem:
 
 def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProblem:
     """Build a problem from the parsed contents of a problem file (``path`` is used in messages)."""
+    if not isinstance(data, Mapping):
+        raise ProblemFileError(path, None, "expected a table of keys (the contents of a TOML file)")
     check_keys(path, "", data, TOP_KEYS)
     generator = data.get("generator", "ito")
-    if generator not in GENERATORS:
+    if not isinstance(generator, str) or generator not in GENERATORS:
         raise ProblemFileError(path, "generator", f"must be one of {list(GENERATORS)}, got {generator!r}")
+    for key in ("name", "description"):
+        if key in data and not isinstance(data[key], str):
+            raise ProblemFileError(path, key, f"must be a string, got {data[key]!r}")
 
     params = _parameters(path, _section(path, data, "parameters", dict, required=False))
-    grid = _grid(path, _section(path, data, "axis", list))
+    grid = _grid(path, _section(path, data, "axis", list), params)
     controls = _controls(path, _section(path, data, "control", list), grid, params)
     names = set(grid.names) | set(controls.names) | set(params)
+    try:  # before anything proportional to the grid is allocated
+        check_resources(grid, controls.size)
+    except OcctError as exc:
+        raise ProblemFileError(path, "axis", str(exc)) from None
 
     drift_table = _section(path, data, "drift", dict)
     diffusion_table = _section(path, data, "diffusion", dict, required=False)
@@ -116,6 +143,9 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     except ArgumentError as exc:
         raise ProblemFileError(path, None, str(exc)) from None
     _check_diffusion(path, problem, diffusion_table)
+    if target is not None and (problem.target_mask | problem.avoid_mask).all():
+        raise ProblemFileError(path, "avoid", "the avoid set covers every grid state outside the "
+                               "target, so no state is left to control; shrink the [[avoid]] entries")
     if target is not None and not problem.target_mask.any():
         raise ProblemFileError(
             path, "target", "the target box contains no grid point; widen it or refine the grid"
@@ -126,21 +156,28 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
 def _parameters(path, table: Mapping) -> dict[str, float]:
     params: dict[str, float] = {}
     for key, value in table.items():
-        if not key.isidentifier():
-            raise ProblemFileError(path, f"parameters.{key}", "parameter names must be identifiers")
+        try:
+            check_name(key, "parameter")
+        except ArgumentError as exc:
+            raise ProblemFileError(path, f"parameters.{key}", str(exc)) from None
         if isinstance(value, str):
             try:
                 expr = parse(value, params)
             except ExpressionError as exc:
                 raise ProblemFileError(path, f"parameters.{key}", f"{exc}; a parameter may use "
                                        "earlier parameters and pi") from None
-            params[key] = float(expr.evaluate(params))
+            result = expr.evaluate(params)
+            if not (np.ndim(result) == 0 and math.isfinite(float(result))):
+                raise ProblemFileError(path, f"parameters.{key}", f"{value!r} evaluates to "
+                                       f"{float(result)}, not a finite number (overflow or division "
+                                       "by zero); fix the expression")
+            params[key] = float(result)
         else:
             params[key] = number(path, f"parameters.{key}", value)
     return params
 
 
-def _grid(path, entries: list) -> Grid:
+def _grid(path, entries: list, params: Mapping) -> Grid:
     axes = []
     for i, entry in enumerate(entries):
         key = f"axis[{i}]"
@@ -151,9 +188,19 @@ def _grid(path, entries: list) -> Grid:
             if required not in entry:
                 raise ProblemFileError(path, f"{key}.{required}", "missing; every axis needs name, lo, hi "
                                        "and one of n or step")
+        name = entry["name"]
+        try:
+            check_name(name, "axis")
+        except ArgumentError as exc:
+            raise ProblemFileError(path, f"{key}.name", str(exc)) from None
+        try:
+            check_units(entry.get("units", ""), f"axis '{name}'")
+        except ArgumentError as exc:
+            raise ProblemFileError(path, f"{key}.units", str(exc)) from None
+        if name in params:
+            raise ProblemFileError(path, f"{key}.name", f"axis '{name}' has the name of a parameter, "
+                                   "which it would shadow in every expression; rename one of them")
         units = entry.get("units", "")
-        if units and units not in ANGLE_UNITS and not isinstance(units, str):
-            raise ProblemFileError(path, f"{key}.units", "units must be a string")
         lo = number(path, f"{key}.lo", entry["lo"])
         hi = number(path, f"{key}.hi", entry["hi"])
         n = entry.get("n")
@@ -166,8 +213,8 @@ def _grid(path, entries: list) -> Grid:
         if not isinstance(periodic, bool):
             raise ProblemFileError(path, f"{key}.periodic", "must be true or false")
         try:
-            axes.append(Axis.from_units(str(entry["name"]), lo, hi, n=n, step=step,
-                                        periodic=periodic, units=units))
+            axes.append(Axis.from_units(name, lo, hi, n=n, step=step, periodic=periodic,
+                                        units=units))
         except ArgumentError as exc:
             raise ProblemFileError(path, f"{key} ({entry['name']})", str(exc)) from None
     if not axes:
@@ -188,10 +235,12 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         for required in ("name", "lo", "hi", "n"):
             if required not in entry:
                 raise ProblemFileError(path, f"{key}.{required}", "missing; a control needs name, lo, hi, n")
-        name = str(entry["name"])
-        if not name.isidentifier() or name in grid.names or name in params:
-            raise ProblemFileError(path, f"{key}.name", f"'{name}' must be an identifier distinct "
-                                   "from axis and parameter names")
+        name = entry["name"]
+        if not isinstance(name, str) or not name.isidentifier() or name in grid.names \
+                or name in params or name in RESERVED or name in bounds:
+            raise ProblemFileError(path, f"{key}.name", f"{name!r} must be an identifier distinct "
+                                   f"from axis, parameter and other control names and from "
+                                   f"{sorted(RESERVED)}")
         lo = number(path, f"{key}.lo", entry["lo"])
         hi = number(path, f"{key}.hi", entry["hi"])
         if hi < lo:
@@ -200,7 +249,10 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         bounds[name] = (lo, hi, n)
     if not bounds:
         raise ProblemFileError(path, "control", "at least one [[control]] is required")
-    return ControlSet.from_bounds(bounds)
+    try:
+        return ControlSet.from_bounds(bounds)
+    except OcctError as exc:
+        raise ProblemFileError(path, "control", str(exc)) from None
 
 
 def _field(path, section: str, table: Mapping, grid: Grid, names: set[str], *, required: bool):
@@ -280,6 +332,9 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
             raise ProblemFileError(path, "costs.running", "running cost must be >= 0")
     penalty = number(path, "costs.penalty", table.get("penalty", 1000.0))
     discount = number(path, "costs.discount", table.get("discount", 0.0))
+    if isinstance(running, float) and running == 0 and discount <= 0:
+        raise ProblemFileError(path, "costs.running", "a running cost of 0 with no discount makes "
+                               "every policy cost 0; use running = 1 for minimum time")
     try:
         return Costs(running, penalty, discount)
     except ArgumentError as exc:
@@ -289,10 +344,11 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
 def _settings(path, table: Mapping) -> SolverSettings:
     check_keys(path, "solver", table, SOLVER_KEYS)
     kwargs = {}
-    if "hjb" in table:
-        kwargs["hjb_method"] = str(table["hjb"])
-    if "bk" in table:
-        kwargs["bk_method"] = str(table["bk"])
+    for key, field_ in (("hjb", "hjb_method"), ("bk", "bk_method")):
+        if key in table:
+            if not isinstance(table[key], str):
+                raise ProblemFileError(path, f"solver.{key}", "must be a solver name (a string)")
+            kwargs[field_] = table[key]
     for key in ("tol", "bk_tol"):
         if key in table:
             kwargs[key] = number(path, f"solver.{key}", table[key], positive=True)

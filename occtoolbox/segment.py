@@ -12,8 +12,10 @@ from pathlib import Path
 
 import numpy as np
 
+from ._io import check_output_file, write_atomic
+from .checks import choice, require_memory
 from .dynamics import ControlSet
-from .errors import ArgumentError, ControllerFileError, OutputExistsError
+from .errors import ArgumentError, ControllerFileError, DimensionError, OcctError
 from .grid import Axis, Grid
 from .problem import SegmentProblem
 from .problem_file import problem_from_dict
@@ -22,14 +24,31 @@ from .result import SolveResult
 from .supervisor import conservative_switch_bound
 
 FORMAT = "occtoolbox-controller"
-FORMAT_VERSION = 1
+#: Version 2: one digest over the metadata (definition included) and the arrays.
+FORMAT_VERSION = 2
 LOOKUPS = ("nearest", "linear")
+#: The arrays of a controller file, their dtypes, and the members of its zip archive.
+ARRAYS = {"V": np.dtype("<f8"), "policy": np.dtype("<i4"), "U": np.dtype("<f8")}
+MEMBERS = frozenset(f"{k}.npy" for k in (*ARRAYS, "meta"))
+#: Largest metadata member (problem description and definition as JSON), bytes.
+MAX_META_BYTES = 4_000_000
+META_KEYS = {"format", "version", "problem_hash", "description", "definition", "source", "digest",
+             "stages"}
 
 
-def _digest(*arrays: np.ndarray) -> str:
+def _canonical(obj) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _digest(meta: Mapping, arrays: Mapping[str, np.ndarray]) -> str:
+    """SHA-256 over the metadata (all but the digest itself) and every array's dtype, shape and
+    bytes: any edit to a controller file, the embedded definition included, changes it."""
     h = hashlib.sha256()
-    for a in arrays:
-        h.update(np.ascontiguousarray(a).tobytes())
+    h.update(_canonical({k: v for k, v in meta.items() if k != "digest"}))
+    for name in ARRAYS:
+        a = np.ascontiguousarray(arrays[name])
+        h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
+        h.update(a.tobytes())
     return h.hexdigest()
 
 
@@ -59,16 +78,23 @@ class SegmentController:
     stages: Mapping = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        if not isinstance(self.grid, Grid) or not isinstance(self.controls, ControlSet):
+            raise ArgumentError("grid must be a Grid and controls a ControlSet")
         n = self.grid.size
         for name in ("value_grid", "policy_grid", "time_grid"):
-            arr = getattr(self, name)
-            if np.shape(arr) != (n,):
-                raise ArgumentError(f"{name} must have shape ({n},), got {np.shape(arr)}")
+            arr = np.asarray(getattr(self, name))
+            if arr.shape != (n,):
+                raise DimensionError(f"{name} must have shape ({n},), got {arr.shape}")
+            object.__setattr__(self, name, arr)
+        policy = self.policy_grid
+        if not np.issubdtype(policy.dtype, np.integer) or (
+                n and (policy.min() < 0 or policy.max() >= self.controls.size)):
+            # a negative index would silently wrap to the last control
+            raise ArgumentError(f"policy_grid must hold control indices in [0, {self.controls.size})")
 
     # ----------------------------------------------------------------- lookups
     def _lookup(self, values: np.ndarray, x, lookup: str) -> np.ndarray:
-        if lookup not in LOOKUPS:
-            raise ArgumentError(f"lookup must be one of {LOOKUPS}, got {lookup!r}")
+        choice("lookup", lookup, LOOKUPS)
         if lookup == "nearest":
             return values[self.grid.nearest_index(x)]
         return self.grid.interpolate(values, x)
@@ -116,33 +142,41 @@ class SegmentController:
 
     # ----------------------------------------------------------------- files
     def save(self, path: str | Path, overwrite: bool = False) -> Path:
-        """Write one ``.npz`` file that embeds the problem description and its hash."""
-        path = Path(path)
-        if path.exists() and not overwrite:
-            raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
-        policy = self.policy_grid.astype(np.int32)
+        """Write one ``.npz`` file that embeds the problem description, its definition and a digest.
+
+        The write is atomic (a unique temporary file, fsync, rename). Without ``overwrite`` an
+        existing file is never replaced, even by a concurrent writer: exactly one of two racing
+        saves wins and the other raises :class:`~occtoolbox.errors.OutputExistsError`.
+        """
+        path = check_output_file(path, overwrite, hint="overwrite=True (CLI: --force)")
+        arrays = {"V": np.asarray(self.value_grid, dtype="<f8"),
+                  "policy": np.asarray(self.policy_grid, dtype="<i4"),
+                  "U": np.asarray(self.time_grid, dtype="<f8")}
         meta = {
             "format": FORMAT,
             "version": FORMAT_VERSION,
             "problem_hash": self.problem_hash,
-            "description": self.description,
+            "description": _jsonable(self.description),
             "definition": None if self.problem is None or self.problem.definition is None
             else _jsonable(self.problem.definition),
             "source": None if self.problem is None else self.problem.source,
-            "arrays": _digest(self.value_grid, policy, self.time_grid),
-            "stages": {k: dict(v) for k, v in self.stages.items()},
+            "stages": _jsonable({k: dict(v) for k, v in self.stages.items()}),
         }
+        meta["digest"] = _digest(meta, arrays)
         buffer = io.BytesIO()
-        np.savez_compressed(buffer, V=self.value_grid, policy=policy, U=self.time_grid,
-                            meta=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8))
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_bytes(buffer.getvalue())
-        tmp.replace(path)
-        return path
+        np.savez_compressed(buffer, **arrays,
+                            meta=np.frombuffer(_canonical(meta), dtype=np.uint8))
+        return write_atomic(path, buffer.getvalue(), overwrite=overwrite)
 
     @classmethod
     def load(cls, path: str | Path, problem: SegmentProblem | None = None) -> SegmentController:
-        """Read a saved controller, refusing corrupt, tampered or stale files.
+        """Read a saved controller, refusing corrupt, tampered, oversized or stale files.
+
+        Everything is checked before it is used: the archive's members, the metadata's schema,
+        the array shapes against the described grid (from the zip headers, before decompressing),
+        one digest over metadata and arrays, the embedded definition against the problem hash, and
+        the policy indices against the control set. Every failure raises
+        :class:`~occtoolbox.errors.ControllerFileError`.
 
         Parameters
         ----------
@@ -153,34 +187,127 @@ class SegmentController:
         if not path.is_file():
             raise ControllerFileError(f"{path}: no such controller file")
         try:
-            with np.load(path, allow_pickle=False) as data:
-                arrays = {k: data[k] for k in ("V", "policy", "U", "meta")}
-            meta = json.loads(arrays["meta"].tobytes().decode())
-        except (zipfile.BadZipFile, OSError, ValueError, KeyError, EOFError, UnicodeDecodeError) as exc:
-            raise ControllerFileError(f"{path}: not a readable occtoolbox controller file ({exc}); "
-                                      "solve the problem again") from None
-        if meta.get("format") != FORMAT or meta.get("version") != FORMAT_VERSION:
-            raise ControllerFileError(f"{path}: unsupported controller format "
-                                      f"{meta.get('format')!r} v{meta.get('version')!r}; solve again")
-        description = meta["description"]
-        if _description_hash(description) != meta["problem_hash"]:
-            raise ControllerFileError(f"{path}: the embedded problem does not match its hash "
-                                      "(file was modified); solve the problem again")
-        if _digest(arrays["V"], arrays["policy"], arrays["U"]) != meta["arrays"]:
-            raise ControllerFileError(f"{path}: the stored arrays do not match their checksum "
-                                      "(file was modified or corrupted); solve the problem again")
-        if problem is not None and problem.hash != meta["problem_hash"]:
-            raise ControllerFileError(
-                f"{path}: stale controller: it was solved for a different problem "
-                f"(hash {meta['problem_hash'][:12]}, expected {problem.hash[:12]}); solve again"
-            )
-        grid = Grid(tuple(Axis(**a) for a in description["grid"]))
-        controls = ControlSet(tuple(description["controls"]["names"]),
-                              np.array(description["controls"]["values"], dtype=float))
-        if problem is None and meta.get("definition") is not None:
-            problem = problem_from_dict(meta["definition"], meta.get("source") or path)
-        return cls(grid, controls, arrays["V"], arrays["policy"].astype(np.int64), arrays["U"],
-                   meta["problem_hash"], description, problem, meta.get("stages", {}))
+            return _read_controller(cls, path, problem)
+        except ControllerFileError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile,
+                RecursionError, OverflowError, OcctError) as exc:
+            raise ControllerFileError(f"{path}: not a valid occtoolbox controller file "
+                                      f"({type(exc).__name__}: {str(exc)[:200]}); solve the problem "
+                                      "again") from None
+
+
+def _bad(path, why: str) -> ControllerFileError:
+    return ControllerFileError(f"{path}: {why}; solve the problem again to get a valid file")
+
+
+def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> SegmentController:
+    if not zipfile.is_zipfile(path):
+        raise _bad(path, "not an occtoolbox controller file (it is not a zip archive)")
+    with zipfile.ZipFile(path) as archive:
+        infos = {i.filename: i for i in archive.infolist()}
+        if set(infos) != MEMBERS:
+            raise _bad(path, f"unexpected archive members {sorted(infos)[:8]} (expected "
+                       f"{sorted(MEMBERS)})")
+        if infos["meta.npy"].file_size > MAX_META_BYTES:
+            raise _bad(path, f"metadata of {infos['meta.npy'].file_size:,} bytes is larger than "
+                       f"{MAX_META_BYTES:,}")
+        raw = _read_member(archive, "meta.npy", np.dtype("u1"), None, MAX_META_BYTES)
+        meta = json.loads(raw.tobytes().decode())
+        grid, controls = _check_meta(path, meta)
+        n = grid.size
+        require_memory(f"controller file {path} ({n:,} states)", 4 * 8 * n,
+                       "check that it is the right file")
+        arrays = {}
+        for name, dtype in ARRAYS.items():
+            member = f"{name}.npy"
+            # the uncompressed size, from the zip directory, before anything is inflated
+            if infos[member].file_size > n * dtype.itemsize + 4096:
+                raise _bad(path, f"array {name} holds {infos[member].file_size:,} bytes, more than "
+                           f"{n:,} states need")
+            arrays[name] = _read_member(archive, member, dtype, (n,), n * dtype.itemsize + 4096)
+    if _digest(meta, arrays) != meta["digest"]:
+        raise _bad(path, "its contents do not match their digest (the file was modified or "
+                   "corrupted)")
+    if _description_hash(meta["description"]) != meta["problem_hash"]:
+        raise _bad(path, "the embedded problem does not match its hash (the file was modified)")
+    if problem is not None and problem.hash != meta["problem_hash"]:
+        raise ControllerFileError(
+            f"{path}: stale controller: it was solved for a different problem "
+            f"(hash {meta['problem_hash'][:12]}, expected {problem.hash[:12]}); solve again"
+        )
+    policy = arrays["policy"].astype(np.int64)
+    if policy.size and (policy.min() < 0 or policy.max() >= controls.size):
+        raise _bad(path, f"policy indices outside [0, {controls.size})")
+    for name in ("V", "U"):
+        if not np.all(np.isfinite(arrays[name])):
+            raise _bad(path, f"array {name} holds NaN or infinite values")
+    if problem is None and meta["definition"] is not None:
+        try:
+            problem = problem_from_dict(meta["definition"], meta["source"] or path)
+        except OcctError as exc:
+            raise _bad(path, f"its embedded problem definition is invalid ({exc})") from None
+        if problem.hash != meta["problem_hash"]:
+            raise _bad(path, "its embedded problem definition does not match the problem it was "
+                       "solved for (the definition was edited)")
+    return cls(grid, controls, arrays["V"], policy, arrays["U"], meta["problem_hash"],
+               meta["description"], problem, meta["stages"])
+
+
+def _read_member(archive: zipfile.ZipFile, member: str, dtype: np.dtype, shape, limit: int):
+    """One ``.npy`` member: header checked against ``dtype`` and ``shape`` before the data is read,
+    and never more than ``limit`` bytes inflated."""
+    with archive.open(member) as fh:
+        version = np.lib.format.read_magic(fh)
+        readers = {(1, 0): np.lib.format.read_array_header_1_0,
+                   (2, 0): np.lib.format.read_array_header_2_0}
+        if version not in readers:
+            raise ValueError(f"unsupported .npy version {version} in {member}")
+        got_shape, fortran, got_dtype = readers[version](fh, max_header_size=10_000)
+        if got_dtype != dtype or fortran or len(got_shape) != 1 or \
+                (shape is not None and tuple(got_shape) != shape):
+            raise ValueError(f"{member} is {got_dtype}{tuple(got_shape)}, expected {dtype}"
+                             f"{shape if shape is not None else '(n,)'}")
+        count = int(got_shape[0])
+        if count * dtype.itemsize > limit:
+            raise ValueError(f"{member} is larger than {limit:,} bytes")
+        data = fh.read(count * dtype.itemsize)
+        if len(data) != count * dtype.itemsize:
+            raise ValueError(f"{member} is truncated")
+        return np.frombuffer(data, dtype=dtype).copy()
+
+
+def _check_meta(path, meta) -> tuple[Grid, ControlSet]:
+    """Schema of the metadata; returns the described grid and control set."""
+    if not isinstance(meta, dict):
+        raise _bad(path, "its metadata is not a JSON object")
+    if meta.get("format") != FORMAT:
+        raise _bad(path, f"unsupported format {str(meta.get('format'))[:40]!r}")
+    if meta.get("version") != FORMAT_VERSION:
+        raise _bad(path, f"controller format v{str(meta.get('version'))[:10]} is not the format "
+                   f"v{FORMAT_VERSION} this occtoolbox reads (saved by another version)")
+    if set(meta) != META_KEYS:
+        raise _bad(path, f"metadata keys {sorted(map(str, meta))[:10]} are not {sorted(META_KEYS)}")
+    for key, kinds in (("problem_hash", str), ("digest", str), ("description", dict),
+                       ("definition", (dict, type(None))), ("source", (str, type(None))),
+                       ("stages", dict)):
+        if not isinstance(meta[key], kinds):
+            raise _bad(path, f"metadata '{key}' has the wrong type ({type(meta[key]).__name__})")
+    description = meta["description"]
+    axes = description.get("grid")
+    controls = description.get("controls")
+    if not (isinstance(axes, list) and axes and all(isinstance(a, dict) for a in axes)
+            and isinstance(controls, dict)):
+        raise _bad(path, "its problem description has no valid grid or control set")
+    try:
+        grid = Grid(tuple(Axis(**a) for a in axes))
+        names, values = controls.get("names"), controls.get("values")
+        if not (isinstance(names, list) and isinstance(values, list)):
+            raise ArgumentError("control names and values must be lists")
+        control_set = ControlSet(tuple(names), np.array(values, dtype=float))
+    except (OcctError, TypeError, ValueError) as exc:
+        raise _bad(path, f"its problem description is invalid ({str(exc)[:200]})") from None
+    return grid, control_set
 
 
 def _jsonable(obj):
@@ -220,3 +347,32 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
         {"hjb": hjb_result.summary(), "bk": bk_result.summary()},
     )
     return controller, hjb_result, bk_result
+
+
+#: A controller is refused when fewer than this fraction of its free states can expect to avoid the
+#: avoid set (V below the penalty M).
+MIN_REACHING_FRACTION = 0.5
+
+
+def unusable_reasons(controller: SegmentController, hjb: SolveResult, bk: SolveResult) -> list[str]:
+    """Why a freshly solved controller must not be used or saved as if fine (empty if usable).
+
+    A solve that did not converge, non-finite values, or a controller whose cheapest course from
+    most states ends in the avoid set (V >= M) is unusable.
+    """
+    reasons = [f"the {stage} solve did not converge: {res.message}"
+               for stage, res in (("HJB", hjb), ("Kolmogorov", bk)) if not res.success]
+    for name, values in (("V", controller.value_grid), ("U", controller.time_grid)):
+        if not np.all(np.isfinite(values)):
+            reasons.append(f"{name} is NaN or infinite at {int((~np.isfinite(values)).sum()):,} states")
+    problem = controller.problem
+    if problem is not None and problem.avoid and problem.costs.penalty > 0:
+        free = ~(problem.target_mask | problem.avoid_mask)
+        if free.any():
+            reaching = float(np.mean(controller.value_grid[free] < problem.costs.penalty))
+            if reaching < MIN_REACHING_FRACTION:
+                reasons.append(
+                    f"only {100 * reaching:.1f}% of the free states expect to reach the target "
+                    f"before the avoid set (V < M = {problem.costs.penalty:g}); check the target, "
+                    "the avoid set and the controls")
+    return reasons

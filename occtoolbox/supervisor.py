@@ -12,25 +12,35 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .checks import boolean, probability, real
 from .errors import ArgumentError, DimensionError
 
 
 def switch_bound(u0: float, threshold: float, p: float) -> int:
-    """Theorem 1(b), eq. (9): ``s^b = 1 + ceil(ln(U_threshold / U(0)) / ln(1 - p))``."""
+    """Theorem 1(b), eq. (9): ``s^b = 1 + ceil(ln(U_threshold / U(0)) / ln(1 - p))``.
+
+    If ``U(0) <= threshold`` switching never starts and the bound is 0.
+    """
     _check_p(p)
-    if not (u0 > 0 and threshold > 0):
-        raise ArgumentError(f"U(0) and the threshold must be positive, got {u0}, {threshold}")
+    u0 = real("U(0)", u0, positive=True)
+    threshold = real("threshold", threshold, positive=True)
+    if u0 <= threshold:
+        return 0
     return 1 + math.ceil(math.log(threshold / u0) / math.log(1.0 - p))
 
 
 def conservative_switch_bound(u_min: float, u_max: float, p: float) -> int:
     """The conservative bound of Fig. 3, eq. (9) with U(0) = max U and threshold = min U > 0."""
+    u_min = real("u_min", u_min, positive=True)
+    u_max = real("u_max", u_max, positive=True)
+    if u_min > u_max:
+        raise ArgumentError(f"u_min = {u_min:g} exceeds u_max = {u_max:g}; the arguments are "
+                            "(u_min, u_max, p): did you swap them?")
     return switch_bound(u_max, u_min, p)
 
 
 def _check_p(p: float) -> None:
-    if not (isinstance(p, (int, float)) and 0.0 < p < 1.0):
-        raise ArgumentError(f"switching level p must lie in (0, 1), got {p!r}")
+    probability("switching level p", p)
 
 
 @dataclass
@@ -96,12 +106,9 @@ class SwitchingSupervisor:
     """
 
     def __init__(self, p: float = 0.05, threshold: float | None = None, enabled: bool = True):
-        _check_p(p)
-        if threshold is not None and not threshold > 0:
-            raise ArgumentError(f"threshold must be positive, got {threshold!r}")
-        self.p = float(p)
-        self.threshold = threshold
-        self.enabled = enabled
+        self.p = probability("switching level p", p)
+        self.threshold = None if threshold is None else real("threshold", threshold, positive=True)
+        self.enabled = boolean("enabled", enabled)
         self.active: np.ndarray | None = None
         self.reference: np.ndarray | None = None
         self.log: SwitchLog | None = None
@@ -109,7 +116,11 @@ class SwitchingSupervisor:
 
     @staticmethod
     def _check(u: np.ndarray, shape: tuple[int, int] | None) -> np.ndarray:
-        u = np.asarray(u, dtype=float)
+        try:
+            u = np.asarray(u, dtype=float)
+        except (TypeError, ValueError):
+            raise ArgumentError("expected times U must be an array of numbers, shape (runs, N)") \
+                from None
         if u.ndim == 1:
             u = u[None, :]
         if u.ndim != 2 or u.shape[1] == 0:
@@ -133,7 +144,13 @@ class SwitchingSupervisor:
         """Apply rule (8) at time ``t`` (after start) to runs where ``running`` is True."""
         if self.active is None:
             raise ArgumentError("call start() before update()")
+        t = real("t", t)
         u = self._check(u, (self.active.shape[0], self.n_controllers))
+        if running is not None:
+            running = np.asarray(running)
+            if running.shape != (u.shape[0],) or running.dtype != bool:
+                raise DimensionError(f"running must be a boolean mask of shape ({u.shape[0]},), got "
+                                     f"{running.dtype}{running.shape}")
         if not self.enabled:
             return self.active
         rows = np.arange(u.shape[0])
@@ -147,7 +164,7 @@ class SwitchingSupervisor:
         if self.threshold is not None:
             switch &= self.reference > self.threshold
         if running is not None:
-            switch &= np.asarray(running, dtype=bool)
+            switch &= running
         if switch.any():
             idx = np.flatnonzero(switch)
             self.log.record(t, idx, self.active[idx], j[idx], u_i[idx], self.reference[idx],

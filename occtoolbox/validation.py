@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._io import save_figure
 from .problem_file import problem_from_dict, read_toml
 from .problems import path as shipped
 from .registry import get_solver
@@ -366,8 +367,10 @@ def plot_convergence(report: Report, path) -> None:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        save_figure(fig, path)
+    finally:
+        plt.close(fig)
 
 
 def format_table(checks: list[Check]) -> str:

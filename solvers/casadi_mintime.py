@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from occtoolbox.checks import finite_points, integer, real
 from occtoolbox.errors import ArgumentError, DimensionError
 from occtoolbox.registry import Solver, register
 from occtoolbox.result import CONVERGED, FAILED, SolveResult
@@ -54,10 +55,13 @@ class MinTimeOptions:
     max_iter: int = 3000
 
     def __post_init__(self) -> None:
-        if self.intervals < 2 or self.rk_steps < 1:
-            raise ArgumentError("intervals must be >= 2 and rk_steps >= 1")
-        if not self.horizon > 0 or (self.t_guess is not None and not self.t_guess > 0):
-            raise ArgumentError("horizon and t_guess must be positive")
+        integer("intervals", self.intervals, minimum=2, maximum=100_000)
+        integer("rk_steps", self.rk_steps, minimum=1, maximum=1000)
+        real("horizon", self.horizon, positive=True)
+        if self.t_guess is not None:
+            real("t_guess", self.t_guess, positive=True)
+        real("tol", self.tol, positive=True)
+        integer("max_iter", self.max_iter, minimum=1)
 
 
 def _target_distance(problem, x: np.ndarray) -> np.ndarray:
@@ -132,10 +136,11 @@ class CasadiMinTime(Solver):
             raise ArgumentError(why)
         if x0 is None:
             raise ArgumentError("casadi-mintime needs the initial state x0")
-        x0 = np.asarray(x0, dtype=float).ravel()
         grid = problem.grid
+        x0 = np.asarray(x0, dtype=float).ravel()
         if x0.size != grid.ndim:
             raise DimensionError(f"x0 must have {grid.ndim} components {grid.names}, got {x0.size}")
+        x0 = finite_points(x0, grid.names)[:, 0]
         options = options or MinTimeOptions()
         start = time.perf_counter()
         n, m, N = grid.ndim, len(problem.controls.names), options.intervals

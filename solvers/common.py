@@ -9,6 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occtoolbox.chain import TARGET
+from occtoolbox.checks import boolean, choice, integer, real
 from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning
 from occtoolbox.result import CONVERGED, SolveResult
 
@@ -49,15 +50,12 @@ class SolveOptions:
     rel_tol: float = 0.0
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.tol, (int, float)) and self.tol > 0 and math.isfinite(self.tol)):
-            raise ArgumentError(f"tol must be a positive number, got {self.tol!r}")
-        if int(self.max_iterations) != self.max_iterations or self.max_iterations < 1:
-            raise ArgumentError(f"max_iterations must be a positive integer, got {self.max_iterations!r}")
-        if self.on_failure not in ON_FAILURE:
-            raise ArgumentError(f"on_failure must be one of {ON_FAILURE}, got {self.on_failure!r}")
-        if self.check_every < 1:
-            raise ArgumentError("check_every must be >= 1")
-        if not (isinstance(self.rel_tol, (int, float)) and 0 <= self.rel_tol < 1):
+        real("tol", self.tol, positive=True)
+        integer("max_iterations", self.max_iterations, minimum=1)
+        choice("on_failure", self.on_failure, ON_FAILURE)
+        boolean("progress", self.progress)
+        integer("check_every", self.check_every, minimum=1)
+        if not 0 <= real("rel_tol", self.rel_tol) < 1:
             raise ArgumentError(f"rel_tol must be a number in [0, 1), got {self.rel_tol!r}")
 
     def limit(self, value: np.ndarray, free: np.ndarray) -> float:

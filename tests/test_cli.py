@@ -120,9 +120,11 @@ def test_bad_command_arguments_give_one_line_errors(small_files, capsys, problem
                                                    monkeypatch):
     monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
     _, scenario = small_files
-    assert main(["simulate", str(scenario), "--runs", "0", "--quiet"]) == 2
+    with pytest.raises(SystemExit) as stop:
+        main(["simulate", str(scenario), "--runs", "0", "--quiet"])
+    assert stop.value.code == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "runs must be a positive integer" in err
+    assert len(err.splitlines()) == 1 and "--runs: 0 is outside [1," in err
     assert main(["mintime", str(problems_dir / "double_integrator_2d.toml"), "--state", "x=1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "missing ['v']" in err

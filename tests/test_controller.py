@@ -15,6 +15,7 @@ from occtoolbox import (
     OutputExistsError,
     SegmentController,
 )
+from occtoolbox.segment import _digest
 
 
 def test_nearest_and_linear_lookups(small_intercept_controller):
@@ -74,19 +75,39 @@ def test_tampered_arrays_are_refused(tmp_path, small_intercept_controller):
     def bump(a):
         a["U"][10] += 1.0
     _rewrite(f, bump)
-    with pytest.raises(ControllerFileError, match="checksum"):
+    with pytest.raises(ControllerFileError, match="do not match their digest"):
         SegmentController.load(f)
 
 
-def test_tampered_problem_is_refused(tmp_path, small_intercept_controller):
-    f = small_intercept_controller.save(tmp_path / "c.npz")
-
+def _edit_meta(change, redigest):
     def edit(a):
         meta = json.loads(a["meta"].tobytes())
-        meta["description"]["costs"]["penalty"] = 5.0
+        change(meta)
+        if redigest:  # a careful forger recomputes the digest; the hashes still disagree
+            meta["digest"] = _digest(meta, a)
         a["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    _rewrite(f, edit)
-    with pytest.raises(ControllerFileError, match="does not match its hash"):
+    return edit
+
+
+@pytest.mark.parametrize("redigest", [False, True])
+def test_tampered_problem_is_refused(tmp_path, small_intercept_controller, redigest):
+    f = small_intercept_controller.save(tmp_path / "c.npz")
+    _rewrite(f, _edit_meta(lambda m: m["description"]["costs"].update(penalty=5.0), redigest))
+    with pytest.raises(ControllerFileError,
+                       match="does not match its hash" if redigest else "digest"):
+        SegmentController.load(f)
+
+
+@pytest.mark.parametrize("redigest", [False, True])
+def test_edited_definition_is_refused(tmp_path, problems_dir, redigest):
+    """The review's case: a drift edited in the embedded definition changed simulate's answer."""
+    from occtoolbox import load_problem, solve_segment
+
+    controller, _, _ = solve_segment(load_problem(problems_dir / "brownian_exit_1d.toml"))
+    f = controller.save(tmp_path / "b.npz")
+    _rewrite(f, _edit_meta(lambda m: m["definition"]["drift"].update(x="mu + 2*u"), redigest))
+    with pytest.raises(ControllerFileError,
+                       match="definition does not match" if redigest else "digest"):
         SegmentController.load(f)
 
 
@@ -97,7 +118,7 @@ def test_stale_and_corrupt_files_are_refused(tmp_path, small_intercept_controlle
         SegmentController.load(f, problem=other)
     broken = tmp_path / "broken.npz"
     broken.write_bytes(f.read_bytes()[:200])
-    with pytest.raises(ControllerFileError, match="not a readable"):
+    with pytest.raises(ControllerFileError, match=r"not a zip archive|not a valid"):
         SegmentController.load(broken)
     with pytest.raises(ControllerFileError, match="no such"):
         SegmentController.load(tmp_path / "missing.npz")
