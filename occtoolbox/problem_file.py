@@ -249,7 +249,8 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         bounds[name] = (lo, hi, n)
     if not bounds:
         raise ProblemFileError(path, "control", "at least one [[control]] is required")
-    try:
+    try:  # the chain's size, before the control values are built
+        check_resources(grid, math.prod(n for _, _, n in bounds.values()))
         return ControlSet.from_bounds(bounds)
     except OcctError as exc:
         raise ProblemFileError(path, "control", str(exc)) from None
@@ -363,13 +364,14 @@ def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> None:
     x = problem.coordinates
     for u in problem.controls.values:
         _, sigma = problem.sde.evaluate(x, u)
-        bad = ~(sigma >= 0)
+        bad = ~(np.isfinite(sigma) & (sigma >= 0))
         if bad.any():
             d, s = np.argwhere(bad)[0]
             axis = problem.grid.names[d]
             state = ", ".join(f"{n}={v:.6g}" for n, v in zip(problem.grid.names, x[:, s], strict=True))
             raise ProblemFileError(
                 path, f"diffusion.{axis}",
-                f"diffusion is {sigma[d, s]:.6g} (negative or NaN) at {state}, u={u.tolist()}; "
+                f"diffusion is {sigma[d, s]:.6g} (negative, NaN or infinite) at {state}, "
+                f"u={u.tolist()}; "
                 "write the standard deviation sigma >= 0 (for example abs(...))",
             )

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
+from .checks import choice, real
 from .errors import ArgumentError
 from .grid import Grid
 
@@ -26,9 +26,14 @@ class Box:
     bounds: tuple[tuple[str, float, float], ...]
 
     def __post_init__(self) -> None:
-        for name, lo, hi in self.bounds:
-            if not (math.isfinite(lo) and math.isfinite(hi)):
-                raise ArgumentError(f"box bound on '{name}' must be finite")
+        if not isinstance(self.bounds, (tuple, list)) or not all(
+                isinstance(b, (tuple, list)) and len(b) == 3 and isinstance(b[0], str)
+                for b in self.bounds):
+            raise ArgumentError("box bounds must be (axis name, lo, hi) triples")
+        bounds = tuple((name, real(f"box lo on '{name}'", lo), real(f"box hi on '{name}'", hi))
+                       for name, lo, hi in self.bounds)
+        object.__setattr__(self, "bounds", bounds)
+        for name, lo, hi in bounds:
             if hi < lo:
                 raise ArgumentError(
                     f"box on '{name}' is empty (lo={lo:g} > hi={hi:g}); give lo <= hi"
@@ -67,10 +72,8 @@ class HalfSpace:
     value: float
 
     def __post_init__(self) -> None:
-        if self.side not in ("le", "ge"):
-            raise ArgumentError(f"half-space side must be 'le' or 'ge', got {self.side!r}")
-        if not math.isfinite(self.value):
-            raise ArgumentError(f"half-space value on '{self.axis}' must be finite")
+        choice("half-space side", self.side, ("le", "ge"))
+        object.__setattr__(self, "value", real(f"half-space value on '{self.axis}'", self.value))
 
     def contains(self, grid: Grid, x: np.ndarray) -> np.ndarray:
         x = grid.as_points(x)

@@ -18,23 +18,6 @@ def run_json(capsys, argv):
     return code, json.loads(out)  # exactly one JSON object on stdout
 
 
-@pytest.fixture()
-def small_files(tmp_path, problems_dir):
-    """A coarse copy of the paper problem and of the shipped scenario."""
-    text = (problems_dir / "multi_vehicle_intercept.toml").read_text()
-    text = text.replace("n = 100", "n = 20").replace("step = 5", "step = 15")
-    text = text.replace("phi = [-10, 10]", "phi = [-15, 15]").replace("alpha = [-20, 20]",
-                                                                       "alpha = [-30, 30]")
-    problem = tmp_path / "small.toml"
-    problem.write_text(text)
-    scen = (problems_dir / "five_vehicle_scenario.toml").read_text()
-    scen = scen.replace('problem = "multi_vehicle_intercept.toml"', 'problem = "small.toml"')
-    scen = scen.replace("runs = 1000", "runs = 60")
-    scenario = tmp_path / "scenario.toml"
-    scenario.write_text(scen)
-    return problem, scenario
-
-
 def test_solve_and_query_json(tmp_path, capsys, problems_dir):
     out = tmp_path / "b.npz"
     code, data = run_json(capsys, ["solve", str(problems_dir / "brownian_exit_1d.toml"), "--out",
