@@ -1,4 +1,4 @@
-"""Command line: ``occtoolbox solve | query | simulate | reproduce | mintime | validate``.
+"""Command line: ``occtoolbox solve | query | check | simulate | reproduce | mintime | validate``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
@@ -285,6 +285,43 @@ def cmd_validate(args) -> int:
     return 0 if report.passed else 1
 
 
+# --------------------------------------------------------------------------- check
+def cmd_check(args) -> int:
+    import numpy as np
+
+    from .closed_loop import closed_loop, plot, sample_states
+    from .segment import SegmentController
+
+    if args.plot:
+        check_output_file(args.plot, args.force)
+    controller = SegmentController.load(args.controller)
+    if controller.problem is None:
+        raise OcctError(f"{args.controller} carries no problem definition; solve it from a problem "
+                        "file to check it")
+    states = [controller.parse_state(s) for s in args.state or []]
+    if args.sample:
+        states += list(sample_states(controller, args.sample, args.seed).T)
+    if not states:
+        raise OcctError("give at least one --state or --sample N")
+    result = closed_loop(controller, np.stack(states, axis=1), runs=args.runs, dt=args.dt,
+                         lookup=args.lookup, seed=args.seed, max_time=args.max_time,
+                         edges=args.edges, avoid=args.avoid, progress=not args.quiet)
+    if args.plot:
+        plot(result, args.plot)
+    rows = [f"{'state':34s} {'U':>9s} {'MC mean':>9s} {'95% CI':>21s} {'bias':>8s} "
+            f"{'reached':>8s} {'avoided':>8s} {'timeout':>8s}"]
+    for s in result.states:
+        state = ",".join(f"{k}={v:.4g}" for k, v in s.state.items())
+        rows.append(f"{state[:34]:34s} {s.U:9.2f} {s.mc_mean:9.2f} [{s.ci95[0]:8.2f}, {s.ci95[1]:8.2f}]"
+                    f" {100 * s.bias:7.2f}% {s.reached:8.3f} {s.avoided:8.3f} {s.timeouts:8.3f}"
+                    f"{'' if s.within else '  *'}")
+    rows.append(f"{sum(s.within for s in result.states)} of {len(result.states)} states within "
+                f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup, "
+                f"{args.runs} runs per state, seed {result.seed}, {result.seconds:.1f} s")
+    _emit(args, result.to_dict(), "\n".join(rows))
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 def _bounded_int(minimum: int, maximum: int):
     def parse(text: str) -> int:
@@ -298,6 +335,16 @@ def _bounded_int(minimum: int, maximum: int):
 
     parse.__name__ = "integer"
     return parse
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{value} must be a positive finite number")
+    return value
 
 
 RUNS = _bounded_int(1, 10**9)
@@ -350,6 +397,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite existing files in --out")
     p.add_argument("--scenario", help="another scenario file (default: the shipped five-vehicle one)")
     p.set_defaults(func=cmd_reproduce)
+
+    p = common(sub.add_parser("check", help="closed-loop Monte Carlo of a controller against its U"))
+    p.add_argument("controller", help="controller file written by solve")
+    p.add_argument("--state", action="append", help="initial state in file units, e.g. "
+                   "r=100,phi=0,alpha=180 (repeat for more)")
+    p.add_argument("--sample", type=_bounded_int(1, 100_000), help="also N random grid states "
+                   "outside the target and avoid set")
+    p.add_argument("--runs", type=_bounded_int(2, 10**7), default=4000, help="paths per state")
+    p.add_argument("--dt", type=_positive_float, help="Euler-Maruyama step (default: a quarter of "
+                   "the median time to cross a cell)")
+    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--max-time", type=_positive_float, help="paths running then are timeouts "
+                   "(default 10 max U)")
+    p.add_argument("--edges", choices=("free", "reflect"), default="free",
+                   help="bounded axes: clipped for the lookup only, or reflecting like the chain")
+    p.add_argument("--avoid", choices=("pass", "stop"), default="pass",
+                   help="paths go on through the avoid set (as U assumes) or stop there")
+    p.add_argument("--plot", help="PNG of U against the Monte Carlo mean")
+    p.add_argument("--force", action="store_true", help="overwrite an existing plot")
+    p.set_defaults(func=cmd_check)
 
     p = common(sub.add_parser("mintime", help="deterministic minimum time with CasADi (sigma = 0)"))
     p.add_argument("problem", help="problem file (TOML)")

@@ -298,7 +298,8 @@ def _box(path, section: str, table: Mapping, grid: Grid) -> Box:
     for name, value in table.items():
         axis = _axis_of(path, f"{section}.{name}", name, grid)
         bounds.append((name, *_interval(path, f"{section}.{name}", value, axis)))
-    return Box(tuple(bounds))
+    # in grid order, so that the problem (and its hash) does not depend on the order of the keys
+    return Box(tuple(sorted(bounds, key=lambda b: grid.index(b[0]))))
 
 
 def _avoid(path, section: str, table, grid: Grid):

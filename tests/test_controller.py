@@ -133,3 +133,22 @@ def test_parse_state_in_file_units(small_intercept_controller):
         c.parse_state("r=100")
     with pytest.raises(ArgumentError, match="not a number"):
         c.parse_state("r=abc,phi=0,alpha=0")
+
+
+def test_embedded_definition_reloads_whatever_the_key_order(tmp_path, problems_dir):
+    """The stored definition is canonical JSON (sorted keys); the problem it gives must have the same
+    hash, so a saved paper controller loads without its problem file."""
+    from occtoolbox import load_problem, problem_from_dict
+
+    text = (problems_dir / "multi_vehicle_intercept.toml").read_text()
+    shuffled = text.replace("r = [5, 15]\nphi = [-10, 10]\nalpha = [-20, 20]",
+                            "alpha = [-20, 20]\nr = [5, 15]\nphi = [-10, 10]")
+    assert shuffled != text
+    f = tmp_path / "p.toml"
+    f.write_text(shuffled)
+    a, b = load_problem(problems_dir / "multi_vehicle_intercept.toml"), load_problem(f)
+    assert a.hash == b.hash
+    from occtoolbox.segment import _jsonable
+
+    canonical = json.loads(json.dumps(_jsonable(b.definition), sort_keys=True))
+    assert problem_from_dict(canonical).hash == a.hash

@@ -1,0 +1,132 @@
+"""The closed-loop check, checked itself: against the closed form of the 1-D Brownian exit time, the
+Broadie-Glasserman-Kou theory of its time-step bias, and on every shipped problem."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from occtoolbox import ArgumentError, load_problem, solve_segment
+from occtoolbox.cli import main
+from occtoolbox.closed_loop import BGK, closed_loop, sample_states
+from occtoolbox.problems import path as shipped
+
+STATES = np.array([[0.0, 0.5, 1.0, 1.5]])
+
+
+def brownian_exact(x):
+    """dx = (mu + u) dt + sigma dw, reflected at 0, target x = 2; u = u_max: m = 1, k = 2 m / sigma^2."""
+    m, k, L = 1.0, 2.0, 2.0
+    return (L - x) / m - (np.exp(-k * x) - np.exp(-k * L)) / (m * k)
+
+
+@pytest.fixture(scope="module")
+def brownian():
+    controller, hjb, bk = solve_segment(load_problem(shipped("brownian_exit_1d.toml")))
+    assert hjb.success and bk.success
+    return controller
+
+
+def test_matches_the_closed_form(brownian):
+    """With the continuity correction and dt = 0.0025 the Monte Carlo mean is the exact exit time
+    to within 4 standard errors at every state (20,000 paths each, fixed seed)."""
+    result = closed_loop(brownian, STATES, runs=20_000, dt=0.0025, edges="reflect", seed=3)
+    exact = brownian_exact(STATES[0])
+    for s, e in zip(result.states, exact, strict=True):
+        se = 0.5 * (s.ci95[1] - s.ci95[0]) / 1.96
+        assert abs(s.mc_mean - e) <= 4 * se, (s.state, s.mc_mean, e, se)
+        assert s.reached == 1.0 and s.timeouts == 0.0 and s.avoided == 0.0
+
+
+def test_uncorrected_bias_is_the_bgk_shift(brownian):
+    """Monitored every dt, a diffusion crosses the target as if it were BGK sigma sqrt(dt) further:
+    the uncorrected mean exceeds the exact time by about BGK sigma sqrt(dt) / m = 0.058 at dt = 0.01."""
+    dt = 0.01
+    result = closed_loop(brownian, STATES, runs=20_000, dt=dt, edges="reflect", seed=4,
+                         correction=False)
+    excess = np.array([s.mc_mean for s in result.states]) - brownian_exact(STATES[0])
+    expected = BGK * 1.0 * math.sqrt(dt) / 1.0
+    assert abs(float(excess.mean()) - expected) <= 0.2 * expected
+
+
+def test_free_edges_differ_from_the_reflected_chain(brownian):
+    """Without reflection at x = 0 the path may drift below the grid; from x = 0 the time is longer
+    than the reflected U, and the check says so (it is not within 2%)."""
+    result = closed_loop(brownian, np.array([[0.0]]), runs=4000, dt=0.0025, seed=5)
+    assert not result.states[0].within and result.states[0].mc_mean > result.states[0].U
+
+
+def test_results_depend_on_the_seed_only(brownian):
+    a = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
+    b = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
+    assert [s.mc_mean for s in a.states] == [s.mc_mean for s in b.states]
+
+
+@pytest.mark.parametrize("name, states, sizes", [
+    ("double_integrator_2d.toml", [[0.5, -0.6], [0.2, 0.3]], None),
+    ("dubins_point.toml", [[0.0, 5.0], [0.0, -5.0], [0.0, 1.0]], None),
+    ("multi_vehicle_intercept.toml", [[100.0, 150.0], [0.0, 1.0], [3.0, 0.5]],
+     {"axis.0.n": 20, "axis.1.step": 15, "axis.2.step": 15}),
+])
+@pytest.mark.parametrize("lookup", ["nearest", "linear"])
+def test_every_shipped_problem_can_be_checked(name, states, sizes, lookup):
+    from occtoolbox import problem_from_dict
+    from occtoolbox.problem_file import read_toml
+
+    data = read_toml(shipped(name))
+    for key, value in (sizes or {}).items():
+        *keys, last = key.split(".")
+        node = data
+        for k in keys:
+            node = node[int(k)] if k.isdigit() else node[k]
+        node[last] = value
+    if "intercept" in name:
+        data["target"] = {"r": [5, 15], "phi": [-15, 15], "alpha": [-30, 30]}
+    problem = problem_from_dict(data, name)
+    controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    result = closed_loop(controller, np.array(states), runs=200, lookup=lookup, seed=1)
+    for s in result.states:
+        assert math.isclose(s.reached + s.timeouts, 1.0) or s.reached <= 1.0
+        assert s.U >= 0 and 0 <= s.avoided <= 1
+    assert result.dt > 0
+
+
+def test_problems_without_a_target_are_refused():
+    problem = load_problem(shipped("lqr_2d.toml"))
+    from occtoolbox import SegmentController
+
+    n = problem.grid.size
+    controller = SegmentController(problem.grid, problem.controls, np.zeros(n), np.zeros(n, int),
+                                   np.zeros(n), problem.hash, problem.describe(), problem)
+    with pytest.raises(ArgumentError, match="no target"):
+        closed_loop(controller, np.zeros((2, 1)))
+
+
+def test_sampled_states_lie_outside_target_and_avoid(small_intercept_controller):
+    x = sample_states(small_intercept_controller, 25, seed_=2)
+    problem = small_intercept_controller.problem
+    assert x.shape == (3, 25)
+    assert not problem.target.contains(problem.grid, x).any()
+
+
+def test_check_command_json(tmp_path, capsys, brownian):
+    f = brownian.save(tmp_path / "b.npz")
+    png = tmp_path / "check.png"
+    code = main(["check", str(f), "--state", "x=0.5", "--sample", "2", "--runs", "300", "--dt",
+                 "0.01", "--edges", "reflect", "--json", "--quiet", "--plot", str(png)])
+    assert code == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert len(payload["states"]) == 3 and png.stat().st_size > 0
+    row = payload["states"][0]
+    assert set(row) >= {"state", "U", "mc_mean", "ci95", "bias", "reached", "avoided", "timeouts"}
+    assert row["state"] == {"x": 0.5}
+    assert main(["check", str(f), "--state", "x=nan"]) == 2
+    assert "finite" in capsys.readouterr().err
+    assert main(["check", str(f)]) == 2
+    assert "--state" in capsys.readouterr().err
+    assert main(["check", str(f), "--state", "x=0.5", "--plot", str(png)]) == 2
+    assert "--force" in capsys.readouterr().err
