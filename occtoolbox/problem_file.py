@@ -112,10 +112,6 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     grid = _grid(path, _section(path, data, "axis", list), params)
     controls = _controls(path, _section(path, data, "control", list), grid, params)
     names = set(grid.names) | set(controls.names) | set(params)
-    try:  # before anything proportional to the grid is allocated
-        check_resources(grid, controls.size)
-    except OcctError as exc:
-        raise ProblemFileError(path, "axis", str(exc)) from None
 
     drift_table = _section(path, data, "drift", dict)
     diffusion_table = _section(path, data, "diffusion", dict, required=False)
@@ -249,8 +245,13 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         bounds[name] = (lo, hi, n)
     if not bounds:
         raise ProblemFileError(path, "control", "at least one [[control]] is required")
+    count = math.prod(n for _, _, n in bounds.values())
     try:  # the chain's size, before the control values are built
-        check_resources(grid, math.prod(n for _, _, n in bounds.values()))
+        check_resources(grid, count)
+    except OcctError as exc:
+        key = "axis" if grid.size * 3 >= count else "control"  # name the larger factor
+        raise ProblemFileError(path, key, str(exc)) from None
+    try:
         return ControlSet.from_bounds(bounds)
     except OcctError as exc:
         raise ProblemFileError(path, "control", str(exc)) from None
