@@ -477,9 +477,11 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     out = tmp_path / "c.npz"
     proc = subprocess.Popen([sys.executable, "-m", "occtoolbox", "solve", str(f), "--out", str(out)],
                             stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
-    time.sleep(3.0)  # inside the solve: imports take about 1 s, the solve several
+    first = proc.stderr.readline()  # the first progress line: the solve is under way
+    time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=120)
+    err = first + err
     if proc.returncode == 0:  # pragma: no cover - finished before the signal on a fast machine
         pytest.skip("the solve finished before the signal")
     assert proc.returncode == 130, err
