@@ -476,7 +476,8 @@ def test_ctrl_c_in_a_real_process(tmp_path):
     f.write_text(shipped("multi_vehicle_intercept.toml").read_text())
     out = tmp_path / "c.npz"
     proc = subprocess.Popen([sys.executable, "-m", "occtoolbox", "solve", str(f), "--out", str(out)],
-                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+                            cwd=tmp_path)  # not the checkout, whose occtoolbox/ lacks solvers/
     first = proc.stderr.readline()  # the first progress line: the solve is under way
     time.sleep(0.5)
     proc.send_signal(signal.SIGINT)
