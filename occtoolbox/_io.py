@@ -128,8 +128,14 @@ def _fsync_folder(folder: Path) -> None:
 
 
 def save_figure(fig, path: str | Path) -> Path:
-    """Render a matplotlib figure to PNG bytes, then write them atomically (the caller has already
+    """Lay out a matplotlib figure, write it as PNG atomically and close it (the caller has already
     checked whether an existing file may be replaced)."""
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", dpi=getattr(fig, "_occt_dpi", 110))
-    return write_atomic(path, buffer.getvalue(), overwrite=True)
+    import matplotlib.pyplot as plt
+
+    try:
+        fig.tight_layout()
+        buffer = io.BytesIO()
+        fig.savefig(buffer, format="png", dpi=110)
+        return write_atomic(path, buffer.getvalue(), overwrite=True)
+    finally:
+        plt.close(fig)

@@ -525,8 +525,4 @@ def plot(result: ClosedLoopResult, path) -> None:
                  f"{result.lookup})", fontsize=9)
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    try:
-        save_figure(fig, path)
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)

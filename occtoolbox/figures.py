@@ -101,12 +101,7 @@ def fig6_histogram(result: SimulationResult, path: Path) -> Path:
     return _save(fig, path)
 
 
-def _save(fig, path: Path) -> Path:
-    fig.tight_layout()
-    try:
-        return save_figure(fig, path)
-    finally:
-        plt.close(fig)
+_save = save_figure
 
 
 def mintime_plot(problem, result, path: Path) -> Path:

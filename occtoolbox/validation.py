@@ -366,11 +366,7 @@ def plot_convergence(report: Report, path) -> None:
     ax.set_title("Intercept segment, sigma = 0: MCA vs CasADi")
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=8)
-    fig.tight_layout()
-    try:
-        save_figure(fig, path)
-    finally:
-        plt.close(fig)
+    save_figure(fig, path)
 
 
 def format_table(checks: list[Check]) -> str:
