@@ -24,7 +24,7 @@ from .errors import (
     UnusableResultError,
 )
 from .grid import Axis, Grid
-from .intercept import Pose, Scenario, SimulationOptions, load_scenario, simulate
+from .intercept import Pose, Scenario, SimulationOptions, check_fleet, load_fleet, load_scenario, simulate
 from .problem import Costs, SegmentProblem, SolverSettings
 from .problem_file import load_problem, problem_from_dict
 from .registry import Solver, available_solvers, get_solver, register
@@ -78,8 +78,10 @@ __all__ = [
     "__version__",
     "available_solvers",
     "build_chain",
+    "check_fleet",
     "conservative_switch_bound",
     "get_solver",
+    "load_fleet",
     "load_problem",
     "load_scenario",
     "problem_from_dict",

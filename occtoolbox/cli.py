@@ -103,12 +103,11 @@ def cmd_query(args) -> int:
 
 
 # --------------------------------------------------------------------------- simulate
-def _controller_for(problem_path: Path, quiet: bool):
-    """Solve the segment problem or load it from the user cache keyed by its hash."""
-    from .cache import cached_controller
-    from .problem_file import load_problem
-
-    return cached_controller(load_problem(problem_path), progress=not quiet)
+def _controllers_line(solved: list) -> str:
+    if len(solved) == 1:
+        return f"controller {'from cache' if solved[0]['hit'] else 'solved'} ({solved[0]['cache']})"
+    hits = sum(e["hit"] for e in solved)
+    return f"{len(solved)} controllers, {hits} from cache, {len(solved) - hits} solved"
 
 
 def _scenario_options(args, scenario):
@@ -122,14 +121,14 @@ def _scenario_options(args, scenario):
 
 
 def cmd_simulate(args) -> int:
-    from .intercept import load_scenario, simulate
+    from .intercept import load_fleet, load_scenario, simulate
 
     scenario = load_scenario(args.scenario)
     if args.no_switching:
         scenario = replace(scenario, switching=False)
-    controller, _, _ = _controller_for(scenario.problem, args.quiet)
+    controllers, _ = load_fleet(scenario, progress=not args.quiet)
     options = _scenario_options(args, scenario)
-    result = simulate(controller, scenario, options, progress=not args.quiet)
+    result = simulate(controllers, scenario, options, progress=not args.quiet)
     s = result.summary()
     text = "\n".join([
         f"scenario     {args.scenario} ({'switching' if scenario.switching else 'no switching'}, "
@@ -159,19 +158,19 @@ def cmd_reproduce(args) -> int:
     import numpy as np
 
     from . import figures
-    from .intercept import load_scenario, simulate
+    from .intercept import load_fleet, load_scenario, simulate
     from .problems import path as shipped
     from .supervisor import conservative_switch_bound
 
     out = check_output_folder(args.out, FIGURES, args.force)  # before any work
     start = time.perf_counter()
     scenario = load_scenario(args.scenario or shipped("five_vehicle_scenario.toml"))
-    controller, cached, cache = _controller_for(scenario.problem, args.quiet)
+    controllers, solved = load_fleet(scenario, progress=not args.quiet)
     t_solve = time.perf_counter() - start
     options = _scenario_options(args, scenario)
     sims = {}
     for key, switching in (("switching", True), ("no_switching", False)):
-        sims[key] = simulate(controller, replace(scenario, switching=switching), options,
+        sims[key] = simulate(controllers, replace(scenario, switching=switching), options,
                              progress=not args.quiet)
     # Figs. 4-5 show one realisation with switches: rerun the same seed recording that run.
     # Show a run with the typical look of the paper's Fig. 4: three switches (or the most there
@@ -183,10 +182,12 @@ def cmd_reproduce(args) -> int:
     median = np.nanmedian(sw.capture_time[candidates]) if candidates.size else 0.0
     pick = int(candidates[np.argmin(np.abs(sw.capture_time[candidates] - median))]) \
         if candidates.size else 0
-    shown = simulate(controller, scenario, replace(options, record_run=pick))
+    shown = simulate(controllers, scenario, replace(options, record_run=pick))
     shown.record["captured"] = bool(shown.captured[pick])
-    summary = controller.summary(p=0.05)
-    u_min, u_max = summary["U_min"], summary["U_max"]
+    # the switch bound of Theorem 1(a) over the whole fleet: the smallest and largest U of any
+    summaries = [c.summary(p=0.05) for c in {id(c): c for c in controllers}.values()]
+    u_min = min(s["U_min"] for s in summaries)
+    u_max = max(s["U_max"] for s in summaries)
     try:
         out.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -204,7 +205,8 @@ def cmd_reproduce(args) -> int:
         "theorem_a_holds": bool(sims["switching"].log.theorem_a_holds(options.runs).all()),
         "paper": PAPER,
         "shown_run": pick,
-        "cache": {"hit": cached, "file": str(cache)},
+        "cache": {"hit": all(e["hit"] for e in solved), "file": solved[0]["cache"],
+                  "problems": solved},
         "seconds": {"controller": round(t_solve, 2), "total": round(time.perf_counter() - start, 2)},
         "figures": [str(out / f) for f in FIGURES[:4]],
     }
@@ -221,7 +223,7 @@ def cmd_reproduce(args) -> int:
         f"{'uncaptured runs':22s}{sw['uncaptured']:>24d} / {ns['uncaptured']:<4d}",
         f"runs {options.runs} each, seed {options.seed}; CIs disjoint: {results['cis_disjoint']}; "
         f"Theorem 1(a) holds in every run: {results['theorem_a_holds']}",
-        f"controller {'from cache' if cached else 'solved'} ({cache}), {t_solve:.1f} s; "
+        f"{_controllers_line(solved)}, {t_solve:.1f} s; "
         f"total {results['seconds']['total']:.1f} s",
         f"figures and results.json in {out}/",
     ])

@@ -30,6 +30,7 @@ from .errors import ArgumentError, DynamicsError, ResourceError
 from .expressions import BINARY, CALL, CONST, NAME, UNARY, Expression
 from .progress import Progress
 from .sets import Box, HalfSpace
+from .table_kernels import grid_lookup, in_box
 
 EDGES = ("free", "reflect")
 AVOID_MODES = ("pass", "stop")
@@ -97,7 +98,7 @@ def compile_step(problem):
            tuple(sorted(sde.params.items())), names, controls)
     if key in _KERNELS:
         return _KERNELS[key]
-    ndim, m = len(names), len(controls)
+    ndim = len(names)
     lines = ["def step(X, active, noise, dt, sqdt, lo, step_, n, periodic, table, linear,",
              "         reflect, edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma_out, out):",
              "    for q in prange(active.shape[0]):",
@@ -106,9 +107,8 @@ def compile_step(problem):
         lines.append(f"        v_{name} = X[{d}, i]")
     for name, value in sorted(sde.params.items()):
         lines.append(f"        v_{name} = {float(value)!r}")
-    lines.append(f"        u = _control(X[:, i], lo, step_, n, periodic, table, linear, {m})")
     for c, name in enumerate(controls):
-        lines.append(f"        v_{name} = u[{c}]")
+        lines.append(f"        v_{name} = grid_lookup(table[{c}], X, i, lo, step_, n, periodic, linear)")
     for d, (b, s) in enumerate(zip(sde.drift_expressions, sde.diffusion_expressions, strict=True)):
         lines.append(f"        b{d} = {expression_source(b)}")
         lines.append(f"        s{d} = {expression_source(s)}")
@@ -125,7 +125,7 @@ def compile_step(problem):
     lines.append("        _settle(X, i, lo, step_, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, "
                  "span, tol)")
     source = "\n".join(lines)
-    namespace = {"math": math, "prange": prange, "_control": _control, "_settle": _settle}
+    namespace = {"math": math, "prange": prange, "grid_lookup": grid_lookup, "_settle": _settle}
     exec(compile(source, f"<closed-loop step of {problem.name}>", "exec"), namespace)
     kernel = njit(parallel=True, error_model="numpy", cache=False)(namespace["step"])
     _KERNELS[key] = kernel
@@ -140,7 +140,7 @@ def _settle(X, i, lo, step, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, 
     for d in range(ndim):
         if periodic[d]:
             X[d, i] = lo[d] + (X[d, i] - lo[d]) % (step[d] * n[d])
-    if not reflect or _in_box(X, i, t_lo, t_hi, periodic, span, tol):
+    if not reflect or in_box(X, i, t_lo, t_hi, periodic, span, tol):
         return
     for d in range(ndim):
         if not periodic[d]:
@@ -148,62 +148,6 @@ def _settle(X, i, lo, step, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, 
                 X[d, i] = 2.0 * edge_lo[d] - X[d, i]
             if X[d, i] > edge_hi[d]:
                 X[d, i] = 2.0 * edge_hi[d] - X[d, i]
-
-
-@njit(cache=True, inline="always")
-def _in_box(X, i, lo, hi, periodic, span, tol):
-    for d in range(X.shape[0]):
-        x = X[d, i]
-        if periodic[d]:
-            off = (x - lo[d]) % span[d]
-            if not (off <= hi[d] - lo[d] + tol[d] or off >= span[d] - tol[d]):
-                return False
-        elif not (lo[d] - tol[d] <= x <= hi[d] + tol[d]):
-            return False
-    return True
-
-
-@njit(cache=True, error_model="numpy")
-def _control(x, lo, step, n, periodic, table, linear, m):
-    """Nearest or multilinear lookup of the control table at ``x`` (bounded axes clipped)."""
-    ndim = x.shape[0]
-    u = np.zeros(m)
-    if not linear:
-        flat = 0
-        for d in range(ndim):
-            t = (x[d] - lo[d]) / step[d]
-            k = int(np.rint(t))
-            k = k % n[d] if periodic[d] else min(max(k, 0), n[d] - 1)
-            flat = flat * n[d] + k
-        for c in range(m):
-            u[c] = table[flat, c]
-        return u
-    k0 = np.empty(ndim, np.int64)
-    w = np.empty(ndim)
-    for d in range(ndim):
-        t = (x[d] - lo[d]) / step[d]
-        if periodic[d]:
-            t = t % n[d]
-            k = int(math.floor(t))
-        else:
-            t = min(max(t, 0.0), n[d] - 1.0)
-            k = min(int(math.floor(t)), n[d] - 2)
-        k0[d] = k
-        w[d] = t - k
-    for corner in range(2 ** ndim):
-        weight = 1.0
-        flat = 0
-        for d in range(ndim):
-            bit = (corner >> d) & 1
-            k = k0[d] + bit
-            if periodic[d]:
-                k = k % n[d]
-            flat = flat * n[d] + k
-            weight *= w[d] if bit else 1.0 - w[d]
-        if weight != 0.0:
-            for c in range(m):
-                u[c] += weight * table[flat, c]
-    return u
 
 
 @njit(cache=True, parallel=True)
@@ -398,7 +342,8 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     step = grid.steps.astype(float)
     n = np.array([a.n for a in axes], dtype=np.int64)
     periodic = grid.periodic
-    table = np.ascontiguousarray(controller.controls.values[controller.policy_grid], dtype=float)
+    # one contiguous row per control, so that each lookup reads a flat table
+    table = np.ascontiguousarray(controller.controls.values[controller.policy_grid].T, dtype=float)
     edge_lo = np.array([a.lo for a in axes])
     edge_hi = np.array([a.hi for a in axes])
     span = np.array([a.hi - a.lo for a in axes])

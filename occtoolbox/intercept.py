@@ -17,6 +17,7 @@ import numpy as np
 from .checks import boolean, choice, integer, probability, real, require_memory, seed
 from .errors import ArgumentError, ProblemFileError, ResourceError
 from .intercept_kernels import advance, observe
+from .problem import SegmentProblem
 from .problem_file import check_keys, number, read_toml
 from .progress import Progress
 from .segment import LOOKUPS, SegmentController
@@ -78,7 +79,11 @@ class SimulationOptions:
 
 @dataclass(frozen=True)
 class Scenario:
-    """A pursuer, N >= 1 ground vehicles, switching settings and simulation options."""
+    """A pursuer, N >= 1 ground vehicles, switching settings and simulation options.
+
+    ``problem`` is the segment problem every vehicle uses unless ``vehicle_problems`` gives one
+    problem file per vehicle (a mixed fleet).
+    """
 
     problem: Path
     pursuer: Pose
@@ -88,17 +93,28 @@ class Scenario:
     switching: bool = True
     simulation: SimulationOptions = field(default_factory=SimulationOptions)
     source: str | None = None
+    vehicle_problems: tuple[Path, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.pursuer, Pose) or not all(isinstance(v, Pose) for v in self.vehicles):
             raise ArgumentError("the pursuer and every vehicle must be Pose objects")
         object.__setattr__(self, "vehicles", tuple(self.vehicles))
+        object.__setattr__(self, "vehicle_problems", tuple(Path(p) for p in self.vehicle_problems))
+        if self.vehicle_problems and len(self.vehicle_problems) != len(self.vehicles):
+            raise ArgumentError(f"vehicle_problems names {len(self.vehicle_problems)} problem "
+                                f"files for {len(self.vehicles)} vehicles; give one per vehicle, "
+                                "or none to share `problem`")
         object.__setattr__(self, "p", probability("switching p", self.p))
         if self.threshold is not None:
             object.__setattr__(self, "threshold", real("threshold", self.threshold, positive=True))
         boolean("switching", self.switching)
         if not isinstance(self.simulation, SimulationOptions):
             raise ArgumentError("simulation must be a SimulationOptions")
+
+    @property
+    def problems(self) -> tuple[Path, ...]:
+        """The problem file of each vehicle."""
+        return self.vehicle_problems or (Path(self.problem),) * len(self.vehicles)
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -173,25 +189,127 @@ def histogram_ci(counts: np.ndarray, n: int, z: float = 1.96) -> tuple[np.ndarra
     return centre - half, centre + half
 
 
-def _controller_tables(controller: SegmentController) -> tuple:
-    """Grid, lookup tables and target box of a controller, as arrays for the numba kernels."""
+@dataclass(frozen=True)
+class Fleet:
+    """Per-vehicle physics and lookup tables for the numba kernels, one row per vehicle.
+
+    Vehicles sharing a controller share its tables; each distinct controller's U and u are stored
+    once, end to end, in ``U`` and ``u``.
+    """
+
+    v_a: float
+    v_g: np.ndarray
+    sigma: np.ndarray
+    tables: tuple
+
+    @classmethod
+    def from_controllers(cls, controllers: Sequence[SegmentController]) -> Fleet:
+        check_fleet([c.problem for c in controllers])
+        distinct: dict[int, int] = {}
+        for c in controllers:
+            distinct.setdefault(id(c), len(distinct))
+        unique = list({id(c): c for c in controllers}.values())
+        sizes = np.array([c.grid.size for c in unique], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        which = np.array([distinct[id(c)] for c in controllers])
+        rows = [_grid_rows(c) for c in controllers]
+        per_vehicle = [np.ascontiguousarray(np.stack(col)) for col in zip(*rows, strict=True)]
+        U = np.concatenate([np.asarray(c.time_grid, dtype=float) for c in unique])
+        u = np.concatenate([np.asarray(c.u_values, dtype=float) for c in unique])
+        params = [c.problem.sde.params for c in controllers]
+        return cls(v_a=float(params[0]["v_A"]),
+                   v_g=np.array([float(p["v_G"]) for p in params]),
+                   sigma=np.array([float(p["sigma"]) for p in params]),
+                   tables=(starts[which], sizes[which], *per_vehicle[:4], U, u, *per_vehicle[4:]))
+
+
+def _grid_rows(controller: SegmentController) -> tuple:
+    """One vehicle's rows of the kernel arrays: its grid and its target box."""
     grid = controller.grid
-    if grid.names != ("r", "phi", "alpha"):
-        raise ArgumentError(f"the intercept simulator needs axes (r, phi, alpha) in that order, "
-                            f"got {grid.names}")
     axes = grid.axes
-    lo = np.array([a.lo for a in axes])
-    step = np.array([a.step for a in axes])
-    n = np.array([a.n for a in axes], dtype=np.int64)
-    periodic = np.array([a.periodic for a in axes])
     t_lo = np.full(3, -np.inf)
     t_hi = np.full(3, np.inf)
     for name, a, b in controller.problem.target.bounds:
         d = grid.index(name)
         t_lo[d], t_hi[d] = a, b
-    tol = BOUNDARY_TOLERANCE * step
-    return (lo, step, n, periodic, np.ascontiguousarray(controller.time_grid, dtype=float),
-            np.ascontiguousarray(controller.u_values, dtype=float), t_lo, t_hi, periodic, tol)
+    step = np.array([a.step for a in axes])
+    return (np.array([a.lo for a in axes]), step, np.array([a.n for a in axes], dtype=np.int64),
+            np.array([a.periodic for a in axes]), t_lo, t_hi,
+            np.array([a.hi - a.lo if a.periodic else np.inf for a in axes]),
+            BOUNDARY_TOLERANCE * step)
+
+
+def _label(problem) -> str:
+    return problem.source or f"problem '{problem.name}'"
+
+
+def check_fleet(problems: Sequence) -> None:
+    """Refuse segment problems that cannot be combined in one intercept.
+
+    Every problem needs the intercept's axes and parameters; all must share what the pursuer
+    brings to each of them, its speed ``v_A`` and its control set. Errors name both files.
+    """
+    for problem in problems:
+        if problem is None:
+            raise ArgumentError("a controller carries no problem definition (target, parameters); "
+                                "solve it from a problem file")
+        missing = [k for k in REQUIRED_PARAMETERS if k not in problem.sde.params]
+        if missing:
+            raise ArgumentError(f"{_label(problem)}: the intercept simulator needs parameters "
+                                f"{list(REQUIRED_PARAMETERS)} in the problem's [parameters]; "
+                                f"missing {missing}")
+        if problem.grid.names != ("r", "phi", "alpha"):
+            raise ArgumentError(f"{_label(problem)}: the intercept simulator needs axes (r, phi, "
+                                f"alpha) in that order, got {problem.grid.names}")
+        if problem.target is None:
+            raise ArgumentError(f"{_label(problem)}: the intercept needs a [target]")
+    first = problems[0]
+    for other in problems[1:]:
+        if float(other.sde.params["v_A"]) != float(first.sde.params["v_A"]):
+            raise ArgumentError(
+                f"the pursuer's speed differs between {_label(first)} (v_A = "
+                f"{first.sde.params['v_A']:g}) and {_label(other)} (v_A = "
+                f"{other.sde.params['v_A']:g}); one pursuer pursues every vehicle, so give all "
+                "problems the same [parameters] v_A")
+        a, b = first.controls, other.controls
+        if a.names != b.names or a.values.shape != b.values.shape or \
+                not np.array_equal(a.values, b.values):
+            raise ArgumentError(
+                f"the pursuer's control set differs between {_label(first)} ({list(a.names)}, "
+                f"{a.size} values) and {_label(other)} ({list(b.names)}, {b.size} values); one "
+                "pursuer turns the same way in every segment, so give all problems the same "
+                "[[control]] tables")
+
+
+def load_fleet(scenario: Scenario, progress: bool = False) -> tuple[list[SegmentController], list]:
+    """The controller of each vehicle of ``scenario``, each distinct problem solved once or read
+    from the cache (keyed by the problem's hash).
+
+    The problems are checked to combine (:func:`check_fleet`) before anything is solved.
+
+    Returns
+    -------
+    controllers : list of SegmentController
+        One per vehicle; vehicles with the same problem share one object.
+    solved : list of dict
+        Per distinct problem: ``problem`` (file), ``cache`` (file) and ``hit`` (from the cache).
+    """
+    from .cache import cached_controller
+    from .problem_file import load_problem
+
+    by_path: dict[Path, SegmentProblem] = {}
+    for path in scenario.problems:
+        if path not in by_path:
+            by_path[path] = load_problem(path)
+    check_fleet(list(by_path.values()))
+    by_hash: dict[str, SegmentController] = {}
+    solved = []
+    for path, problem in by_path.items():
+        if problem.hash not in by_hash:
+            controller, hit, cache = cached_controller(problem, progress=progress)
+            by_hash[problem.hash] = controller
+            solved.append({"problem": str(path), "cache": str(cache), "hit": hit})
+    return [by_hash[by_path[p].hash] for p in scenario.problems], solved
 
 
 def simulate(controllers: SegmentController | Sequence[SegmentController], scenario: Scenario,
@@ -217,15 +335,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         controllers = [controllers] * n_vehicles
     if len(controllers) != n_vehicles:
         raise ArgumentError(f"got {len(controllers)} controllers for {n_vehicles} vehicles")
-    if any(c.problem is None for c in controllers):
-        raise ArgumentError("a controller carries no problem definition (target, parameters); "
-                            "solve it from a problem file")
-    params = controllers[0].problem.sde.params
-    missing = [k for k in REQUIRED_PARAMETERS if k not in params]
-    if missing:
-        raise ArgumentError(f"the intercept simulator needs parameters {list(REQUIRED_PARAMETERS)} "
-                            f"in the problem's [parameters]; missing {missing}")
-    v_a, v_g, sigma = (float(params[k]) for k in REQUIRED_PARAMETERS)
+    fleet = Fleet.from_controllers(controllers)
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
     runs, dt = options.runs, options.dt
@@ -247,13 +357,6 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     gy = np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float)
     gth = np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float)
 
-    # One kernel call for all vehicles when they share a controller (the paper's case), else one
-    # call per vehicle column.
-    if len({id(c) for c in controllers}) == 1:
-        columns, tables = [slice(None)], [_controller_tables(controllers[0])]
-    else:
-        columns = [slice(j, j + 1) for j in range(n_vehicles)]
-        tables = [_controller_tables(c) for c in controllers]
     capture = np.full(runs, np.nan)
     captured_by = np.full(runs, -1)
     running = np.ones(runs, dtype=bool)
@@ -271,9 +374,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     linear = options.lookup == "linear"
     for k in range(steps + 1):
         t = k * dt
-        for sl, tab in zip(columns, tables, strict=True):
-            observe(px, py, pth, gx[:, sl], gy[:, sl], gth[:, sl], *tab, linear, running,
-                    u_all[:, sl], ctrl_all[:, sl], inside[:, sl])
+        observe(px, py, pth, gx, gy, gth, *fleet.tables, linear, running, u_all, ctrl_all, inside)
         new = running & inside.any(axis=1)
         capture[new] = t
         captured_by[new] = np.argmax(inside[new], axis=1)
@@ -292,8 +393,8 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         if not running.any() or k == steps:
             break
         noise = rng.standard_normal((runs, n_vehicles))
-        advance(px, py, pth, gx, gy, gth, ctrl_all[rows, active], noise, running, v_a, v_g,
-                sigma * math.sqrt(dt), dt)
+        advance(px, py, pth, gx, gy, gth, ctrl_all[rows, active], noise, running, fleet.v_a,
+                fleet.v_g, fleet.sigma * math.sqrt(dt), dt)
         bar.update(k, float(running.sum()))
     bar.close(k, float(running.sum()))
     if record is not None:
@@ -306,15 +407,15 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
 # --------------------------------------------------------------------------- scenario files
 SCENARIO_KEYS = {"problem", "description", "pursuer", "vehicle", "switching", "simulation"}
 POSE_KEYS = {"x", "y", "heading_deg"}
+VEHICLE_KEYS = POSE_KEYS | {"problem"}
 SWITCHING_KEYS = {"p", "threshold", "enabled"}
 SIMULATION_KEYS = {"dt", "runs", "seed", "max_time", "lookup"}
 
 
-def _pose(path, key, table) -> Pose:
-
+def _pose(path, key, table, allowed=POSE_KEYS) -> Pose:
     if not isinstance(table, dict):
         raise ProblemFileError(path, key, "expected a table with x, y, heading_deg")
-    check_keys(path, key, table, POSE_KEYS)
+    check_keys(path, key, table, allowed)
     for k in POSE_KEYS:
         if k not in table:
             raise ProblemFileError(path, f"{key}.{k}", "missing; a pose needs x, y and heading_deg")
@@ -328,19 +429,26 @@ def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     data = read_toml(path)
     check_keys(path, "", data, SCENARIO_KEYS)
-    if "problem" not in data or not isinstance(data["problem"], str):
-        raise ProblemFileError(path, "problem", "missing; give the segment problem file, relative "
-                               "to this scenario file")
-    problem = (path.parent / data["problem"]).resolve()
-    if not problem.is_file():
-        raise ProblemFileError(path, "problem", f"{problem} does not exist; fix the relative path")
     if "pursuer" not in data:
         raise ProblemFileError(path, "pursuer", "missing [pursuer] table with x, y, heading_deg")
     pursuer = _pose(path, "pursuer", data["pursuer"])
     vehicles = data.get("vehicle")
     if not isinstance(vehicles, list) or not vehicles:
         raise ProblemFileError(path, "vehicle", "give at least one [[vehicle]] with x, y, heading_deg")
-    vehicles = tuple(_pose(path, f"vehicle[{i}]", v) for i, v in enumerate(vehicles))
+    poses = tuple(_pose(path, f"vehicle[{i}]", v, VEHICLE_KEYS) for i, v in enumerate(vehicles))
+    shared = _problem_path(path, "problem", data["problem"]) if "problem" in data else None
+    own = []
+    for i, v in enumerate(vehicles):
+        if "problem" in v:
+            own.append(_problem_path(path, f"vehicle[{i}].problem", v["problem"]))
+        elif shared is None:
+            raise ProblemFileError(path, "problem", f"missing, and vehicle[{i}] names no problem "
+                                   "of its own; give the segment problem file, relative to this "
+                                   "scenario file")
+        else:
+            own.append(shared)
+    problem = shared or own[0]
+    vehicle_problems = tuple(own) if any(p != problem for p in own) else ()
 
     sw = data.get("switching", {})
     if not isinstance(sw, dict):
@@ -375,5 +483,16 @@ def load_scenario(path: str | Path) -> Scenario:
         if sim["lookup"] not in LOOKUPS:
             raise ProblemFileError(path, "simulation.lookup", f"must be one of {list(LOOKUPS)}")
         kwargs["lookup"] = sim["lookup"]
-    return Scenario(problem, pursuer, vehicles, p, threshold, enabled, SimulationOptions(**kwargs),
-                    str(path))
+    return Scenario(problem, pursuer, poses, p, threshold, enabled, SimulationOptions(**kwargs),
+                    str(path), vehicle_problems)
+
+
+def _problem_path(path: Path, key: str, value) -> Path:
+    """A problem file named in a scenario, relative to the scenario file."""
+    if not isinstance(value, str) or not value:
+        raise ProblemFileError(path, key, "expected the problem file's path, relative to this "
+                               "scenario file")
+    problem = (path.parent / value).resolve()
+    if not problem.is_file():
+        raise ProblemFileError(path, key, f"{problem} does not exist; fix the relative path")
+    return problem

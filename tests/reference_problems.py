@@ -66,9 +66,10 @@ REFERENCES = [
 ]
 
 
-def coarse_intercept(n_r: int, name: str, step: float = 15) -> SegmentProblem:
+def coarse_intercept(n_r: int, name: str, step: float = 15, **parameters) -> SegmentProblem:
     """The paper's segment on a coarse grid (``n_r`` ranges, ``step`` degrees in both angles), with
-    the target widened to two angle steps so that it still holds grid points."""
+    the target widened to two angle steps so that it still holds grid points. Keyword arguments
+    replace entries of ``[parameters]`` (``v_G``, ``sigma``, ...)."""
     from occtoolbox import problem_from_dict
     from occtoolbox.problem_file import read_toml
     from occtoolbox.problems import path
@@ -79,4 +80,5 @@ def coarse_intercept(n_r: int, name: str, step: float = 15) -> SegmentProblem:
     data["axis"][2]["step"] = step
     data["target"]["phi"] = [-step, step]
     data["target"]["alpha"] = [-2 * step, 2 * step]
+    data["parameters"].update(parameters)
     return problem_from_dict(data, name)

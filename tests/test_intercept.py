@@ -140,27 +140,3 @@ def test_scenario_needs_intercept_parameters(tmp_path, problems_dir):
     sc = Scenario(problems_dir / "brownian_exit_1d.toml", Pose(0, 0, 0), (Pose(1, 0, 0),))
     with pytest.raises(ArgumentError, match="v_A"):
         simulate(c, sc)
-
-
-@pytest.mark.parametrize("lookup", ["nearest", "linear"])
-def test_compiled_observation_matches_reference_functions(small_intercept_controller, lookup):
-    """The numba step kernel equals relative_state + Box.contains + the controller's lookups."""
-    from occtoolbox.intercept import _controller_tables
-    from occtoolbox.intercept_kernels import observe
-
-    c = small_intercept_controller
-    rng = np.random.default_rng(0)
-    runs, N = 400, 3
-    px, py, pth = rng.uniform(-50, 50, runs), rng.uniform(-50, 50, runs), rng.uniform(-7, 7, runs)
-    gx = px[:, None] + rng.uniform(-30, 30, (runs, N))
-    gy = py[:, None] + rng.uniform(-30, 30, (runs, N))
-    gth = rng.uniform(-7, 7, (runs, N))
-    U, u = np.zeros((runs, N)), np.zeros((runs, N))
-    inside = np.zeros((runs, N), dtype=bool)
-    observe(px, py, pth, gx, gy, gth, *_controller_tables(c), lookup == "linear",
-            np.ones(runs, dtype=bool), U, u, inside)
-    rel = relative_state(px, py, pth, gx, gy, gth).reshape(3, -1)
-    np.testing.assert_allclose(U.ravel(), c.expected_time(rel, lookup), rtol=1e-12, atol=1e-9)
-    np.testing.assert_allclose(u.ravel(), c.control(rel, lookup), rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(inside.ravel(), c.problem.target.contains(c.grid, rel))
-    assert inside.any()

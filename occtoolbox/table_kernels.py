@@ -1,0 +1,72 @@
+"""Compiled reads of gridded tables, shared by the simulators (closed-loop check, intercept).
+
+Each function reads one state, column ``i`` of ``X`` (shape ``(ndim, paths)``), and takes the grid
+as arrays: ``lo``, ``step``, ``n`` and ``periodic`` per axis. (A column index rather than a view of
+the column: numba reference-counts every view, atomically, which costs more in parallel loops than
+the lookup itself.) Tables are flat in C order, as ``Grid`` stores them.
+These are the compiled forms of ``SegmentController`` lookups and ``Box.contains``; the tests hold
+them to those.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True, error_model="numpy")
+def grid_lookup(values, X, i, lo, step, n, periodic, linear):
+    """Nearest or multilinear value of the flat table ``values`` at state ``X[:, i]``.
+
+    Bounded axes are clipped to the grid, periodic ones wrapped.
+    """
+    ndim = X.shape[0]
+    if not linear:
+        flat = 0
+        for d in range(ndim):
+            k = int(np.rint((X[d, i] - lo[d]) / step[d]))
+            k = k % n[d] if periodic[d] else min(max(k, 0), n[d] - 1)
+            flat = flat * n[d] + k
+        return values[flat]
+    acc = 0.0
+    for corner in range(2 ** ndim):
+        weight = 1.0
+        flat = 0
+        for d in range(ndim):
+            t = (X[d, i] - lo[d]) / step[d]
+            if periodic[d]:
+                t = t % n[d]
+                k = int(math.floor(t))
+            else:
+                t = min(max(t, 0.0), n[d] - 1.0)
+                k = min(int(math.floor(t)), n[d] - 2)
+            w = t - k
+            if (corner >> d) & 1:
+                k += 1
+                if periodic[d]:
+                    k = k % n[d]
+            else:
+                w = 1.0 - w
+            flat = flat * n[d] + k
+            weight *= w
+        if weight != 0.0:
+            acc += weight * values[flat]
+    return acc
+
+
+@njit(cache=True, error_model="numpy")
+def in_box(X, i, lo, hi, periodic, span, tol):
+    """Whether ``X[:, i]`` lies in the closed box ``[lo, hi]`` widened by ``tol`` (periodic axes modulo
+    ``span``; infinite bounds for axes the box leaves free)."""
+    for d in range(X.shape[0]):
+        if periodic[d]:
+            if hi[d] - lo[d] >= span[d]:  # the whole circle, or an axis the box leaves free
+                continue
+            off = (X[d, i] - lo[d]) % span[d]
+            if not (off <= hi[d] - lo[d] + tol[d] or off >= span[d] - tol[d]):
+                return False
+        elif not (lo[d] - tol[d] <= X[d, i] <= hi[d] + tol[d]):
+            return False
+    return True
