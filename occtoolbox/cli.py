@@ -242,9 +242,10 @@ def cmd_mintime(args) -> int:
         check_output_file(args.plot, args.force)
     x0 = problem.grid.parse_state(args.state)
     solver = get_solver("casadi-mintime", kind="mintime")
-    result = solver.solve(problem, x0=x0, options=MinTimeOptions(intervals=args.intervals))
+    result = solver.solve(problem, x0=x0, options=MinTimeOptions(
+        intervals=args.intervals, rollout=not args.no_rollout))
     trajectory = []
-    if result.success:
+    if "trajectory" in result.info:  # the best optimum found, confirmed or not
         tr = result.info["trajectory"]
         for k, t in enumerate(tr["t"]):
             point = {"t": float(t)}
@@ -257,16 +258,21 @@ def cmd_mintime(args) -> int:
             from .figures import mintime_plot
 
             mintime_plot(problem, result, args.plot)
+    info = result.info
     payload = {"T": float(result.value), "status": result.status,
-               "converged_guesses": result.info["converged_guesses"], "message": result.message,
-               "trajectory": trajectory}
+               "converged_guesses": info["converged_guesses"], "message": result.message,
+               "local_optima": info["local_optima"], "rollout": info["rollout"],
+               "violation": result.residual, "trajectory": trajectory}
+    found = math.isfinite(float(result.value))
+    optima = ", ".join(f"{o['T']:.6g} ({len(o['guesses'])})" for o in info["local_optima"])
     text = "\n".join([
         f"problem   {problem.name}, from {args.state}",
-        f"T*        {float(result.value):.6g}" if result.success else "T*        none",
+        f"T*        {float(result.value):.6g}" + ("" if result.success else " (not confirmed)")
+        if found else "T*        none",
         f"status    {result.status}: {result.message}",
-        f"guesses   {result.info['converged_guesses']} of {len(result.info['attempts'])} converged "
-        f"({', '.join(a['guess'] + ': ' + a['status'] for a in result.info['attempts'])})",
-    ] + ([f"plot      {args.plot}"] if args.plot and result.success else []))
+        f"optima    {optima or 'none'}  (value (guesses reaching it))",
+        f"guesses   {info['converged_guesses']} of {len(info['attempts'])} converged",
+    ] + ([f"plot      {args.plot}"] if args.plot and found else []))
     _emit(args, payload, text)
     return 0 if result.success else 1
 
@@ -426,6 +432,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--state", required=True, help="initial state, e.g. r=100,phi=0,alpha=180")
     p.add_argument("--intervals", type=_bounded_int(2, 100_000), default=80,
                    help="multiple-shooting intervals")
+    p.add_argument("--no-rollout", action="store_true",
+                   help="skip the guess from the coarse sigma = 0 MCA policy (faster; the best "
+                        "value is then confirmed only by two guesses reaching it)")
     p.add_argument("--plot", help="PNG file for the state and control trajectories")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_mintime)

@@ -118,5 +118,6 @@ def mintime_plot(problem, result, path: Path) -> Path:
     axes[n].set_ylabel("control")
     axes[n].set_xlabel("t")
     axes[n].grid(alpha=0.3)
-    axes[0].set_title(f"{problem.name}: T* = {float(result.value):.4g}")
+    label = "T*" if result.success else f"T ({result.status})"
+    axes[0].set_title(f"{problem.name}: {label} = {float(result.value):.4g}")
     return _save(fig, path)

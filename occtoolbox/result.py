@@ -10,6 +10,8 @@ import numpy as np
 CONVERGED = "converged"
 MAX_ITERATIONS = "max_iterations"
 FAILED = "failed"
+#: A minimum-time value that no second guess or rollout confirms: maybe a local optimum.
+UNCERTAIN = "uncertain"
 
 
 @dataclass(frozen=True, repr=False)
@@ -32,7 +34,8 @@ class SolveResult:
         A bound on max |value - exact discrete solution| where one is available.
     seconds : float
     status : str
-        ``'converged'``, ``'max_iterations'`` or ``'failed'``.
+        ``'converged'``, ``'max_iterations'``, ``'failed'``, or ``'uncertain'`` (a minimum time that may
+        be a local optimum).
     message : str
         What happened and, if it did not converge, what to do.
     info : mapping

@@ -290,6 +290,95 @@ def ompl_free_heading_distance(px: float, py: float, rho: float) -> float:
     return float(res.fun)
 
 
+def ompl_intercept_time(x0, v_a: float, u_max: float, target, r_avoid: float):
+    """Minimum time of the Dubins pursuer to the tail sector of a *stationary* vehicle (v_G = 0).
+
+    The vehicle sits at ``r0 (cos phi0, sin phi0)`` with heading ``alpha0`` (``x0 = (r0, phi0,
+    alpha0)``), the pursuer at the origin heading 0. Every final relative state ``(r, phi, alpha)``
+    of the target box fixes a pursuer pose, and OMPL's Dubins distance (turning radius
+    ``v_a / u_max``) to it is minimised over the box: a dense grid, then bounded Powell from the
+    20 best grid points. Returns the time and the path's least distance to the vehicle before the
+    end (if under ``r_avoid`` the path crosses the avoid set and the time is only a lower bound).
+    """
+    from ompl import base as ob
+    from scipy.optimize import minimize
+
+    r0, phi0, alpha0 = (float(v) for v in x0)
+    space = ob.DubinsStateSpace(v_a / u_max)
+    a, b, c = space.allocState(), space.allocState(), space.allocState()
+    a.setX(0.0)
+    a.setY(0.0)
+    a.setYaw(0.0)
+    gx, gy = r0 * math.cos(phi0), r0 * math.sin(phi0)
+    lo = np.array([target[0][0], target[1][0], target[2][0]])
+    hi = np.array([target[0][1], target[1][1], target[2][1]])
+
+    def pose(z):
+        r, phi, alpha = np.clip(z, lo, hi)
+        heading = alpha0 - alpha
+        b.setX(gx - r * math.cos(heading + phi))
+        b.setY(gy - r * math.sin(heading + phi))
+        b.setYaw(heading)
+
+    def dist(z):
+        pose(z)
+        return space.distance(a, b)
+
+    axes = [np.linspace(lo[d], hi[d], k) for d, k in enumerate((21, 41, 81))]
+    points = np.array(np.meshgrid(*axes, indexing="ij")).reshape(3, -1).T
+    values = np.array([dist(z) for z in points])
+    best = min((minimize(dist, points[i], method="Powell", bounds=list(zip(lo, hi, strict=True)),
+                         options={"xtol": 1e-10, "ftol": 1e-13})
+                for i in np.argsort(values)[:20]), key=lambda res: res.fun)
+    length = min(best.fun, values.min())
+    pose(best.x if best.fun <= values.min() else points[int(np.argmin(values))])
+    clear = math.inf
+    for s_ in np.linspace(0.0, 1.0, 2001)[:-1]:
+        space.interpolate(a, b, float(s_), c)
+        clear = min(clear, math.hypot(c.getX() - gx, c.getY() - gy))
+    return length / v_a, clear
+
+
+def dubins_intercept_states(count: int, seed_: int = 2026) -> list[tuple[float, float, float]]:
+    """Random initial relative states (r0 in [30, 200], angles uniform), seeded."""
+    rng = np.random.default_rng(seed_)
+    return [(float(rng.uniform(30, 200)), float(rng.uniform(-math.pi, math.pi)),
+             float(rng.uniform(-math.pi, math.pi))) for _ in range(count)]
+
+
+def dubins_intercept_case(quick: bool, count: int | None = None) -> list[Check]:
+    """casadi-mintime on the paper's intercept with a stationary vehicle (v_G = 0, sigma = 0),
+    against OMPL's Dubins shortest paths to the tail sector: at most 0.5% above, and never below
+    (a missed optimum or an infeasible path would show as either)."""
+    case = "Dubins intercept, v_G = 0"
+    if not (_installed("casadi") and _installed("ompl")):
+        return [_skip(case, "T*", "ompl", "casadi-mintime", "needs casadi and ompl: pip install "
+                      "casadi ompl")]
+    data = _variant("multi_vehicle_intercept.toml", **{"parameters.sigma": 0.0,
+                                                       "parameters.v_G": 0.0})
+    problem = problem_from_dict(data)
+    params = problem.sde.params
+    target = [(lo, hi) for _, lo, hi in problem.target.bounds]
+    r_avoid = problem.avoid[0].value
+    solver = get_solver("casadi-mintime")
+    checks = []
+    for x0 in dubins_intercept_states(count or (3 if quick else 30)):
+        ref, clear = ompl_intercept_time(x0, float(params["v_A"]), float(problem.controls.upper[0]),
+                                         target, r_avoid)
+        r = solver.solve(problem, x0=np.array(x0))
+        T = float(r.value)
+        err = (T - ref) / ref
+        exact = clear >= r_avoid - 1e-9
+        ok = bool(np.isfinite(T) and err >= -5e-3 and (err <= 5e-3 or not exact))
+        state = f"({x0[0]:.1f}, {math.degrees(x0[1]):.1f}, {math.degrees(x0[2]):.1f})"
+        checks.append(Check(
+            case, f"T* from {state}", "ompl Dubins" + ("" if exact else " (bound)"), ref,
+            "casadi-mintime", T, abs(err), "<= 0.5%, never below", ok,
+            f"status {r.status}; optima {[round(o['T'], 2) for o in r.info['local_optima'][:4]]}; "
+            f"OMPL path clears the vehicle by {clear:.1f}"))
+    return checks
+
+
 INTERCEPT_STATES = ((100.0, 0.0, 180.0), (150.0, 90.0, 0.0), (60.0, -45.0, 90.0))
 
 
@@ -346,6 +435,7 @@ def run(quick: bool = False) -> Report:
     report.checks += lqr_case(quick)
     report.checks += double_integrator_case(quick)
     report.checks += dubins_case(quick)
+    report.checks += dubins_intercept_case(quick)
     report.checks += intercept_case(quick, report)
     return report
 
