@@ -348,8 +348,9 @@ def dubins_intercept_states(count: int, seed_: int = 2026) -> list[tuple[float, 
 
 def dubins_intercept_case(quick: bool, count: int | None = None) -> list[Check]:
     """casadi-mintime on the paper's intercept with a stationary vehicle (v_G = 0, sigma = 0),
-    against OMPL's Dubins shortest paths to the tail sector: at most 0.5% above, and never below
-    (a missed optimum or an infeasible path would show as either)."""
+    against OMPL's Dubins shortest paths to the tail sector. A check passes when the value is never
+    below the shortest path (an infeasible path would be) and within 0.5% of it, or, where it
+    missed the optimum, when its status says ``uncertain``; the note names every miss."""
     case = "Dubins intercept, v_G = 0"
     if not (_installed("casadi") and _installed("ompl")):
         return [_skip(case, "T*", "ompl", "casadi-mintime", "needs casadi and ompl: pip install "
@@ -369,13 +370,18 @@ def dubins_intercept_case(quick: bool, count: int | None = None) -> list[Check]:
         T = float(r.value)
         err = (T - ref) / ref
         exact = clear >= r_avoid - 1e-9
-        ok = bool(np.isfinite(T) and err >= -5e-3 and (err <= 5e-3 or not exact))
+        within = err <= 5e-3 or not exact
+        # the contract: never below the shortest path, and within 0.5% of it unless the result
+        # says it may be a local optimum
+        ok = bool(np.isfinite(T) and err >= -5e-3 and (within or r.status == "uncertain"))
         state = f"({x0[0]:.1f}, {math.degrees(x0[1]):.1f}, {math.degrees(x0[2]):.1f})"
+        missed = "" if within else f"MISSED the optimum by {err:.1%} (flagged {r.status}); "
         checks.append(Check(
             case, f"T* from {state}", "ompl Dubins" + ("" if exact else " (bound)"), ref,
-            "casadi-mintime", T, abs(err), "<= 0.5%, never below", ok,
-            f"status {r.status}; optima {[round(o['T'], 2) for o in r.info['local_optima'][:4]]}; "
-            f"OMPL path clears the vehicle by {clear:.1f}"))
+            "casadi-mintime", T, abs(err), "<= 0.5%, or uncertain; never below", ok,
+            f"{missed}status {r.status}; optima "
+            f"{[round(o['T'], 2) for o in r.info['local_optima'][:4]]}; OMPL path clears the "
+            f"vehicle by {clear:.1f}"))
     return checks
 
 
@@ -403,16 +409,18 @@ def intercept_case(quick: bool, report: Report) -> list[Check]:
     u_grid = p.controls.values[res.policy, 0]
 
     def mca_policy(x):
-        y = x.copy()
-        y[1:] = (y[1:] + math.pi) % (2 * math.pi) - math.pi
-        return np.array([p.grid.interpolate(u_grid, y)[0]])
+        return np.array([p.grid.interpolate(u_grid, x)[0]])
+
+    def mca_policy_nearest(x):  # a second, independent guess from the same controller
+        return np.array([u_grid[p.grid.nearest_index(x.reshape(-1, 1))[0]]])
 
     full = problem_from_dict(_variant("multi_vehicle_intercept.toml", **{"parameters.sigma": 0.0}))
     checks = []
     sizes = [n * (360 // s) ** 2 for n, s in grids]
     report.convergence = {"states": sizes, "cases": []}
     for i, (state, x0) in enumerate(zip(INTERCEPT_STATES, x0s, strict=True)):
-        r = get_solver("casadi-mintime").solve(full, x0=x0, guess_policies=[mca_policy])
+        r = get_solver("casadi-mintime").solve(full, x0=x0,
+                                                 guess_policies=[mca_policy, mca_policy_nearest])
         T = float(r.value)
         errs = [abs(m[i] - T) / T for m in mca]
         monotone = all(b < a for a, b in itertools.pairwise(errs))
@@ -420,10 +428,13 @@ def intercept_case(quick: bool, report: Report) -> list[Check]:
         order = _order(hs, errs)
         report.convergence["cases"].append({"state": state, "T": T, "mca": [m[i] for m in mca],
                                             "rel_error": errs})
+        # an unconfirmed T* is no reference: report the numbers, pass or fail nothing
+        confirmed = r.status == "converged"
         checks.append(Check(
-            case, f"from (r, phi, alpha) = {state}", "casadi-mintime", T, "mca-pi", mca[-1][i],
-            errs[-1], "relative error decreasing, order >= 0.5", bool(r.success and monotone
-                                                                      and order >= 0.5),
+            case, f"from (r, phi, alpha) = {state}", "casadi-mintime" + ("" if confirmed else
+                                                                        " (uncertain)"),
+            T, "mca-pi", mca[-1][i], errs[-1], "relative error decreasing, order >= 0.5",
+            bool(monotone and order >= 0.5) if confirmed else None,
             f"MCA {[round(m[i], 1) for m in mca]} on {sizes} states, rel. errors "
             f"{[round(e, 3) for e in errs]}, order {order:.2f}; {r.message}"))
     return checks

@@ -8,8 +8,9 @@ control bounds from the control set's range.
 - **Target.** The target box at the final node. A periodic axis is constrained on one branch,
   ``lo + 2 pi k <= x(T) <= hi + 2 pi k``, with ``k`` where the initial guess ends: the end condition
   is then linear, and cannot slide to another winding than the guess's.
-- **Avoid sets** hold at every RK4 sub-step before the final node. A half-space ``x_d <= v`` is the
-  linear ``x_d >= v``. A box is a smooth, conservative outside condition: with margins
+- **Avoid sets.** A half-space ``x_d <= v`` is the linear ``x_d >= v`` at every node before the
+  final one. A box holds at every RK4 sub-step before the final node (its corners could be cut
+  between nodes); it is a smooth, conservative outside condition: with margins
   ``m_i`` (distance outside each face, in half-widths), ``logsumexp(kappa m) >= log(K)``, which
   implies ``max m_i >= 0``; it keeps the path out of the box, at most ``log(K) / kappa``
   half-widths further than needed.
@@ -153,7 +154,7 @@ def _guess(problem, x0: np.ndarray, control, options: MinTimeOptions, window=Non
     Returns the final-time guess, the states and controls at the shooting nodes, and the time at
     which the path enters the target (``None`` if it does not within the horizon).
     """
-    steps = 4000
+    steps = 2000
     h = options.horizon / steps
     xs = np.empty((x0.size, steps + 1))
     us = np.empty((problem.controls.values.shape[1], steps))
@@ -357,7 +358,7 @@ class CasadiMinTime(Solver):
         periodic_target = [name for name, lo, hi in problem.target.bounds
                            if grid.axes[grid.index(name)].periodic and hi - lo < TWO_PI]
 
-        def solve_nlp(label, X0, U0, T0, branches):
+        def solve_nlp(label, X0, U0, T0, branches, max_iter=options.max_iter):
             """One NLP from the initial guess (X0, U0, T0), its periodic end conditions on
             ``branches`` (windings per periodic target axis)."""
             opti = ca.Opti()
@@ -367,7 +368,7 @@ class CasadiMinTime(Solver):
             T = opti.variable()
             opti.minimize(T)
             h = T / (N * options.rk_steps)
-            path = []  # every state before the final node where avoid sets must hold
+            path = []  # the RK4 sub-step states before the final node, where boxes must hold
             for k in range(N):
                 end, inner = rk4(X[:, k], U[:, k], h)
                 opti.subject_to(X[:, k + 1] == end)
@@ -385,10 +386,12 @@ class CasadiMinTime(Solver):
             for region in problem.avoid:
                 if isinstance(region, HalfSpace):
                     d = grid.index(region.axis)
-                    # avoid = {x_d <= v} minus the target: the path keeps x_d >= v (and vice versa)
-                    for x in path:
-                        opti.subject_to(x[d] >= region.value if region.side == "le"
-                                        else x[d] <= region.value)
+                    # avoid = {x_d <= v} minus the target: the path keeps x_d >= v (and vice
+                    # versa), at the nodes; a half-space has no corner to cut between them, and
+                    # the re-integration measures what remains
+                    nodes = X[d, 1:N]
+                    opti.subject_to(nodes >= region.value if region.side == "le"
+                                    else nodes <= region.value)
                     continue
                 for x in path:
                     margins = _box_margins(problem, region, x, ca.cos)
@@ -398,8 +401,7 @@ class CasadiMinTime(Solver):
             opti.set_initial(U, U0)
             opti.set_initial(T, T0)
             opti.solver("ipopt", {"print_time": False},
-                        {"print_level": 0, "tol": options.tol, "max_iter": options.max_iter,
-                         "sb": "yes"})
+                        {"print_level": 0, "tol": options.tol, "max_iter": max_iter, "sb": "yes"})
             try:
                 # A sharp box condition is far from convex near the corners: solve a soft one
                 # first and sharpen from its solution (continuation in kappa).
@@ -457,8 +459,11 @@ class CasadiMinTime(Solver):
                 if key in tried:
                     continue
                 tried.add(key)
+                # from the best path, a nearby optimum on the new winding converges fast; one
+                # that does not is rarely worth IPOPT's restoration phase
                 attempt, values = solve_nlp(f"best path, {'+'.join(names)} winding {step:+d}",
-                                            best[1], best[2], best[0], branches)
+                                            best[1], best[2], best[0], branches,
+                                            max_iter=min(options.max_iter, 300))
                 attempts.append(attempt)
                 if values is not None and values[0] < best[0] * (1.0 - options.same):
                     best, improved = values, True

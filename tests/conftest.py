@@ -42,12 +42,10 @@ def small_intercept_controller(small_intercept):
 @pytest.fixture()
 def small_files(tmp_path, problems_dir):
     """A coarse copy of the paper problem and of the shipped scenario."""
-    text = (problems_dir / "multi_vehicle_intercept.toml").read_text()
-    text = text.replace("n = 100", "n = 20").replace("step = 5", "step = 15")
-    text = text.replace("phi = [-10, 10]", "phi = [-15, 15]").replace("alpha = [-20, 20]",
-                                                                       "alpha = [-30, 30]")
+    from reference_problems import coarse_intercept_text
+
     problem = tmp_path / "small.toml"
-    problem.write_text(text)
+    problem.write_text(coarse_intercept_text())
     scen = (problems_dir / "five_vehicle_scenario.toml").read_text()
     scen = scen.replace('problem = "multi_vehicle_intercept.toml"', 'problem = "small.toml"')
     scen = scen.replace("runs = 1000", "runs = 60")

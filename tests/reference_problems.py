@@ -66,6 +66,16 @@ REFERENCES = [
 ]
 
 
+def coarse_intercept_text() -> str:
+    """The shipped paper problem file's text on a 20 x 24 x 24 grid, target widened to keep nodes."""
+    from occtoolbox.problems import path
+
+    text = path("multi_vehicle_intercept.toml").read_text()
+    text = text.replace("n = 100", "n = 20").replace("step = 5", "step = 15")
+    return text.replace("phi = [-10, 10]", "phi = [-15, 15]").replace("alpha = [-20, 20]",
+                                                                       "alpha = [-30, 30]")
+
+
 def coarse_intercept(n_r: int, name: str, step: float = 15, **parameters) -> SegmentProblem:
     """The paper's segment on a coarse grid (``n_r`` ranges, ``step`` degrees in both angles), with
     the target widened to two angle steps so that it still holds grid points. Keyword arguments

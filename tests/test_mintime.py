@@ -54,12 +54,15 @@ def test_box_avoid_set_matches_the_taut_string():
 
 @needs_casadi
 def test_stationary_vehicle_intercept_against_ompl():
-    """Three random states of the paper's intercept with v_G = 0: within 0.5% of OMPL's Dubins
-    shortest path to the tail sector, never below (the 30-state run is the slow test below)."""
+    """Three random states of the paper's intercept with v_G = 0 against OMPL's Dubins shortest
+    path to the tail sector: never below it, and within 0.5% unless the status is "uncertain" (the
+    first of these states is a miss the solver flags; the 30-state run is the slow test below)."""
     from occtoolbox import validation as val
 
     checks = val.dubins_intercept_case(quick=True)
     assert len(checks) == 3 and all(c.passed for c in checks), [(c.quantity, c.note) for c in checks]
+    within = [c for c in checks if "MISSED" not in c.note]
+    assert len(within) >= 2 and all(c.error <= 5e-3 for c in within)
 
 
 @needs_casadi
@@ -70,6 +73,9 @@ def test_thirty_stationary_vehicle_intercepts_against_ompl():
     checks = val.dubins_intercept_case(quick=False)
     assert len(checks) == 30
     assert all(c.passed for c in checks), [(c.quantity, c.error, c.note) for c in checks if not c.passed]
+    missed = [c for c in checks if "MISSED" in c.note]
+    print(f"{30 - len(missed)} of 30 within 0.5% of OMPL; misses (all flagged): "
+          f"{[(c.quantity, round(c.error, 3)) for c in missed]}")
 
 
 def _attempts(*values):

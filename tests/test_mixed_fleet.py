@@ -140,12 +140,11 @@ def test_still_vehicle_stays_and_calm_vehicle_drives_straight(small_intercept_co
 
 
 @pytest.fixture()
-def fleet_files(tmp_path, problems_dir):
+def fleet_files(tmp_path):
     """A coarse base problem and a function writing variants of it and scenarios naming them."""
-    base = (problems_dir / "multi_vehicle_intercept.toml").read_text()
-    base = base.replace("n = 100", "n = 20").replace("step = 5", "step = 15")
-    base = base.replace("phi = [-10, 10]", "phi = [-15, 15]").replace("alpha = [-20, 20]",
-                                                                       "alpha = [-30, 30]")
+    from reference_problems import coarse_intercept_text
+
+    base = coarse_intercept_text()
 
     def variant(name, old="", new=""):
         path = tmp_path / f"{name}.toml"

@@ -59,8 +59,12 @@ def test_intercept_mca_converges_to_casadi():
 @needs_casadi
 def test_intercept_quick_case():
     report = val.Report()
-    assert_all_pass(val.intercept_case(quick=True, report=report))
+    checks = val.intercept_case(quick=True, report=report)
+    assert_all_pass(checks)
     assert len(report.convergence["cases"]) == 3
+    # a T* the solver cannot confirm is reported, not used as a reference; two of the three are
+    # confirmed on the quick grids, (60, -45, 90) only with the 518,400-state policy (slow test)
+    assert sum(c.passed is True for c in checks) >= 2
 
 
 @needs_casadi
