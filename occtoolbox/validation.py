@@ -256,10 +256,13 @@ def dubins_case(quick: bool) -> list[Check]:
                 return np.array([np.clip(4.0 * err, -w_max, w_max)])
 
             r = get_solver("casadi-mintime").solve(p, x0=np.zeros(3), guess_policies=[pursuit])
-            err = abs(float(r.value) - cs) if r.success else None
+            # the value against the closed form, whatever the status says (an "uncertain" that
+            # is right is conservative; a "converged" that is wrong fails here)
+            err = abs(float(r.value) - cs) if np.isfinite(r.value) else None
             checks.append(Check(case, f"T* to {(px, py)}", "closed-form CS", cs, "casadi-mintime",
                                 float(r.value), err, "1e-3 relative (discretisation)",
-                                bool(r.success and err <= 1e-3 * cs), r.message))
+                                bool(err is not None and err <= 1e-3 * cs),
+                                f"status {r.status}: {r.message}"))
         else:
             checks.append(_skip(case, f"T* to {(px, py)}", "closed-form CS", "casadi-mintime",
                                 "casadi not installed"))

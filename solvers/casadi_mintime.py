@@ -242,19 +242,26 @@ def rollout_policy(problem, states: int):
     key = (problem.hash, states)
     if key in _ROLLOUTS:
         return _ROLLOUTS[key]
+    from occtoolbox.errors import OcctError
+
     start = time.perf_counter()
     coarse = coarse_deterministic(problem, states)
     if coarse is None:
         result = (None, {"note": "no rollout: a coarse grid's target holds no grid state"})
-    else:
+        _ROLLOUTS[key] = result
+        return result
+    try:
         # Gauss-Seidel value iteration: robust where a policy never reaches the target, which
         # deterministic chains have plenty of (policy iteration needs proper policies)
         res = get_solver("mca-vi").solve(coarse, options=SolveOptions(
             tol=1e-4, max_iterations=100_000, on_failure="ignore"))
+    except OcctError as exc:  # no chain without noise (e.g. a state that cannot move): say so
+        result = (None, {"note": f"no rollout: the sigma = 0 chain cannot be built ({exc})"})
+    else:
         tables = coarse.controls.values[res.policy].T  # (controls, states)
 
         def policy(x, t=0.0, grid=coarse.grid, tables=tables):
-            return np.array([grid.interpolate(t, x)[0] for t in tables])
+            return np.array([grid.interpolate(table, x)[0] for table in tables])
 
         result = (policy, {"states": coarse.grid.size, "shape": list(coarse.grid.shape),
                            "hjb_status": res.status, "seconds": round(time.perf_counter() - start, 3)})
@@ -438,6 +445,8 @@ class CasadiMinTime(Solver):
             T0, X0, U0, entered = _guess(problem, x0, control, options, window)
             if label.startswith("rollout"):
                 rollout["T"] = entered
+                if entered is None:
+                    rollout["note"] = "the rollout's path does not enter the target"
             attempt, values = solve_nlp(label, X0, U0, T0, end_branches(X0[:, -1]))
             attempts.append(attempt)
             if values is not None and (best is None or values[0] < best[0]):
@@ -505,7 +514,8 @@ def _confirm(T_best: float, optima: list[dict], T_rollout: float | None,
              options: MinTimeOptions) -> tuple[str, str]:
     """``converged`` with why, or ``uncertain`` with what to do."""
     reached = len(optima[0]["guesses"])
-    roll = "no rollout" if T_rollout is None else f"the rollout reaches the target at {T_rollout:.6g}"
+    roll = "no rollout time" if T_rollout is None else \
+        f"the rollout reaches the target at {T_rollout:.6g}"
     head = f"T* = {T_best:.6g}, from {reached} of {sum(len(o['guesses']) for o in optima)} " \
            f"converged guesses; {len(optima)} local optim{'um' if len(optima) == 1 else 'a'}; {roll}"
     if T_rollout is not None and T_rollout < T_best * (1.0 - options.agree):
