@@ -48,6 +48,10 @@ COARSEST_STATES = 10_000
 #: When a policy evaluation fails, this many value-iteration sweeps run before the next try.
 FALLBACK_SWEEPS = 50
 MAX_FALLBACKS = 20
+#: Policy updates without a better error bound after which policy iteration gives up. Where some
+#: policy never reaches the target (deterministic chains have them), its evaluation can accept an
+#: exploding value and cycle with an infinite bound forever; value iteration has no such failure.
+STALL_UPDATES = 25
 #: The coarse levels of the cascade stop at an error bound of this fraction of max |V|: they only
 #: have to give a good first policy. On the paper grid, 1e-3 instead of an absolute 1e-2 cut the
 #: cascade from 1.7 s to 1.2 s with the same fine-level iterations (10 updates, 26 Krylov).
@@ -89,12 +93,18 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         levels.append(coarse)
     quiet = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000, on_failure="ignore",
                          check_every=50, rel_tol=CASCADE_REL_TOL)
-    V = PolicyIteration().solve(levels[-1], quiet, cascade=False).value
+    result = PolicyIteration().solve(levels[-1], quiet, cascade=False)
+    if not result.success:  # no warm start rather than a wrong one
+        return None
+    V = result.value
     if len(levels) == 1:
         return V
     for i in range(len(levels) - 2, 0, -1):
         V0 = levels[i + 1].grid.interpolate(V, levels[i].coordinates)
-        V = PolicyIteration().solve(levels[i], quiet, value0=V0, cascade=False).value
+        result = PolicyIteration().solve(levels[i], quiet, value0=V0, cascade=False)
+        if not result.success:
+            return None
+        V = result.value
     return levels[1].grid.interpolate(V, levels[0].coordinates)
 
 
@@ -135,7 +145,15 @@ class PolicyIteration(Solver):
         message = ""
         repaired = 0
         fallbacks = 0
+        best_bound, best_at = bound, 0
         while bound > options.limit(V, free) and updates < options.max_iterations:
+            if bound < best_bound:
+                best_bound, best_at = bound, updates
+            elif updates - best_at >= STALL_UPDATES:
+                message = (f"policy iteration stalled: no better error bound in {STALL_UPDATES} "
+                           f"policy updates (bound {bound:.3g}); a policy that never reaches the "
+                           "target makes its evaluation singular: use method='mca-vi'.")
+                break
             if chain.discount == 0:  # with discounting every policy has a finite cost
                 repaired += make_proper(chain, policy, free)
             vmax = max(float(np.abs(V[free]).max()), 1e-300)

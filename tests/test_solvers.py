@@ -236,3 +236,25 @@ def test_relative_tolerance_stops_at_a_fraction_of_max_value():
         assert np.abs(result.value - tight.value).max() <= result.error_bound + tight.error_bound
         if method == "mca-vi":  # stopped on the relative limit, far above tol
             assert result.error_bound > 1e3 * loose.tol
+
+
+def test_policy_iteration_stops_where_policies_never_reach_the_target():
+    """The intercept of a still vehicle without noise has policies that circle forever. Policy
+    iteration used to cycle on them with an infinite bound, silently, for hours. It now stops with a
+    message naming mca-vi, and value iteration solves the same problem (its bound is the check)."""
+    from occtoolbox import problem_from_dict
+    from occtoolbox.problem_file import read_toml
+    from occtoolbox.problems import path
+
+    data = read_toml(path("multi_vehicle_intercept.toml"))
+    data["parameters"].update(v_G=0.0, sigma=0.0)
+    data["axis"][0]["n"] = 50
+    data["axis"][1]["step"] = data["axis"][2]["step"] = 10
+    problem = problem_from_dict(data)
+    pi = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=1e-6, on_failure="ignore"))
+    vi = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-6, max_iterations=10**6))
+    assert vi.success
+    if not pi.success:  # it may also converge; what it must not do is run on without an end
+        assert "stalled" in pi.message and "mca-vi" in pi.message
+    else:
+        assert np.abs(pi.value - vi.value).max() <= 1e-4
