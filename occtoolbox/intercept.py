@@ -205,13 +205,11 @@ class Fleet:
     @classmethod
     def from_controllers(cls, controllers: Sequence[SegmentController]) -> Fleet:
         check_fleet([c.problem for c in controllers])
-        distinct: dict[int, int] = {}
-        for c in controllers:
-            distinct.setdefault(id(c), len(distinct))
-        unique = list({id(c): c for c in controllers}.values())
+        unique = list({id(c): c for c in controllers}.values())  # in order of first use
+        index = {id(c): i for i, c in enumerate(unique)}
         sizes = np.array([c.grid.size for c in unique], dtype=np.int64)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
-        which = np.array([distinct[id(c)] for c in controllers])
+        which = np.array([index[id(c)] for c in controllers])
         rows = [_grid_rows(c) for c in controllers]
         per_vehicle = [np.ascontiguousarray(np.stack(col)) for col in zip(*rows, strict=True)]
         U = np.concatenate([np.asarray(c.time_grid, dtype=float) for c in unique])

@@ -147,13 +147,8 @@ def _box_margins(problem, region: Box, x, cos, h_floor: bool = True) -> list:
     return margins
 
 
-def _guess(problem, x0: np.ndarray, control, options: MinTimeOptions, window=None):
-    """Simulate the feedback ``control(x, t) -> u``; the guess ends where the path is nearest the
-    target.
-
-    Returns the final-time guess, the states and controls at the shooting nodes, and the time at
-    which the path enters the target (``None`` if it does not within the horizon).
-    """
+def _simulate(problem, x0: np.ndarray, control, options: MinTimeOptions):
+    """Euler path of the feedback ``control(x, t) -> u`` over the horizon: states, controls, step."""
     steps = 2000
     h = options.horizon / steps
     xs = np.empty((x0.size, steps + 1))
@@ -164,6 +159,18 @@ def _guess(problem, x0: np.ndarray, control, options: MinTimeOptions, window=Non
                            problem.controls.upper)
         b, _ = problem.sde.evaluate(xs[:, k:k + 1], us[:, k])
         xs[:, k + 1] = xs[:, k] + h * b[:, 0]
+    return xs, us, h
+
+
+def _guess(problem, path, options: MinTimeOptions, window=None):
+    """An initial guess from a simulated ``path``: it ends where the path enters the target, or
+    else where it is nearest the target (within ``window``, a time interval, if given).
+
+    Returns the final-time guess, the states and controls at the shooting nodes, and the time at
+    which the path enters the target (``None`` if it does not within the horizon).
+    """
+    xs, us, h = path
+    steps = us.shape[1]
     with np.errstate(invalid="ignore"):
         dist = _target_distance(problem, xs)
     dist[~np.all(np.isfinite(xs), axis=0)] = np.inf
@@ -347,7 +354,8 @@ class CasadiMinTime(Solver):
         # A control held at an extreme, then the middle one (turn, then go straight): the shape of
         # many minimum-time paths, with switch times spread over the time the rollout needs (or
         # the longest constant guess, without a rollout).
-        ends = [_guess(problem, x0, g, options) for _, g in guesses]
+        paths = {label: _simulate(problem, x0, g, options) for label, g in guesses}
+        ends = [_guess(problem, paths[label], options) for label, _ in guesses]
         T_ref = next((e[3] for e, (label, _) in zip(ends, guesses, strict=True)
                       if label.startswith("rollout") and e[3] is not None), None)
         # guesses that never enter the target end where they come nearest it, but not at the start
@@ -442,7 +450,9 @@ class CasadiMinTime(Solver):
         attempts = []
         best = None
         for label, control in guesses:
-            T0, X0, U0, entered = _guess(problem, x0, control, options, window)
+            if label not in paths:  # the switch guesses, simulated once here
+                paths[label] = _simulate(problem, x0, control, options)
+            T0, X0, U0, entered = _guess(problem, paths[label], options, window)
             if label.startswith("rollout"):
                 rollout["T"] = entered
                 if entered is None:

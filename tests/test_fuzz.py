@@ -182,28 +182,29 @@ def problem_property(doc):
     assert problem.grid.size >= 1
 
 
-def problem_text_property(doc):
+def _load_or_refuse(load, doc, name: str, beside: str | None = None) -> None:
+    """Write ``doc`` as TOML (with the base problem file beside it, if asked) and load it: a
+    refusal must be an OcctError, anything else fails the property."""
     with tempfile.TemporaryDirectory() as folder:
-        f = Path(folder) / "p.toml"
+        if beside is not None:
+            (Path(folder) / "p.toml").write_text(beside)
+        f = Path(folder) / name
         f.write_text(to_toml(doc))
         try:
-            load_problem(f)
+            load(f)
         except OcctError:
             pass
+
+
+def problem_text_property(doc):
+    _load_or_refuse(load_problem, doc, "p.toml")
 
 
 SCENARIO_BASE = tomllib.loads(SCENARIO)
 
 
 def scenario_property(doc):
-    with tempfile.TemporaryDirectory() as folder:
-        (Path(folder) / "p.toml").write_text(PROBLEM)
-        f = Path(folder) / "s.toml"
-        f.write_text(to_toml(doc))
-        try:
-            load_scenario(f)
-        except OcctError:
-            pass
+    _load_or_refuse(load_scenario, doc, "s.toml", beside=PROBLEM)
 
 
 _SAVED: dict = {}

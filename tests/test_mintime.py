@@ -130,3 +130,17 @@ def test_mintime_cli_reports_local_optima(problems_dir, capsys):
     assert data["local_optima"][0]["T"] == pytest.approx(data["T"])
     assert len(data["local_optima"][0]["guesses"]) >= 2 or "within" in data["message"]
     assert data["rollout"]["states"] > 0 and data["violation"] <= 1e-6
+
+
+@pytest.mark.parametrize(("field", "value", "says"), [
+    ("agree", 1.5, "agree must lie in (0, 1)"), ("same", 0.0, "same"),
+    ("rollout_states", 2, "rollout_states"), ("switch_fractions", (0.2, 1.0), "switch_fractions"),
+    ("rollout", "yes", "rollout"), ("sharpness", -1.0, "sharpness"),
+])
+def test_bad_mintime_options_are_refused(field, value, says):
+    from occtoolbox import ArgumentError
+    from occtoolbox.solvers.casadi_mintime import MinTimeOptions
+
+    with pytest.raises(ArgumentError) as info:
+        MinTimeOptions(**{field: value})
+    assert says in str(info.value), str(info.value)

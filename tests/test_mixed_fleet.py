@@ -237,3 +237,20 @@ def test_shipped_mixed_fleet_combines(problems_dir):
     kinds = {(float(q.sde.params["v_G"]), float(q.sde.params["sigma"])) for q in problems.values()}
     assert {v for v, _ in kinds} == {0.3, 0.5, 0.7} and len(kinds) == 3
     check_fleet(list(problems.values()))
+
+
+@pytest.mark.parametrize(("value", "says"), [(3, "expected the problem file's path"),
+                                              ("", "expected the problem file's path"),
+                                              ("nope.toml", "does not exist")])
+def test_bad_vehicle_problem_is_refused_by_key(fleet_files, value, says):
+    from occtoolbox import ProblemFileError
+
+    _, scenario = fleet_files
+    path = scenario(["base.toml"])
+    text = path.read_text().replace('problem = "base.toml"\n[simulation]',
+                                    f"problem = {value!r}\n[simulation]".replace("'", '"'))
+    path.write_text(text)
+    with pytest.raises(ProblemFileError) as info:
+        load_scenario(path)
+    msg = str(info.value)
+    assert "key 'vehicle[0].problem'" in msg and says in msg and str(path) in msg, msg
