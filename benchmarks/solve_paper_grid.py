@@ -1,17 +1,25 @@
 """Solve the paper's segment (100 x 72 x 72 = 518,400 states, 3 controls) and time each stage.
 
-    python benchmarks/solve_paper_grid.py [--method mca-pi] [--json] [--reference-sweeps 50]
+    python benchmarks/solve_paper_grid.py [--problem FILE] [--method mca-pi] [--json]
+                                          [--reference-sweeps 50] [--no-cli]
 
 Prints states, method, iterations, seconds per stage (chain, HJB, Kolmogorov) and peak RSS. It also
-times the reference Gauss-Seidel value-iteration kernel for a fixed number of sweeps in the same run,
-so speed-ups are ratios measured side by side rather than absolute times.
+times the reference Gauss-Seidel value-iteration kernel, always on the paper's upwind chain, for a
+fixed number of sweeps in the same run, so speed-ups are ratios measured side by side rather than
+absolute times. Unless ``--no-cli``, it then times ``occtoolbox solve FILE`` in a fresh process, as a
+user runs it (wall time from start to file written, and that process's peak RSS).
+
+``--problem problems/multi_vehicle_intercept_accurate.toml`` times the semi-Lagrangian file.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import resource
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +33,8 @@ from occtoolbox.solvers.common import SolveOptions
 from occtoolbox.solvers.mca_vi import sweep_orders
 
 from _machine import machine, peak_rss_mb
+
+PAPER = "multi_vehicle_intercept.toml"
 
 
 def reference_sweeps(chain, sweeps: int) -> float:
@@ -41,7 +51,22 @@ def reference_sweeps(chain, sweeps: int) -> float:
     return (time.perf_counter() - start) / sweeps
 
 
-def run(problem_file: str, method: str, reference: int) -> dict:
+def fresh_process(problem_file: str, method: str) -> dict:
+    """Wall seconds and peak RSS of ``occtoolbox solve`` in a new process (numba cache warm)."""
+    with tempfile.TemporaryDirectory() as folder:
+        out = Path(folder) / "controller.npz"
+        cmd = [sys.executable, "-m", "occtoolbox", "solve", problem_file, "--out", str(out),
+               "--method", method, "--json", "--quiet"]
+        start = time.perf_counter()
+        proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        wall = time.perf_counter() - start
+        if proc.returncode != 0:
+            raise SystemExit(f"occtoolbox solve failed: {proc.stderr.strip()}")
+        child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
+        return {"wall_seconds": round(wall, 2), "peak_rss_mb": round(child, 1)}
+
+
+def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
     problem = load_problem(problem_file)
     t0 = time.perf_counter()
     chain = problem.chain
@@ -49,10 +74,13 @@ def run(problem_file: str, method: str, reference: int) -> dict:
     hjb = get_solver(method).solve(problem, options=SolveOptions(tol=problem.settings.tol))
     bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy,
                                         options=SolveOptions(tol=problem.settings.bk_tol))
-    per_sweep = reference_sweeps(chain, reference) if reference else None
+    peak = peak_rss_mb()
+    yardstick = chain if chain.structured else load_problem(shipped(PAPER)).chain
+    per_sweep = reference_sweeps(yardstick, reference) if reference else None
     return {
         "machine": machine(),
         "problem": problem.name,
+        "scheme": problem.scheme.name,
         "states": problem.grid.size,
         "controls": problem.controls.size,
         "method": method,
@@ -64,27 +92,30 @@ def run(problem_file: str, method: str, reference: int) -> dict:
         "reference_gs_sweep_seconds": None if per_sweep is None else round(per_sweep, 5),
         "hjb_in_reference_sweeps": None if per_sweep is None else round(hjb.seconds / per_sweep, 1),
         "bk_in_reference_sweeps": None if per_sweep is None else round(bk.seconds / per_sweep, 1),
-        "peak_rss_mb": round(peak_rss_mb(), 1),
+        "peak_rss_mb": round(peak, 1),
+        "cli": fresh_process(problem_file, method) if cli else None,
     }
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--problem", default=str(shipped("multi_vehicle_intercept.toml")))
+    parser.add_argument("--problem", default=str(shipped(PAPER)))
     parser.add_argument("--method", default="mca-pi")
     parser.add_argument("--reference-sweeps", type=int, default=50)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--no-cli", action="store_true", help="skip the fresh-process timing")
     args = parser.parse_args()
     # Warm the numba caches on a tiny problem so compile time is not billed to a stage.
     get_solver(args.method).solve(load_problem(shipped("double_integrator_2d.toml")),
                                   options=SolveOptions(tol=1e-3, on_failure="ignore"))
-    r = run(args.problem, args.method, args.reference_sweeps)
+    r = run(args.problem, args.method, args.reference_sweeps, not args.no_cli)
     if args.json:
         print(json.dumps(r))
         return
     m = r["machine"]
     print(f"machine      {m['cores']} cores, {m['cpu']}, Python {m['python']}")
-    print(f"problem      {r['problem']}: {r['states']:,} states x {r['controls']} controls")
+    print(f"problem      {r['problem']}: {r['states']:,} states x {r['controls']} controls, "
+          f"{r['scheme']} scheme")
     print(f"chain        {r['chain']['seconds']:.2f} s, {r['chain']['megabytes']} MiB")
     h, b = r["hjb"], r["bk"]
     print(f"HJB          {h['method']}: {h['seconds']:.2f} s, {h['iterations']} iterations "
@@ -96,7 +127,10 @@ def main() -> None:
         print(f"reference    one Gauss-Seidel sweep {1e3 * r['reference_gs_sweep_seconds']:.1f} ms: "
               f"HJB = {r['hjb_in_reference_sweeps']} sweeps, Kolmogorov = "
               f"{r['bk_in_reference_sweeps']} sweeps")
-    print(f"peak RSS     {r['peak_rss_mb']:.0f} MiB")
+    print(f"peak RSS     {r['peak_rss_mb']:.0f} MiB (after HJB and Kolmogorov)")
+    if r["cli"]:
+        print(f"fresh CLI    occtoolbox solve: {r['cli']['wall_seconds']:.1f} s wall, "
+              f"peak RSS {r['cli']['peak_rss_mb']:.0f} MiB")
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from .problem import Costs, SegmentProblem, SolverSettings
 from .problem_file import load_problem, problem_from_dict
 from .registry import Solver, available_solvers, get_solver, register
 from .result import SolveResult
+from .scheme import Scheme
 from .segment import SegmentController, solve_segment
 from .sets import Box, HalfSpace
 from .supervisor import SwitchingSupervisor, conservative_switch_bound, switch_bound
@@ -65,6 +66,7 @@ __all__ = [
     "ProblemFileError",
     "ResourceError",
     "Scenario",
+    "Scheme",
     "SegmentController",
     "SegmentProblem",
     "SimulationOptions",

@@ -1,10 +1,15 @@
 """The Kushner-Dupuis locally consistent Markov chain of a segment problem.
 
-For every state ``s`` and control ``u`` the chain moves to one of the ``2 * ndim`` grid neighbours with
-rates ``lambda_i^+- = c sigma_i^2 / h_i^2 + b_i^+- / h_i`` (``c = 1/2`` for the Ito generator, 1 for the
-paper's literal form), holds for ``dt = 1 / sum(lambda)`` and jumps with ``p = lambda dt``. Periodic axes
-wrap; at a bounded edge the outward rate is dropped, which reflects the chain. The chain is built once
-and shared by every solver (value iteration, policy iteration, LP, Kolmogorov).
+The scheme (:mod:`occtoolbox.scheme`) decides the transitions; this module holds the chain type, the
+upwind scheme and the checks every chain passes. The semi-Lagrangian scheme is in
+:mod:`occtoolbox.semi_lagrangian`.
+
+Upwind: for every state ``s`` and control ``u`` the chain moves to one of the ``2 * ndim`` grid
+neighbours with rates ``lambda_i^+- = c sigma_i^2 / h_i^2 + b_i^+- / h_i`` (``c = 1/2`` for the Ito
+generator, 1 for the paper's literal form), holds for ``dt = 1 / sum(lambda)`` and jumps with
+``p = lambda dt``. Periodic axes wrap; at a bounded edge the outward rate is dropped, which reflects
+the chain. The chain is built once and shared by every solver (value iteration, policy iteration, LP,
+Kolmogorov).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import semi_lagrangian
 from .errors import DynamicsError
 from .problem import SegmentProblem
 
@@ -27,8 +33,10 @@ class MarkovChain:
     ----------
     prob : ndarray, shape (n, K, 2 * ndim)
         Jump probabilities to the neighbours in :attr:`neighbours` (0 where a rate was dropped).
-    neighbours : ndarray of int64, shape (n, 2 * ndim)
-        Neighbour order per axis ``d``: ``2 d`` is ``+h_d``, ``2 d + 1`` is ``-h_d``.
+    neighbours : ndarray of int, shape (n, J) or (n, K, J)
+        Where each jump goes. The upwind chain shares one table ``(n, 2 ndim)`` across controls, in
+        the order per axis ``d``: ``2 d`` is ``+h_d``, ``2 d + 1`` is ``-h_d`` (:attr:`structured`).
+        The semi-Lagrangian chain's neighbours depend on the control: ``(n, K, J)``.
     dt : ndarray, shape (n, K)
         Holding time; ``inf`` marks a control under which the state cannot move (excluded).
     cost_dt : ndarray, shape (n, K)
@@ -69,6 +77,23 @@ class MarkovChain:
         return self.status == INTERIOR if hjb else self.status != TARGET
 
     @property
+    def structured(self) -> bool:
+        """True for a nearest-neighbour stencil shared by all controls (the upwind chain), which the
+        multigrid and line smoothers of :mod:`solvers.linear` rely on."""
+        return self.neighbours.ndim == 2
+
+    def policy_neighbours(self, policy: np.ndarray) -> np.ndarray:
+        """The neighbour table ``(n, J)`` of the jumps a fixed policy makes."""
+        if self.structured:
+            return self.neighbours
+        return np.ascontiguousarray(
+            np.take_along_axis(self.neighbours, policy.astype(np.int64)[:, None, None], axis=1)[:, 0])
+
+    def control_neighbours(self, k: int) -> np.ndarray:
+        """The neighbour table ``(n, J)`` of control ``k``."""
+        return self.neighbours if self.structured else self.neighbours[:, k]
+
+    @property
     def nbytes(self) -> int:
         return sum(a.nbytes for a in (self.prob, self.neighbours, self.dt, self.cost_dt, self.status))
 
@@ -103,31 +128,18 @@ def neighbour_table(problem: SegmentProblem) -> np.ndarray:
     return table
 
 
-def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
-    """Construct and check the locally consistent chain of ``problem``.
+def evaluate_fields(problem: SegmentProblem) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Drift, diffusion and running cost on the grid for every control, checked.
 
     Raises
     ------
     DynamicsError
-        If drift, diffusion or cost is NaN/inf at a state (the message names it), or if a free state
-        cannot move under any control.
+        If one is NaN or infinite at a state (the message names it), or diffusion or cost is negative.
     """
     grid = problem.grid
     x = problem.coordinates
-    n, ndim, K = grid.size, grid.ndim, problem.controls.size
-    h = grid.steps[:, None]
-    lower_edge = np.zeros((ndim, n), dtype=bool)
-    upper_edge = np.zeros((ndim, n), dtype=bool)
-    idx = np.indices(grid.shape).reshape(ndim, -1)
-    for d, axis in enumerate(grid.axes):
-        if not axis.periodic:
-            lower_edge[d] = idx[d] == 0
-            upper_edge[d] = idx[d] == axis.n - 1
-
-    prob = np.empty((n, K, 2 * ndim), dtype=dtype)
-    dt = np.empty((n, K))
-    cost_dt = np.empty((n, K))
-    for k, u in enumerate(problem.controls.values):
+    fields = []
+    for u in problem.controls.values:
         b, sigma = problem.sde.evaluate(x, u)
         c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
         for name, arr in (("drift", b), ("diffusion", sigma), ("running cost", c[None, :])):
@@ -144,6 +156,25 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
             what = "diffusion" if (sigma < 0).any() else "running cost"
             s = int(np.argwhere((sigma < 0).any(axis=0) | (c < 0))[0, 0])
             raise DynamicsError(f"{what} is negative at state {_describe_state(problem, s)}")
+        fields.append((b, sigma, c))
+    return fields
+
+
+def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64):
+    """Probabilities ``(n, K, 2 ndim)``, the shared neighbour table ``(n, 2 ndim)`` and holding times."""
+    grid = problem.grid
+    n, ndim, K = grid.size, grid.ndim, len(fields)
+    h = grid.steps[:, None]
+    lower_edge = np.zeros((ndim, n), dtype=bool)
+    upper_edge = np.zeros((ndim, n), dtype=bool)
+    idx = np.indices(grid.shape).reshape(ndim, -1)
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            lower_edge[d] = idx[d] == 0
+            upper_edge[d] = idx[d] == axis.n - 1
+    prob = np.empty((n, K, 2 * ndim), dtype=dtype)
+    dt = np.empty((n, K))
+    for k, (b, sigma, _) in enumerate(fields):
         diff = problem.diffusion_factor * sigma**2 / h**2
         up = diff + np.maximum(b, 0.0) / h
         down = diff + np.maximum(-b, 0.0) / h
@@ -157,16 +188,37 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
         with np.errstate(divide="ignore", invalid="ignore"):
             dt[:, k] = np.where(moving, 1.0 / total, np.inf)
             prob[:, k, :] = np.where(moving[:, None], rates / total[:, None], 0.0)
-        cost_dt[:, k] = np.where(moving, c * np.where(moving, dt[:, k], 0.0), np.inf)
+    return prob, neighbour_table(problem), dt
 
+
+#: Transition builders by scheme name (see :mod:`occtoolbox.scheme`).
+TRANSITIONS = {"upwind": upwind_transitions, "semi-lagrangian": semi_lagrangian.transitions}
+
+
+def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
+    """Construct and check the locally consistent chain of ``problem``, by its scheme.
+
+    Raises
+    ------
+    DynamicsError
+        If drift, diffusion or cost is NaN/inf at a state (the message names it), or if a free state
+        cannot move under any control.
+    """
+    fields = evaluate_fields(problem)
+    prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, fields, dtype)
+    moving = np.isfinite(dt)
+    cost_dt = np.empty_like(dt)
+    for k, (_, _, c) in enumerate(fields):
+        cost_dt[:, k] = np.where(moving[:, k], c * np.where(moving[:, k], dt[:, k], 0.0), np.inf)
     if chain_cost_is_zero(cost_dt) and problem.costs.discount <= 0:
         raise DynamicsError("the running cost is 0 at every state and control and there is no "
                             "discount, so every policy costs 0; use running = 1 for minimum time")
-    status = np.zeros(n, dtype=np.int8)
+    grid = problem.grid
+    status = np.zeros(grid.size, dtype=np.int8)
     status[problem.avoid_mask] = AVOID
     status[problem.target_mask] = TARGET
     chain = MarkovChain(
-        prob, neighbour_table(problem), dt, cost_dt, status, float(problem.costs.penalty),
+        prob, neighbours, dt, cost_dt, status, float(problem.costs.penalty),
         float(problem.costs.discount), _min_running_cost(problem, cost_dt, dt),
         grid.shape, tuple(bool(a.periodic) for a in grid.axes),
     )

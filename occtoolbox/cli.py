@@ -1,4 +1,5 @@
-"""Command line: ``occtoolbox solve | query | check | simulate | reproduce | mintime | validate``.
+"""Command line: ``occtoolbox solve | query | check | converge | simulate | reproduce | mintime |
+validate``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
@@ -65,9 +66,9 @@ def cmd_solve(args) -> int:
     controller.save(out, overwrite=args.force)
     summary = controller.summary(p=0.05)
     payload = {**summary, "file": str(out), "hjb_status": hjb.status, "bk_status": bk.status,
-               "usable": not reasons}
+               "usable": not reasons, "scheme": problem.scheme.name}
     text = "\n".join([
-        f"problem      {problem.name} ({args.problem})",
+        f"problem      {problem.name} ({args.problem}), {problem.scheme.name} scheme",
         f"states       {summary['states']:,}",
         f"HJB          {hjb.method}: {hjb.iterations} iterations, residual {hjb.residual:.3g}, "
         f"error bound {_number(hjb.error_bound)}, {hjb.seconds:.2f} s [{hjb.status}]",
@@ -330,6 +331,38 @@ def cmd_check(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- converge
+def cmd_converge(args) -> int:
+    import numpy as np
+
+    from .convergence import grid_convergence, plot
+    from .problem_file import load_problem
+
+    if args.plot:
+        check_output_file(args.plot, args.force)
+    problem = load_problem(args.problem)
+    states = np.stack([problem.grid.parse_state(s) for s in args.state], axis=1)
+    study = grid_convergence(problem, states, levels=args.levels, coarsest=args.coarsest,
+                             method=args.method, progress=not args.quiet)
+    if args.plot:
+        plot(study, args.plot)
+    rows = [f"{study.problem} ({study.scheme} scheme): {len(study.levels)} levels, "
+            f"{study.seconds:.1f} s"]
+    for lv in study.levels:
+        rows.append(f"  level h = {lv.h:.3g} x file: grid {'x'.join(map(str, lv.shape))}, "
+                    f"HJB {lv.hjb_seconds:.1f} s ({lv.hjb_iterations} iterations), "
+                    f"Kolmogorov {lv.bk_seconds:.1f} s")
+    rows.extend(f"  skipped {why}" for why in study.skipped)
+    for s in study.states:
+        state = ",".join(f"{k}={v:.4g}" for k, v in s.state.items())
+        est = "n/a" if s.extrapolated is None else f"{s.extrapolated:.5g} +- {s.uncertainty:.2g}"
+        order = "n/a" if s.order is None else f"{s.order:.2f}"
+        rows.append(f"{state}: U = {', '.join(f'{u:.5g}' for u in s.U)} (coarse to fine); "
+                    f"order {order}; extrapolated {est} ({s.note})")
+    _emit(args, study.to_dict(), "\n".join(rows))
+    return 0
+
+
 # --------------------------------------------------------------------------- parser
 def _bounded_int(minimum: int, maximum: int):
     def parse(text: str) -> int:
@@ -426,6 +459,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="PNG of U against the Monte Carlo mean")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_check)
+
+    p = common(sub.add_parser("converge", help="grid-convergence study of U: order and "
+                              "extrapolated value"))
+    p.add_argument("problem", help="problem file (TOML)")
+    p.add_argument("--state", action="append", required=True,
+                   help="state in file units, e.g. r=100,phi=0,alpha=180 (repeatable)")
+    p.add_argument("--levels", type=_bounded_int(1, 8), default=3,
+                   help="number of grids, each with half the step of the one before (default 3)")
+    p.add_argument("--coarsest", type=_positive_float, default=1.0,
+                   help="step of the coarsest grid in multiples of the file's (default 1: the "
+                   "file's grid, then finer ones as memory allows; 4 with 3 levels ends at it)")
+    p.add_argument("--method", help="HJB solver (default from the file)")
+    p.add_argument("--plot", help="PNG of U against h with the extrapolated values")
+    p.add_argument("--force", action="store_true", help="overwrite an existing plot")
+    p.set_defaults(func=cmd_converge)
 
     p = common(sub.add_parser("mintime", help="deterministic minimum time with CasADi (sigma = 0)"))
     p.add_argument("problem", help="problem file (TOML)")

@@ -29,7 +29,7 @@ from .checks import boolean, choice, finite_points, integer, real, seed
 from .errors import ArgumentError, DynamicsError, ResourceError
 from .expressions import BINARY, CALL, CONST, NAME, UNARY, Expression
 from .progress import Progress
-from .sets import Box, HalfSpace
+from .sets import BGK, Box, HalfSpace
 from .table_kernels import grid_lookup, in_box
 
 EDGES = ("free", "reflect")
@@ -38,11 +38,6 @@ AVOID_MODES = ("pass", "stop")
 RUNNING, REACHED, STOPPED, NONFINITE = 0, 1, 2, 3
 #: Largest Monte Carlo accepted, in path-steps (an upper bound: finished paths stop).
 MAX_PATH_STEPS = 5e11
-#: Broadie, Glasserman and Kou (1997): a diffusion monitored every dt crosses a barrier later than the
-#: continuous one, on average as if the barrier were ``BGK * sigma * sqrt(dt)`` further away. The
-#: target's faces are moved out by that much, which turns the O(sqrt(dt)) bias of the hitting time
-#: into O(dt) (checked on the Brownian exit time in tests/test_closed_loop.py).
-BGK = 0.5826
 
 _OPS = {"add": "+", "sub": "-", "mul": "*", "truediv": "/", "pow": "**", "neg": "-", "pos": "+"}
 _FUNCS = {"sin": "math.sin", "cos": "math.cos", "tan": "math.tan", "atan2": "math.atan2",

@@ -16,6 +16,7 @@ from .dynamics import SDE, ControlSet
 from .errors import ArgumentError
 from .expressions import Expression
 from .grid import Grid, check_name
+from .scheme import Scheme
 from .sets import Box, Region, union_contains
 
 GENERATORS = ("ito", "paper")
@@ -139,6 +140,10 @@ class SegmentProblem:
     name : str
     source : str, optional
         Problem file it came from, for messages.
+    definition : Mapping, optional
+        The parsed problem file.
+    scheme : Scheme
+        How the chain is built: the paper's upwind scheme (default) or semi-Lagrangian.
     """
 
     grid: Grid
@@ -152,10 +157,11 @@ class SegmentProblem:
     name: str = "segment"
     source: str | None = None
     definition: Mapping | None = None
+    scheme: Scheme = field(default_factory=Scheme)
 
     def __post_init__(self) -> None:
         for name, kind in (("grid", Grid), ("sde", SDE), ("controls", ControlSet), ("costs", Costs),
-                           ("settings", SolverSettings)):
+                           ("settings", SolverSettings), ("scheme", Scheme)):
             if not isinstance(getattr(self, name), kind):
                 raise ArgumentError(f"{name} must be a {kind.__name__}, got "
                                     f"{type(getattr(self, name)).__name__}")
@@ -212,6 +218,8 @@ class SegmentProblem:
             "avoid": [r.to_dict() for r in self.avoid],
             "costs": self.costs.describe(),
             "generator": self.generator,
+            # only a non-default scheme enters, so upwind problems keep the hashes they had
+            **({} if self.scheme.is_default else {"scheme": self.scheme.describe()}),
         }
 
     @cached_property

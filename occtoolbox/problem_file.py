@@ -17,6 +17,7 @@ from .errors import ArgumentError, OcctError, ProblemFileError
 from .expressions import RESERVED, ExpressionError, parse
 from .grid import Axis, Grid, check_name, check_units
 from .problem import GENERATORS, Costs, SegmentProblem, SolverSettings, check_resources
+from .scheme import SCHEME_NAMES, Scheme
 from .sets import Box, HalfSpace
 
 #: Largest problem or scenario file read, in bytes: real files are a few KB.
@@ -24,12 +25,13 @@ MAX_FILE_BYTES = 1_000_000
 
 TOP_KEYS = {
     "name", "description", "generator", "parameters", "axis", "control", "drift", "diffusion",
-    "target", "avoid", "costs", "solver",
+    "target", "avoid", "costs", "solver", "scheme",
 }
 AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
 CONTROL_KEYS = {"name", "lo", "hi", "n"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations"}
+SCHEME_KEYS = {"name", "courant", "max_step", "substeps"}
 
 
 def read_toml(path: Path) -> dict:
@@ -130,11 +132,13 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
         raise ProblemFileError(path, "avoid", "expected [[avoid]] tables")
     avoid = tuple(_avoid(path, f"avoid[{i}]", e, grid) for i, e in enumerate(avoid_entries))
     settings = _settings(path, _section(path, data, "solver", dict, required=False))
+    scheme = _scheme(path, _section(path, data, "scheme", dict, required=False))
 
     try:
         problem = SegmentProblem(
             grid, sde, controls, target, avoid, costs, generator, settings,
             name=str(data.get("name", Path(str(path)).stem)), source=str(path), definition=data,
+            scheme=scheme,
         )
     except ArgumentError as exc:
         raise ProblemFileError(path, None, str(exc)) from None
@@ -359,6 +363,24 @@ def _settings(path, table: Mapping) -> SolverSettings:
         kwargs["max_iterations"] = int(number(path, "solver.max_iterations", table["max_iterations"],
                                                positive=True, integer=True))
     return SolverSettings(**kwargs)
+
+
+def _scheme(path, table: Mapping) -> Scheme:
+    check_keys(path, "scheme", table, SCHEME_KEYS)
+    name = table.get("name", "upwind")
+    if not isinstance(name, str) or name not in SCHEME_NAMES:
+        raise ProblemFileError(path, "scheme.name", f"must be one of {list(SCHEME_NAMES)}, got {name!r}")
+    kwargs: dict = {"name": name}
+    for key in ("courant", "max_step"):
+        if key in table:
+            kwargs[key] = number(path, f"scheme.{key}", table[key], positive=True)
+    if "substeps" in table:
+        kwargs["substeps"] = int(number(path, "scheme.substeps", table["substeps"], positive=True,
+                                        integer=True))
+    try:
+        return Scheme(**kwargs)
+    except ArgumentError as exc:
+        raise ProblemFileError(path, "scheme", str(exc)) from None
 
 
 def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> None:

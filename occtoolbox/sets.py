@@ -10,6 +10,13 @@ from .checks import choice, real
 from .errors import ArgumentError
 from .grid import Grid
 
+#: Monitoring a diffusion only at the ends of steps of length dt misses crossings in between: on average
+#: the discretely watched path hits a barrier as if it were ``BGK * sigma * sqrt(dt)`` further away
+#: (Broadie, Glasserman and Kou, 1997; the constant is -zeta(1/2)/sqrt(2 pi)). Moving a target's faces
+#: out by that much turns the O(sqrt(dt)) bias of the hitting time into O(dt). Used by the closed-loop
+#: check and by the semi-Lagrangian chain, both of which look at the state once per step.
+BGK = 0.5826
+
 #: Closed sets are tested with this tolerance times the axis step, so that grid points lying exactly
 #: on a face (such as phi = +-10 deg on a 5 deg grid) count as inside despite rounding.
 BOUNDARY_TOLERANCE = 1e-9
@@ -43,14 +50,19 @@ class Box:
     def of(cls, **bounds: tuple[float, float]) -> Box:
         return cls(tuple((k, float(v[0]), float(v[1])) for k, v in bounds.items()))
 
-    def contains(self, grid: Grid, x: np.ndarray) -> np.ndarray:
-        """Boolean mask of the states ``x`` (shape ``(ndim, n)``) inside the closed box."""
+    def contains(self, grid: Grid, x: np.ndarray, widen: np.ndarray | None = None) -> np.ndarray:
+        """Boolean mask of the states ``x`` (shape ``(ndim, n)``) inside the closed box.
+
+        ``widen`` (shape ``(ndim, n)``, optional) moves each face out by that much per state.
+        """
         x = grid.as_points(x)
         inside = np.ones(x.shape[1], dtype=bool)
         for name, lo, hi in self.bounds:
             d = grid.index(name)
             axis = grid.axes[d]
             tol = BOUNDARY_TOLERANCE * axis.step
+            if widen is not None:
+                tol = tol + widen[d]
             if axis.periodic:
                 span = axis.hi - axis.lo
                 offset = np.mod(x[d] - lo, span)

@@ -9,8 +9,23 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit, prange
+from numba.extending import overload
 
 INF = np.inf
+
+
+def jump_target(nbr, s, k, j):
+    """Where jump ``j`` of state ``s`` under control ``k`` goes: ``nbr[s, j]`` for a stencil shared by
+    all controls (the upwind chain), ``nbr[s, k, j]`` for per-control neighbours (semi-Lagrangian).
+    Resolved when a kernel is compiled, so the upwind kernels run as before."""
+    return nbr[s, j] if nbr.ndim == 2 else nbr[s, k, j]
+
+
+@overload(jump_target, inline="always")
+def _jump_target(nbr, s, k, j):
+    if nbr.ndim == 2:
+        return lambda nbr, s, k, j: nbr[s, j]
+    return lambda nbr, s, k, j: nbr[s, k, j]
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -21,7 +36,7 @@ def _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, default_k):
     holding time over controls.
     """
     K = dt.shape[1]
-    J = nbr.shape[1]
+    J = prob.shape[2]
     best = INF
     best_k = default_k
     dt_min = INF
@@ -32,7 +47,7 @@ def _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, default_k):
             dt_min = dt[s, k]
         acc = cost_dt[s, k]
         for j in range(J):
-            acc += prob[s, k, j] * V[nbr[s, j]]
+            acc += prob[s, k, j] * V[jump_target(nbr, s, k, j)]
         if beta > 0.0:
             acc /= 1.0 + beta * dt[s, k]
         if acc < best:
@@ -79,14 +94,15 @@ def bellman_residual(V, prob, nbr, dt, cost_dt, beta, free, policy_out, rate_out
 
 @njit(cache=True, parallel=True, nogil=True)
 def policy_system(policy, prob, nbr, dt, cost_dt, beta, free, boundary, weights, diag, rhs):
-    """Scaled linear system of a fixed policy, ``diag*x - sum(weights*x[nbr]) = rhs`` on free states.
+    """Scaled linear system of a fixed policy, ``diag*x - sum(weights*x[nbr_pi]) = rhs`` on free
+    states, where ``nbr_pi`` is :meth:`occtoolbox.chain.MarkovChain.policy_neighbours`.
 
     Rows are divided by the holding time, so the residual is in cost per unit time: the generator
     form ``(beta - L) x = c``. Couplings to fixed (non-free) states move to ``rhs``; non-free rows are
     identity rows with ``rhs = 0`` (the solution there is zero and the fixed values are added back).
     """
     n = policy.shape[0]
-    J = nbr.shape[1]
+    J = prob.shape[2]
     for s in prange(n):
         if not free[s]:
             diag[s] = 1.0
@@ -98,7 +114,7 @@ def policy_system(policy, prob, nbr, dt, cost_dt, beta, free, boundary, weights,
         h = dt[s, k]
         acc = cost_dt[s, k] / h
         for j in range(J):
-            t = nbr[s, j]
+            t = jump_target(nbr, s, k, j)
             w = prob[s, k, j] / h
             if free[t]:
                 weights[s, j] = w
@@ -436,7 +452,7 @@ def greedy_policy(V, prob, nbr, dt, cost_dt, beta, states, delta, policy_out):
     produced V. Used for the final policy of every HJB solver and for avoid states in Kolmogorov.
     """
     K = dt.shape[1]
-    J = nbr.shape[1]
+    J = prob.shape[2]
     for i in prange(states.shape[0]):
         s = states[i]
         best = _bellman_min(V, prob, nbr, dt, cost_dt, beta, s, 0)[0]
@@ -445,7 +461,7 @@ def greedy_policy(V, prob, nbr, dt, cost_dt, beta, states, delta, policy_out):
                 continue
             acc = cost_dt[s, k]
             for j in range(J):
-                acc += prob[s, k, j] * V[nbr[s, j]]
+                acc += prob[s, k, j] * V[jump_target(nbr, s, k, j)]
             if beta > 0.0:
                 acc /= 1.0 + beta * dt[s, k]
             if acc <= best + delta:
@@ -457,7 +473,7 @@ def greedy_policy(V, prob, nbr, dt, cost_dt, beta, states, delta, policy_out):
 def _reach_pass(reach, policy, prob, nbr, dt, free, any_action, forward):
     n = reach.shape[0]
     K = dt.shape[1]
-    J = nbr.shape[1]
+    J = prob.shape[2]
     changed = 0
     for i in range(n):
         s = i if forward else n - 1 - i
@@ -470,7 +486,7 @@ def _reach_pass(reach, policy, prob, nbr, dt, free, any_action, forward):
                 continue
             hit = False
             for j in range(J):
-                if prob[s, k, j] > 0.0 and reach[nbr[s, j]]:
+                if prob[s, k, j] > 0.0 and reach[jump_target(nbr, s, k, j)]:
                     hit = True
                     break
             if hit:

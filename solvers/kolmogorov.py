@@ -19,7 +19,7 @@ from occtoolbox.progress import Progress
 from occtoolbox.registry import Solver, register
 
 from .common import SolveOptions, finish
-from .linear import Hierarchy, PolicySystem
+from .linear import PolicySystem, hierarchy_for
 
 
 @register
@@ -48,7 +48,7 @@ class Kolmogorov(Solver):
         free = chain.free_mask(hjb=False)
         boundary = np.zeros(chain.n_states)
         system = PolicySystem(chain, full_policy, free, boundary, chain.dt, 0.0,
-                              Hierarchy(chain, free))
+                              hierarchy_for(chain, free))
         progress = Progress(f"bk {self.name}", options.progress)
         U, info = system.solve(value0, options.tol, options.max_iterations, progress)
         progress.close(info.iterations, info.residual)

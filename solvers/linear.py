@@ -198,6 +198,13 @@ class Hierarchy:
         self.line_axis = strongest_axis(chain)
 
 
+def hierarchy_for(chain: MarkovChain, free: np.ndarray) -> Hierarchy | None:
+    """The multigrid levels of ``chain``, or None where its stencil is not the shared
+    nearest-neighbour one that aggregation and line smoothing need (the semi-Lagrangian chain):
+    its systems are then solved by Gauss-Seidel-preconditioned GMRES on the fine level alone."""
+    return Hierarchy(chain, free) if chain.structured else None
+
+
 def _coarsen(agg: Aggregation, weights, nbr, diag, coarse_nbr):
     """Galerkin coarse operator, in the same (weights, neighbours, diagonal) form."""
     J = nbr.shape[1]
@@ -264,7 +271,7 @@ class PolicySystem:
     def __init__(self, chain: MarkovChain, policy: np.ndarray, free: np.ndarray,
                  boundary: np.ndarray, cost_dt: np.ndarray, discount: float,
                  hierarchy: Hierarchy | None):
-        n, J = chain.n_states, chain.neighbours.shape[1]
+        n, J = chain.n_states, chain.prob.shape[2]
         self.free = free
         self.boundary = boundary
         weights = np.empty((n, J))
@@ -274,7 +281,7 @@ class PolicySystem:
                               cost_dt, discount, free, boundary, weights, diag, self.rhs)
         # level 0 is the fine system; level k+1 the Galerkin operator of aggregation k
         if hierarchy is None:
-            self.ops = [(weights, chain.neighbours, diag)]
+            self.ops = [(weights, chain.policy_neighbours(policy), diag)]
             self.aggs, self.blocks = [], [None]
         else:
             self.ops = [(weights, hierarchy.neighbours[0], diag)]

@@ -64,8 +64,9 @@ class LinearProgram(Solver):
             cols.append(col[s])
             data.append(disc)
             b = chain.cost_dt[s, k].copy()
-            for j in range(chain.neighbours.shape[1]):
-                t = chain.neighbours[s, j]
+            neighbours = chain.control_neighbours(k)
+            for j in range(chain.prob.shape[2]):
+                t = neighbours[s, j]
                 p = chain.prob[s, k, j]
                 inside = free[t] & (p > 0)
                 rows.append(row_ids[inside])

@@ -14,7 +14,7 @@ from occtoolbox.registry import Solver, register
 
 from . import kernels
 from .common import SolveOptions, error_bound, finish
-from .linear import Hierarchy, PolicySystem
+from .linear import PolicySystem, hierarchy_for
 from .mca_vi import greedy_residual, initial_value, sweep_orders
 
 
@@ -135,7 +135,7 @@ class PolicyIteration(Solver):
         for i in range(WARMUP_SWEEPS):
             kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
                                      chain.cost_dt, chain.discount, forward if i % 2 == 0 else backward)
-        hierarchy = Hierarchy(chain, free)
+        hierarchy = hierarchy_for(chain, free)
         progress = Progress(f"hjb {self.name}", options.progress)
         policy, rate, _ = greedy_residual(chain, V)
         bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
@@ -200,4 +200,5 @@ class PolicyIteration(Solver):
         return finish(self.name, V, policy, updates, rho, time.perf_counter() - start, converged,
                       message, options, bound, chain=chain,
                       info={"krylov_iterations": krylov, "repaired_states": repaired,
-                            "fallbacks": fallbacks, "levels": 1 + len(hierarchy.levels)})
+                            "fallbacks": fallbacks,
+                            "levels": 1 + (len(hierarchy.levels) if hierarchy else 0)})

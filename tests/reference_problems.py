@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, SegmentProblem
+from occtoolbox.scheme import Scheme
 
 
 @dataclass(frozen=True)
@@ -60,9 +61,16 @@ def pure_drift(n: int = 51, speed: float = 0.8, length: float = 3.0) -> SegmentP
     )
 
 
+SEMI_LAGRANGIAN = Scheme("semi-lagrangian")
+
 REFERENCES = [
     Reference("brownian-1d", brownian_exit(81), lambda c: brownian_exact(c[0]), 0.01),
     Reference("pure-drift", pure_drift(), lambda c: (3.0 - c[0]) / 0.8, 1e-9),
+    # measured errors 0.019 and 0.0375 (a path is charged up to one midpoint substep past the target)
+    Reference("brownian-1d-sl", brownian_exit(81).with_(scheme=SEMI_LAGRANGIAN),
+              lambda c: brownian_exact(c[0]), 0.025),
+    Reference("pure-drift-sl", pure_drift().with_(scheme=SEMI_LAGRANGIAN),
+              lambda c: (3.0 - c[0]) / 0.8, 0.05),
 ]
 
 

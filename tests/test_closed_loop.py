@@ -70,6 +70,8 @@ def test_results_depend_on_the_seed_only(brownian):
     ("dubins_point.toml", [[0.0, 5.0], [0.0, -5.0], [0.0, 1.0]], None),
     ("multi_vehicle_intercept.toml", [[100.0, 150.0], [0.0, 1.0], [3.0, 0.5]],
      {"axis.0.n": 20, "axis.1.step": 15, "axis.2.step": 15}),
+    ("multi_vehicle_intercept_accurate.toml", [[100.0, 150.0], [0.0, 1.0], [3.0, 0.5]],
+     {"axis.0.n": 20, "axis.1.step": 15, "axis.2.step": 15}),
 ])
 @pytest.mark.parametrize("lookup", ["nearest", "linear"])
 def test_every_shipped_problem_can_be_checked(name, states, sizes, lookup):

@@ -1,0 +1,170 @@
+"""The semi-Lagrangian chain: local consistency, the bridge correction, files and hashes."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, ProblemFileError, SegmentProblem
+from occtoolbox.chain import build_chain
+from occtoolbox.errors import ArgumentError
+from occtoolbox.problem_file import load_problem, problem_from_dict, read_toml
+from occtoolbox.problems import path
+from occtoolbox.scheme import Scheme
+from occtoolbox.segment import solve_segment
+from occtoolbox.semi_lagrangian import bridge_hit
+from occtoolbox.solvers.common import SolveOptions
+
+from reference_problems import brownian_exact, brownian_exit
+
+SL = Scheme("semi-lagrangian")
+
+
+def constant_plane(b=(0.3, -0.2), sigma=(0.0, 0.25), n=41):
+    """dx = b dt + sigma dw on a periodic square: constant coefficients, no boundary in the way."""
+    grid = Grid((Axis("x", -np.pi, np.pi, n, periodic=True), Axis("y", -np.pi, np.pi, n,
+                                                                  periodic=True)))
+    return SegmentProblem(
+        grid, SDE(lambda x, u, p: np.stack([np.full(x.shape[1], b[0]), np.full(x.shape[1], b[1])]),
+                  lambda x, u, p: np.stack([np.full(x.shape[1], sigma[0]),
+                                            np.full(x.shape[1], sigma[1])])),
+        ControlSet.from_bounds({"u": (0.0, 0.0, 1)}), Box.of(x=(3.0, 3.1)),
+        costs=Costs(1.0, 0.0), scheme=SL)
+
+
+def test_local_consistency_moments():
+    """Mean displacement b tau exactly (linear interpolation keeps linear functions); variance
+    sigma^2 tau on the noisy axis plus at most the interpolation's h^2/4 on each axis."""
+    problem = constant_plane()
+    chain = build_chain(problem)
+    x = problem.coordinates
+    far = np.flatnonzero(np.abs(x[0]) < 1.5)  # away from the target at x = 3
+    h = problem.grid.steps
+    span = 2 * np.pi
+    for s in far[::97]:
+        p, t, tau = chain.prob[s, 0], chain.neighbours[s, 0], chain.dt[s, 0]
+        assert p.min() >= 0 and abs(p.sum() - 1) < 1e-12
+        dx = np.mod(x[:, t] - x[:, [s]] + span / 2, span) - span / 2
+        mean = dx @ p
+        np.testing.assert_allclose(mean, [0.3 * tau, -0.2 * tau], atol=1e-12)
+        var = ((dx - mean[:, None]) ** 2) @ p
+        assert 0.0 <= var[0] <= h[0] ** 2 / 4 + 1e-12
+        assert 0.25**2 * tau - 1e-12 <= var[1] <= 0.25**2 * tau + h[1] ** 2 / 4 + 1e-12
+
+
+def test_step_is_courant_cells_of_drift():
+    problem = constant_plane(sigma=(0.0, 0.0))
+    chain = build_chain(problem)
+    h = problem.grid.steps[0]
+    free = chain.status == 0
+    # the drift crosses 3 cells on its fastest axis (x, at 0.3) unless the path stops at the target
+    assert np.isclose(np.median(chain.dt[free, 0]), 3 * h / 0.3)
+    assert chain.prob.shape[2] == 2**2 + 1  # one branch (no noise) of 4 corners, and the target
+
+
+def test_bridge_probability_matches_closed_form():
+    """A path from a to z with the face c above both crosses with exp(-2 (c-a)(c-z) / (s^2 tau))."""
+    grid = Grid((Axis("x", 0.0, 10.0, 11),))
+    problem = SegmentProblem(grid, SDE(lambda x, u, p: np.zeros_like(x),
+                                       lambda x, u, p: np.ones_like(x)),
+                             ControlSet.from_bounds({"u": (0.0, 0.0, 1)}), Box.of(x=(6.0, 7.0)),
+                             costs=Costs(1.0, 0.0))
+    a = np.array([[3.0, 3.0, 8.5, 3.0]])
+    z = np.array([[4.0, 6.5, 9.0, 9.5]])
+    tau = np.full(4, 2.0)
+    p = bridge_hit(problem, 0, a, z, tau, np.zeros(4), 1.0)
+    below = math.exp(-2 * (6 - 3) * (6 - 4) / 2.0)
+    above = math.exp(-2 * (8.5 - 7) * (9 - 7) / 2.0)
+    np.testing.assert_allclose(p, [below, 1.0, above, 1.0], rtol=1e-12)
+    # watched only over the last half of the step: the bridge's position at tau/2 is Gaussian
+    late = bridge_hit(problem, 0, a[:, :1], z[:, :1], tau[:1], np.array([1.0]), 1.0)[0]
+    rng = np.random.default_rng(1)
+    y = 3.5 + math.sqrt(0.5) * rng.standard_normal(400_000)
+    mc = np.mean(np.where(y >= 6, 1.0, np.exp(-2 * np.maximum(6 - y, 0) * 2 / 1.0)))
+    assert abs(late - mc) < 4 * math.sqrt(mc * (1 - mc) / y.size) + 1e-4
+    assert late < below
+
+
+def test_brownian_exit_near_the_target():
+    """The bridge removes the sqrt(tau) boundary layer: the error next to the target shrinks with h
+    (it was 0.31 at n = 21 and 0.05 at n = 161 when the chain tested only the end of each step)."""
+    errs = []
+    for n in (41, 161):
+        problem = brownian_exit(n).with_(scheme=SL)
+        _, _, bk = solve_segment(problem)
+        x = problem.coordinates[0]
+        near = x > 1.5
+        errs.append(np.abs(bk.value - brownian_exact(x))[near].max())
+    assert errs[1] < 0.012 and errs[1] < errs[0] / 2.5, errs
+
+
+def test_scheme_in_problem_file(tmp_path):
+    data = read_toml(path("multi_vehicle_intercept.toml"))
+    data["axis"][0]["n"] = 20
+    data["axis"][1]["step"] = data["axis"][2]["step"] = 15
+    data["target"] = {"r": [5, 15], "phi": [-15, 15], "alpha": [-30, 30]}
+    data["scheme"] = {"name": "semi-lagrangian", "courant": 2, "substeps": 3}
+    problem = problem_from_dict(data, "sl.toml")
+    assert problem.scheme == Scheme("semi-lagrangian", courant=2.0, substeps=3)
+    chain = problem.chain
+    assert not chain.structured and chain.neighbours.shape == (problem.grid.size, 3, 2 * 8 + 1)
+    for bad, key in (({"name": "upwinds"}, "scheme.name"), ({"name": "semi-lagrangian", "tau": 1},
+                     "scheme.tau"), ({"name": "semi-lagrangian", "courant": -1}, "scheme.courant"),
+                     ({"courant": 2}, "scheme")):
+        data["scheme"] = bad
+        with pytest.raises(ProblemFileError, match=key.replace(".", r"\.")):
+            problem_from_dict(data, "sl.toml")
+
+
+def test_options_are_validated():
+    for kwargs in ({"name": "sl"}, {"name": "semi-lagrangian", "courant": 0},
+                   {"name": "semi-lagrangian", "courant": 80},
+                   {"name": "semi-lagrangian", "substeps": 0},
+                   {"name": "semi-lagrangian", "max_step": float("nan")},
+                   {"name": "upwind", "substeps": 8}):
+        with pytest.raises(ArgumentError):
+            Scheme(**kwargs)
+
+
+def test_upwind_hash_unchanged_and_scheme_changes_it():
+    """Saved paper-grid controllers stay valid: the upwind problem's hash is the one of the previous
+    build. A semi-Lagrangian problem is a different discrete problem."""
+    problem = load_problem(path("multi_vehicle_intercept.toml"))
+    assert problem.hash.startswith("80ad658d1857")
+    assert problem.with_(scheme=SL).hash != problem.hash
+
+
+def test_semi_lagrangian_solvers_agree_on_coarse_intercept():
+    """mca-vi and mca-pi reach the same V on the semi-Lagrangian chain, and its U is finite."""
+    from reference_problems import coarse_intercept
+
+    problem = coarse_intercept(20, "sl").with_(scheme=SL)
+    tight = SolveOptions(tol=1e-7, max_iterations=200_000)
+    _, vi, _ = solve_segment(problem, method="mca-vi", options=tight)
+    _, pi, bk = solve_segment(problem, method="mca-pi", options=tight)
+    assert vi.success and pi.success and bk.success
+    free = problem.chain.status == 0
+    assert np.abs(vi.value[free] - pi.value[free]).max() <= vi.error_bound + pi.error_bound
+    assert np.isfinite(bk.value).all() and (bk.value >= 0).all()
+
+
+@pytest.mark.slow
+def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
+    """On the paper grid the semi-Lagrangian U is much nearer the closed-loop Monte Carlo mean than
+    the upwind U (measured at 20 random states: 0.8-11.5% above it against 7.7-42%)."""
+    from occtoolbox.closed_loop import closed_loop
+
+    states = np.array([[100, 0, np.pi], [60, 0.5, 2.0], [30, -1.0, 0.3], [150, 2.5, -2.0],
+                       [80, -2.0, 1.0]]).T
+    biases = {}
+    for name in ("multi_vehicle_intercept.toml", "multi_vehicle_intercept_accurate.toml"):
+        controller, hjb, bk = solve_segment(load_problem(path(name)))
+        assert hjb.success and bk.success
+        result = closed_loop(controller, states, runs=2000, dt=0.05, seed=5)
+        biases[name] = np.array([s.bias for s in result.states])
+    upwind, sl = biases.values()
+    assert (upwind > 0.05).all()
+    assert np.median(np.abs(sl)) < 0.5 * np.median(upwind), biases
+    assert np.abs(sl).max() < 0.12, biases
