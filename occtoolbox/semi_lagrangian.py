@@ -5,8 +5,8 @@ From grid state ``x`` under control ``u`` the chain
 1. follows the drift for a step ``tau``, by ``substeps`` midpoint-rule steps. The step is the time in
    which the drift crosses ``courant`` cells on its fastest axis, shortened where the noise would
    jump too far (:func:`step_length`); it shrinks like h, so the interpolation diffusion
-   ``h^2 / tau`` vanishes with h. A path that enters the target (or the avoid set) stops there, and
-   ``tau`` ends;
+   ``h^2 / tau`` vanishes with h. The path stops, and ``tau`` ends, where it enters the avoid set or
+   enters or leaves the target on the axes without noise;
 2. splits the noise into ``2 m`` points ``y +- sigma_d sqrt(2 c m tau) e_d``, one pair per noisy axis
    ``d`` (``m`` of them), each of probability ``1 / (2 m)``: mean ``b tau``, covariance
    ``2 c sigma^2 tau``, as local consistency needs (``c = 1/2`` for the Ito generator);
@@ -15,7 +15,7 @@ From grid state ``x`` under control ``u`` the chain
    the noise path, conditioned on its end points, is a Brownian bridge, and :func:`bridge_hit` sends
    the probability that it crossed a target face to the target. Testing the end point alone would
    make the target look smaller by about ``0.58 sigma sqrt(tau)`` per face (Broadie, Glasserman and
-   Kou, 1997), a bias that on the paper problem put U 10-45% above the closed loop.
+   Kou, 1997), a bias that on the paper problem put U 6-45% above the closed loop.
 
 At a bounded edge the drift's path is stopped (clipped) and noise points are mirrored, the discrete
 image of a reflected diffusion; the upwind scheme reflects by dropping the outward rate. The result
