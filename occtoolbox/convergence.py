@@ -190,6 +190,8 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
     method : str, optional
         HJB solver; default from the problem.
 
+    Notes
+    -----
     Levels that do not fit in memory are skipped and named in ``skipped``: the study then ends at
     the finest level that fits.
     """

@@ -92,3 +92,21 @@ def test_cli_converge_json(capsys, tmp_path):
     assert png.stat().st_size > 1000
     assert main(["converge", str(path("brownian_exit_1d.toml")), "--state", "x=0.5", "--plot",
                  str(png), "--quiet"]) == 2  # the plot exists: refused before any solve
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--state", "y=1"], "y"),
+    (["--state", "x=0.5", "--levels", "0"], "levels"),
+    (["--state", "x=0.5", "--coarsest", "-2"], "coarsest"),
+    (["--state", "x=0.5", "--coarsest", "80"], "points"),
+])
+def test_cli_converge_bad_arguments(argv, message, capsys):
+    """Each mistake gives one line naming the argument, and exit code 2."""
+    from occtoolbox.problems import path
+
+    with pytest.raises(SystemExit) as exc:  # argparse errors exit; library errors return 2
+        code = main(["converge", str(path("brownian_exit_1d.toml")), "--quiet", *argv])
+        raise SystemExit(code)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and message in err, err
