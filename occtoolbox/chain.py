@@ -31,8 +31,9 @@ class MarkovChain:
 
     Attributes
     ----------
-    prob : ndarray, shape (n, K, 2 * ndim)
-        Jump probabilities to the neighbours in :attr:`neighbours` (0 where a rate was dropped).
+    prob : ndarray, shape (n, K, J)
+        Jump probabilities to the neighbours in :attr:`neighbours` (0 where a rate was dropped);
+        ``J = 2 ndim`` for the upwind chain.
     neighbours : ndarray of int, shape (n, J) or (n, K, J)
         Where each jump goes. The upwind chain shares one table ``(n, 2 ndim)`` across controls, in
         the order per axis ``d``: ``2 d`` is ``+h_d``, ``2 d + 1`` is ``-h_d`` (:attr:`structured`).
