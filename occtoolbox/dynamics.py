@@ -77,6 +77,27 @@ class ControlSet:
 
 
 @dataclass(frozen=True)
+class ExpressionField:
+    """A vector field written in the expression language, evaluated on arrays of states.
+
+    An object rather than a closure, so that problems built from files pickle with the standard
+    library (for process pools and clusters)."""
+
+    state_names: tuple[str, ...]
+    control_names: tuple[str, ...]
+    expressions: tuple[Expression, ...]
+
+    def __call__(self, x, u, p):
+        env = dict(p)
+        env.update(zip(self.state_names, x, strict=True))
+        env.update(zip(self.control_names, np.atleast_1d(u), strict=True))
+        n = np.shape(x)[1] if np.ndim(x) == 2 else 1
+        # NaN/inf are reported once, by name and state, by the chain builder.
+        with np.errstate(all="ignore"):
+            return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in self.expressions])
+
+
+@dataclass(frozen=True)
 class SDE:
     """Drift and diagonal diffusion of a controlled SDE, with parameter values.
 
@@ -93,6 +114,11 @@ class SDE:
     def __post_init__(self) -> None:
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
 
+    def __reduce__(self):
+        # the parameters are held in a read-only mapping, which does not pickle: rebuild from a dict
+        return (type(self), (self.drift, self.diffusion, dict(self.params), self.drift_expressions,
+                             self.diffusion_expressions))
+
     @classmethod
     def from_expressions(
         cls,
@@ -102,19 +128,10 @@ class SDE:
         diffusion: tuple[Expression, ...],
         params: Mapping[str, float],
     ) -> SDE:
-        def make(exprs: tuple[Expression, ...]) -> VectorField:
-            def field_(x, u, p):
-                env = dict(p)
-                env.update(zip(state_names, x, strict=True))
-                env.update(zip(control_names, np.atleast_1d(u), strict=True))
-                n = np.shape(x)[1] if np.ndim(x) == 2 else 1
-                # NaN/inf are reported once, by name and state, by the chain builder.
-                with np.errstate(all="ignore"):
-                    return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in exprs])
+        return cls(ExpressionField(tuple(state_names), tuple(control_names), tuple(drift)),
+                   ExpressionField(tuple(state_names), tuple(control_names), tuple(diffusion)),
+                   params, tuple(drift), tuple(diffusion))
 
-            return field_
-
-        return cls(make(drift), make(diffusion), params, tuple(drift), tuple(diffusion))
 
     def evaluate(self, x: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Drift and diffusion at states ``x`` (``(ndim, n)``) for one control ``u``."""

@@ -5,7 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from functools import cached_property
 from types import MappingProxyType
 
@@ -180,6 +180,14 @@ class SegmentProblem:
             for n in names:
                 self.grid.index(n)
 
+    def __reduce__(self):
+        # only the definition travels: cached grids, masks and the chain (138 MB on the paper grid)
+        # are rebuilt on first use, and the read-only mapping of the file's contents becomes a dict
+        values = {f.name: getattr(self, f.name) for f in fields(self)}
+        if values["definition"] is not None:
+            values["definition"] = dict(values["definition"])
+        return (_rebuild_problem, (values,))
+
     @cached_property
     def coordinates(self) -> np.ndarray:
         check_resources(self.grid, self.controls.size)
@@ -231,3 +239,7 @@ class SegmentProblem:
     def with_(self, **changes) -> SegmentProblem:
         """A copy with fields replaced (dataclasses.replace, keeping validation)."""
         return replace(self, **changes)
+
+
+def _rebuild_problem(values: dict) -> SegmentProblem:
+    return SegmentProblem(**values)
