@@ -41,14 +41,14 @@ def test_a_built_chain_does_not_travel():
     assert len(pickle.dumps(problem)) == before
 
 
-def _solve_U(problem):
+def _expected_times(problem):
     _, _, bk = solve_segment(problem)
     return bk.value
 
 
 def test_a_worker_process_solves_to_the_same_numbers():
     problem = coarse_intercept(12, "worker")
-    local = _solve_U(problem)
+    local = _expected_times(problem)
     with ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn")) as pool:
-        remote = pool.submit(_solve_U, problem).result(timeout=300)
+        remote = pool.submit(_expected_times, problem).result(timeout=300)
     np.testing.assert_array_equal(local, remote)
