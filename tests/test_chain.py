@@ -66,3 +66,101 @@ def test_bad_grid_arguments():
         Axis("a", 0.0, 3.0, 5, periodic=True, units="rad")
     with pytest.raises(ArgumentError, match="exactly one of n or step"):
         Axis.from_units("x", 0, 1)
+
+
+def _numpy_upwind(problem, fields):
+    """The numpy build the numba kernels replaced, kept as their reference."""
+    grid = problem.grid
+    n, ndim, K = grid.size, grid.ndim, len(fields)
+    h = grid.steps[:, None]
+    idx = np.indices(grid.shape).reshape(ndim, -1)
+    lower_edge = np.zeros((ndim, n), dtype=bool)
+    upper_edge = np.zeros((ndim, n), dtype=bool)
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            lower_edge[d] = idx[d] == 0
+            upper_edge[d] = idx[d] == axis.n - 1
+    prob = np.empty((n, K, 2 * ndim))
+    dt = np.empty((n, K))
+    for k, (b, sigma, _) in enumerate(fields):
+        diff = problem.diffusion_factor * sigma**2 / h**2
+        up = diff + np.maximum(b, 0.0) / h
+        down = diff + np.maximum(-b, 0.0) / h
+        up[upper_edge] = 0.0
+        down[lower_edge] = 0.0
+        rates = np.empty((n, 2 * ndim))
+        rates[:, 0::2] = up.T
+        rates[:, 1::2] = down.T
+        total = rates.sum(axis=1)
+        moving = total > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dt[:, k] = np.where(moving, 1.0 / total, np.inf)
+            prob[:, k, :] = np.where(moving[:, None], rates / total[:, None], 0.0)
+    table = np.empty((n, 2 * ndim), dtype=np.int64)
+    flat = np.arange(n)
+    for d, axis in enumerate(grid.axes):
+        for col, step in ((2 * d, 1), (2 * d + 1, -1)):
+            moved = idx.copy()
+            kk = idx[d] + step
+            if axis.periodic:
+                moved[d] = np.mod(kk, axis.n)
+                table[:, col] = np.ravel_multi_index(moved, grid.shape)
+            else:
+                inside = (kk >= 0) & (kk < axis.n)
+                moved[d] = np.clip(kk, 0, axis.n - 1)
+                table[:, col] = np.where(inside, np.ravel_multi_index(moved, grid.shape), flat)
+    return prob, table, dt
+
+
+@pytest.mark.parametrize("name", ["multi_vehicle_intercept.toml", "brownian_exit_1d.toml",
+                                  "double_integrator_2d.toml", "dubins_point.toml", "lqr_2d.toml"])
+def test_numba_build_is_identical_to_numpy(name):
+    """Bit for bit: the kernels do the numpy build's arithmetic in its order."""
+    from occtoolbox.chain import evaluate_fields, upwind_transitions
+    from occtoolbox.problem_file import load_problem
+    from occtoolbox.problems import path
+
+    problem = load_problem(path(name))
+    fields = evaluate_fields(problem)
+    for got, want in zip(upwind_transitions(problem, fields), _numpy_upwind(problem, fields),
+                         strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_numba_build_handles_two_point_periodic_axes_and_still_states():
+    """Periodic axes of 2 points (+h and -h are the same neighbour) and states that cannot move."""
+    from occtoolbox.chain import evaluate_fields, upwind_transitions
+
+    grid = Grid((Axis("x", 0.0, 1.0, 5), Axis("t", 0.0, 2.0, 2, periodic=True)))
+    problem = SegmentProblem(
+        grid, SDE(lambda x, u, p: np.stack([np.where(x[0] > 0.6, 0.0, u[0] + 0 * x[0]),
+                                            np.zeros(x.shape[1])]),
+                  lambda x, u, p: np.zeros_like(x)),
+        ControlSet.from_bounds({"u": (0.0, 1.0, 2)}), Box.of(x=(0.0, 0.0)))
+    fields = evaluate_fields(problem)
+    for got, want in zip(upwind_transitions(problem, fields), _numpy_upwind(problem, fields),
+                         strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def test_consistency_check_catches_bad_probabilities():
+    """The one-pass kernel finds a negative probability, one above 1, and a row that does not sum
+    to 1 (only on moving rows), as the numpy reductions did."""
+    from dataclasses import replace
+
+    from occtoolbox.chain import check_consistency
+
+    problem = make(lambda x, u, q: np.full_like(x, 0.3), lambda x, u, q: np.full_like(x, 0.2),
+                   (Axis("x", 0.0, 1.0, 30),), controls=(0.0, 0.1))
+    chain = build_chain(problem)
+    check_consistency(chain, problem)
+    for value, match in ((-1e-9, "left"), (1.5, "left"), (0.7, "sum")):
+        prob = chain.prob.copy()
+        prob[7, 0, 0] = value
+        with pytest.raises(DynamicsError, match=match):
+            check_consistency(replace(chain, prob=prob), problem)
+    prob = chain.prob.copy()
+    dt = chain.dt.copy()
+    prob[7, 0, :] = 0.3  # a row that does not sum to 1 is ignored where the control cannot move
+    dt[7, 0] = np.inf
+    check_consistency(replace(chain, prob=prob, dt=dt), problem)
