@@ -63,7 +63,10 @@ def fresh_process(problem_file: str, method: str) -> dict:
         if proc.returncode != 0:
             raise SystemExit(f"occtoolbox solve failed: {proc.stderr.strip()}")
         child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024
-        return {"wall_seconds": round(wall, 2), "peak_rss_mb": round(child, 1)}
+        stages = json.loads(proc.stdout)["seconds"]
+        # what the command does not time itself: the interpreter, imports, numba cache loading
+        stages["startup"] = round(wall - stages["total"], 3)
+        return {"wall_seconds": round(wall, 2), "peak_rss_mb": round(child, 1), "stages": stages}
 
 
 def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
@@ -129,8 +132,12 @@ def main() -> None:
               f"{r['bk_in_reference_sweeps']} sweeps")
     print(f"peak RSS     {r['peak_rss_mb']:.0f} MiB (after HJB and Kolmogorov)")
     if r["cli"]:
-        print(f"fresh CLI    occtoolbox solve: {r['cli']['wall_seconds']:.1f} s wall, "
-              f"peak RSS {r['cli']['peak_rss_mb']:.0f} MiB")
+        c = r["cli"]
+        st = c["stages"]
+        print(f"fresh CLI    occtoolbox solve: {c['wall_seconds']:.1f} s wall, peak RSS "
+              f"{c['peak_rss_mb']:.0f} MiB: startup and imports {st['startup']:.2f}, load "
+              f"{st['load']:.2f}, chain {st['chain']:.2f}, HJB {st['hjb']:.2f}, Kolmogorov "
+              f"{st['bk']:.2f}, other {st['solve_other']:.2f}, save {st['save']:.2f} s")
 
 
 if __name__ == "__main__":

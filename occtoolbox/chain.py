@@ -108,11 +108,38 @@ def _describe_state(problem: SegmentProblem, s: int) -> str:
     return ", ".join(parts)
 
 
-def neighbour_table(problem: SegmentProblem) -> np.ndarray:
+#: Grids with at least this many states x controls are built by the numba kernels of
+#: :mod:`occtoolbox.chain_kernels`; smaller ones by numpy. The kernels compile for about 4 s on first
+#: use (once per install, then the numba cache serves), which only pays where numpy takes seconds:
+#: numpy needs about 0.65 us per state and control, so 1.6 s on the paper grid's 1.6 M but 8 s on
+#: 199 x 144 x 144 x 3, where the kernels take 0.5-0.8 s. Both give identical results.
+KERNEL_BUILD_MIN = 4_000_000
+
+
+def _use_kernels(problem: SegmentProblem) -> bool:
+    return problem.grid.size * problem.controls.size >= KERNEL_BUILD_MIN
+
+
+def neighbour_table(problem: SegmentProblem, kernels: bool | None = None) -> np.ndarray:
     """Flat indices of the ``+-`` neighbours along each axis (self where a bounded edge is hit)."""
     grid = problem.grid
     table = np.empty((grid.size, 2 * grid.ndim), dtype=np.int64)
-    chain_kernels.neighbour_table(np.array(grid.shape, dtype=np.int64), grid.periodic, table)
+    if _use_kernels(problem) if kernels is None else kernels:
+        chain_kernels.neighbour_table(np.array(grid.shape, dtype=np.int64), grid.periodic, table)
+        return table
+    idx = np.indices(grid.shape).reshape(grid.ndim, -1)
+    flat = np.arange(grid.size)
+    for d, axis in enumerate(grid.axes):
+        for col, step in ((2 * d, 1), (2 * d + 1, -1)):
+            moved = idx.copy()
+            k = idx[d] + step
+            if axis.periodic:
+                moved[d] = np.mod(k, axis.n)
+                table[:, col] = np.ravel_multi_index(moved, grid.shape)
+            else:
+                inside = (k >= 0) & (k < axis.n)
+                moved[d] = np.clip(k, 0, axis.n - 1)
+                table[:, col] = np.where(inside, np.ravel_multi_index(moved, grid.shape), flat)
     return table
 
 
@@ -148,23 +175,49 @@ def evaluate_fields(problem: SegmentProblem) -> list[tuple[np.ndarray, np.ndarra
     return fields
 
 
-def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64):
+def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64, kernels: bool | None = None):
     """Probabilities ``(n, K, 2 ndim)``, the shared neighbour table ``(n, 2 ndim)`` and holding times.
 
-    One numba kernel per control (:func:`chain_kernels.upwind_step`): 0.47 s on 199 x 144 x 144
-    states where the numpy expressions took 7.9 s, with identical results (tests/test_chain.py
-    keeps the numpy build as the reference).
+    Large grids use one numba kernel per control (:func:`chain_kernels.upwind_step`, see
+    :data:`KERNEL_BUILD_MIN`; ``kernels`` forces either path). The kernel does numpy's arithmetic in
+    numpy's order, so both paths give identical results (tests/test_chain.py).
     """
     grid = problem.grid
     n, ndim, K = grid.size, grid.ndim, len(fields)
-    shape = np.array(grid.shape, dtype=np.int64)
+    kernels = _use_kernels(problem) if kernels is None else kernels
     prob = np.empty((n, K, 2 * ndim), dtype=dtype)
     dt = np.empty((n, K))
+    if kernels:
+        shape = np.array(grid.shape, dtype=np.int64)
+        for k, (b, sigma, _) in enumerate(fields):
+            chain_kernels.upwind_step(np.ascontiguousarray(b, dtype=np.float64),
+                                      np.ascontiguousarray(sigma, dtype=np.float64), grid.steps,
+                                      problem.diffusion_factor, shape, grid.periodic, prob[:, k],
+                                      dt[:, k])
+        return prob, neighbour_table(problem, kernels), dt
+    h = grid.steps[:, None]
+    lower_edge = np.zeros((ndim, n), dtype=bool)
+    upper_edge = np.zeros((ndim, n), dtype=bool)
+    idx = np.indices(grid.shape).reshape(ndim, -1)
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            lower_edge[d] = idx[d] == 0
+            upper_edge[d] = idx[d] == axis.n - 1
     for k, (b, sigma, _) in enumerate(fields):
-        chain_kernels.upwind_step(np.ascontiguousarray(b, dtype=np.float64),
-                                  np.ascontiguousarray(sigma, dtype=np.float64), grid.steps,
-                                  problem.diffusion_factor, shape, grid.periodic, prob[:, k], dt[:, k])
-    return prob, neighbour_table(problem), dt
+        diff = problem.diffusion_factor * sigma**2 / h**2
+        up = diff + np.maximum(b, 0.0) / h
+        down = diff + np.maximum(-b, 0.0) / h
+        up[upper_edge] = 0.0
+        down[lower_edge] = 0.0
+        rates = np.empty((n, 2 * ndim))
+        rates[:, 0::2] = up.T
+        rates[:, 1::2] = down.T
+        total = rates.sum(axis=1)
+        moving = total > 0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            dt[:, k] = np.where(moving, 1.0 / total, np.inf)
+            prob[:, k, :] = np.where(moving[:, None], rates / total[:, None], 0.0)
+    return prob, neighbour_table(problem, kernels), dt
 
 
 #: Transition builders by scheme name (see :mod:`occtoolbox.scheme`).
@@ -216,11 +269,16 @@ def _min_running_cost(problem: SegmentProblem, cost_dt: np.ndarray, dt: np.ndarr
 
 def check_consistency(chain: MarkovChain, problem: SegmentProblem) -> None:
     """Local-consistency checks: probabilities in [0, 1] summing to 1, finite dt for some control."""
-    p_min, p_max, sum_error = chain_kernels.probability_extremes(chain.prob, chain.dt)
+    p = chain.prob
+    moving = np.isfinite(chain.dt)
+    if chain.dt.size >= KERNEL_BUILD_MIN:  # one pass instead of three
+        p_min, p_max, sum_error = chain_kernels.probability_extremes(p, chain.dt)
+    else:
+        p_min, p_max = p.min(), p.max()
+        sum_error = np.abs(np.where(moving, p.sum(axis=2), 1.0) - 1.0).max()
     if p_min < 0 or p_max > 1 + 1e-12:
         raise DynamicsError("transition probabilities left [0, 1]; this is a bug, please report it")
-    moving = np.isfinite(chain.dt)
-    tol = 1e-6 if chain.prob.dtype == np.float32 else 1e-12
+    tol = 1e-6 if p.dtype == np.float32 else 1e-12
     if sum_error > tol:
         raise DynamicsError("transition probabilities do not sum to 1; this is a bug, please report it")
     stuck = chain.free_mask(hjb=False) & ~moving.any(axis=1)

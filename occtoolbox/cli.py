@@ -53,10 +53,15 @@ def cmd_solve(args) -> int:
     from .problem_file import load_problem
     from .segment import solve_segment, unusable_reasons
 
+    started = time.perf_counter()
     problem = load_problem(args.problem)
     out = Path(args.out) if args.out else Path(args.problem).with_suffix(".npz")
     check_output_file(out, args.force)  # before the solve, not after it
+    loaded = time.perf_counter()
+    _ = problem.chain  # built here so that its time is reported apart from the solvers'
+    built = time.perf_counter()
     controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet)
+    solved = time.perf_counter()
     reasons = unusable_reasons(controller, hjb, bk)
     if reasons and not args.allow_unconverged:
         raise UnusableResultError(f"{'; '.join(reasons)}. Nothing was written; pass "
@@ -64,9 +69,15 @@ def cmd_solve(args) -> int:
     for reason in reasons:
         print(f"warning: {reason} (saved because of --allow-unconverged)", file=sys.stderr)
     controller.save(out, overwrite=args.force)
+    saved = time.perf_counter()
     summary = controller.summary(p=0.05)
+    # seconds of this command after the interpreter and the package were imported
+    timings = {"load": loaded - started, "chain": built - loaded, "hjb": hjb.seconds,
+               "bk": bk.seconds, "solve_other": solved - built - hjb.seconds - bk.seconds,
+               "save": saved - solved, "total": saved - started}
     payload = {**summary, "file": str(out), "hjb_status": hjb.status, "bk_status": bk.status,
-               "usable": not reasons, "scheme": problem.scheme.name}
+               "usable": not reasons, "scheme": problem.scheme.name,
+               "seconds": {k: round(v, 3) for k, v in timings.items()}}
     text = "\n".join([
         f"problem      {problem.name} ({args.problem}), {problem.scheme.name} scheme",
         f"states       {summary['states']:,}",
@@ -78,6 +89,9 @@ def cmd_solve(args) -> int:
         f"U_min        {summary['U_min']:.4g}   (outside the target)",
         f"switch bound {summary['switch_bound']}   (Theorem 1, conservative, p = 0.05)",
         f"saved        {out}",
+        f"seconds      load {timings['load']:.2f}, chain {timings['chain']:.2f}, HJB "
+        f"{timings['hjb']:.2f}, Kolmogorov {timings['bk']:.2f}, save {timings['save']:.2f}; "
+        f"total {timings['total']:.2f}",
     ])
     _emit(args, payload, text)
     return 0 if not reasons else 1

@@ -68,50 +68,6 @@ def test_bad_grid_arguments():
         Axis.from_units("x", 0, 1)
 
 
-def _numpy_upwind(problem, fields):
-    """The numpy build the numba kernels replaced, kept as their reference."""
-    grid = problem.grid
-    n, ndim, K = grid.size, grid.ndim, len(fields)
-    h = grid.steps[:, None]
-    idx = np.indices(grid.shape).reshape(ndim, -1)
-    lower_edge = np.zeros((ndim, n), dtype=bool)
-    upper_edge = np.zeros((ndim, n), dtype=bool)
-    for d, axis in enumerate(grid.axes):
-        if not axis.periodic:
-            lower_edge[d] = idx[d] == 0
-            upper_edge[d] = idx[d] == axis.n - 1
-    prob = np.empty((n, K, 2 * ndim))
-    dt = np.empty((n, K))
-    for k, (b, sigma, _) in enumerate(fields):
-        diff = problem.diffusion_factor * sigma**2 / h**2
-        up = diff + np.maximum(b, 0.0) / h
-        down = diff + np.maximum(-b, 0.0) / h
-        up[upper_edge] = 0.0
-        down[lower_edge] = 0.0
-        rates = np.empty((n, 2 * ndim))
-        rates[:, 0::2] = up.T
-        rates[:, 1::2] = down.T
-        total = rates.sum(axis=1)
-        moving = total > 0
-        with np.errstate(divide="ignore", invalid="ignore"):
-            dt[:, k] = np.where(moving, 1.0 / total, np.inf)
-            prob[:, k, :] = np.where(moving[:, None], rates / total[:, None], 0.0)
-    table = np.empty((n, 2 * ndim), dtype=np.int64)
-    flat = np.arange(n)
-    for d, axis in enumerate(grid.axes):
-        for col, step in ((2 * d, 1), (2 * d + 1, -1)):
-            moved = idx.copy()
-            kk = idx[d] + step
-            if axis.periodic:
-                moved[d] = np.mod(kk, axis.n)
-                table[:, col] = np.ravel_multi_index(moved, grid.shape)
-            else:
-                inside = (kk >= 0) & (kk < axis.n)
-                moved[d] = np.clip(kk, 0, axis.n - 1)
-                table[:, col] = np.where(inside, np.ravel_multi_index(moved, grid.shape), flat)
-    return prob, table, dt
-
-
 @pytest.mark.parametrize("name", ["multi_vehicle_intercept.toml", "brownian_exit_1d.toml",
                                   "double_integrator_2d.toml", "dubins_point.toml", "lqr_2d.toml"])
 def test_numba_build_is_identical_to_numpy(name):
@@ -122,8 +78,8 @@ def test_numba_build_is_identical_to_numpy(name):
 
     problem = load_problem(path(name))
     fields = evaluate_fields(problem)
-    for got, want in zip(upwind_transitions(problem, fields), _numpy_upwind(problem, fields),
-                         strict=True):
+    for got, want in zip(upwind_transitions(problem, fields, kernels=True),
+                         upwind_transitions(problem, fields, kernels=False), strict=True):
         np.testing.assert_array_equal(got, want)
 
 
@@ -138,18 +94,21 @@ def test_numba_build_handles_two_point_periodic_axes_and_still_states():
                   lambda x, u, p: np.zeros_like(x)),
         ControlSet.from_bounds({"u": (0.0, 1.0, 2)}), Box.of(x=(0.0, 0.0)))
     fields = evaluate_fields(problem)
-    for got, want in zip(upwind_transitions(problem, fields), _numpy_upwind(problem, fields),
-                         strict=True):
+    for got, want in zip(upwind_transitions(problem, fields, kernels=True),
+                         upwind_transitions(problem, fields, kernels=False), strict=True):
         np.testing.assert_array_equal(got, want)
 
 
-def test_consistency_check_catches_bad_probabilities():
-    """The one-pass kernel finds a negative probability, one above 1, and a row that does not sum
-    to 1 (only on moving rows), as the numpy reductions did."""
+@pytest.mark.parametrize("threshold", [0, 10**12], ids=["kernel", "numpy"])
+def test_consistency_check_catches_bad_probabilities(threshold, monkeypatch):
+    """The one-pass kernel and the numpy reductions find a negative probability, one above 1, and a
+    row that does not sum to 1 (only on moving rows)."""
     from dataclasses import replace
 
+    from occtoolbox import chain as chain_module
     from occtoolbox.chain import check_consistency
 
+    monkeypatch.setattr(chain_module, "KERNEL_BUILD_MIN", threshold)
     problem = make(lambda x, u, q: np.full_like(x, 0.3), lambda x, u, q: np.full_like(x, 0.2),
                    (Axis("x", 0.0, 1.0, 30),), controls=(0.0, 0.1))
     chain = build_chain(problem)
