@@ -32,6 +32,7 @@ from scipy.sparse.linalg import splu
 
 from occtoolbox.chain import MarkovChain
 from occtoolbox.progress import NO_PROGRESS, Progress
+from occtoolbox.threads import adaptive_threads
 
 from . import kernels
 
@@ -357,7 +358,12 @@ class PolicySystem:
     def solve(self, x0: np.ndarray | None, tol: float, maxiter: int,
               progress: Progress = NO_PROGRESS, restart: int = 30) -> tuple[np.ndarray, LinearSolveInfo]:
         """Solve to ``max |residual| <= tol`` (cost per unit time). Returns the solution with the fixed
-        values put back, and the solve info."""
+        values put back, and the solve info. Before each restart cycle the thread count follows the
+        free cores (:mod:`occtoolbox.threads`)."""
+        with adaptive_threads() as adapt_threads:
+            return self._solve(x0, tol, maxiter, progress, restart, adapt_threads)
+
+    def _solve(self, x0, tol, maxiter, progress, restart, adapt_threads):
         start = time.perf_counter()
         n = self.rhs.shape[0]
         x = np.zeros(n) if x0 is None else np.where(self.free, x0, 0.0)
@@ -369,6 +375,7 @@ class PolicySystem:
         factor = 0.5
         stalled = 0
         while rnorm > tol and iterations < maxiter:
+            adapt_threads()
             r2 = math.sqrt(kernels.norm2(res))
             # One restart cycle aimed at the max-norm target (the 2-norm bounds the max-norm from
             # above, so the aim starts loose and tightens 10x whenever the true max-norm is missed).

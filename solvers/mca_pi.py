@@ -11,6 +11,7 @@ from occtoolbox.errors import DynamicsError
 from occtoolbox.grid import Axis, Grid
 from occtoolbox.progress import NO_PROGRESS, Progress
 from occtoolbox.registry import Solver, register
+from occtoolbox.threads import adaptive_threads
 
 from . import kernels
 from .common import SolveOptions, error_bound, finish
@@ -122,6 +123,10 @@ class PolicyIteration(Solver):
 
     def solve(self, problem, options: SolveOptions | None = None, value0=None, chain=None,
               cascade: bool = True):
+        with adaptive_threads() as adapt_threads:
+            return self._solve(problem, options, value0, chain, cascade, adapt_threads)
+
+    def _solve(self, problem, options, value0, chain, cascade, adapt_threads):
         options = options or SolveOptions()
         chain = chain or problem.chain
         start = time.perf_counter()
@@ -147,6 +152,7 @@ class PolicyIteration(Solver):
         fallbacks = 0
         best_bound, best_at = bound, 0
         while bound > options.limit(V, free) and updates < options.max_iterations:
+            adapt_threads()
             if bound < best_bound:
                 best_bound, best_at = bound, updates
             elif updates - best_at >= STALL_UPDATES:

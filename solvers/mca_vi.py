@@ -9,6 +9,7 @@ import numpy as np
 from occtoolbox.chain import MarkovChain
 from occtoolbox.progress import Progress
 from occtoolbox.registry import Solver, register
+from occtoolbox.threads import adaptive_threads
 
 from . import kernels
 from .common import SolveOptions, error_bound, finish
@@ -47,6 +48,10 @@ class ValueIteration(Solver):
     kind = "hjb"
 
     def solve(self, problem, options: SolveOptions | None = None, value0=None, chain=None):
+        with adaptive_threads() as adapt_threads:
+            return self._solve(problem, options, value0, chain, adapt_threads)
+
+    def _solve(self, problem, options, value0, chain, adapt_threads):
         options = options or SolveOptions()
         chain = chain or problem.chain
         start = time.perf_counter()
@@ -59,6 +64,7 @@ class ValueIteration(Solver):
         rate = np.zeros(chain.n_states)
         free = chain.free_mask(hjb=True)
         while sweeps < options.max_iterations:
+            adapt_threads()
             for _ in range(min(options.check_every, options.max_iterations - sweeps)):
                 order = forward if sweeps % 2 == 0 else backward
                 kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
