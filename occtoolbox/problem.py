@@ -118,7 +118,7 @@ class SolverSettings:
                 raise ArgumentError(f"{name} must be a solver name (a string)")
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class SegmentProblem:
     """One segment controller's problem.
 
@@ -179,6 +179,17 @@ class SegmentProblem:
             names = [b[0] for b in region.bounds] if isinstance(region, Box) else [region.axis]
             for n in names:
                 self.grid.index(n)
+
+    def __repr__(self) -> str:
+        grid = self.grid
+        target = ("no target" if self.target is None else
+                  "target box on " + ", ".join(b[0] for b in self.target.bounds))
+        source = f", source={self.source!r}" if self.source else ""
+        return (f"SegmentProblem({self.name!r}: {'x'.join(map(str, grid.shape))} grid "
+                f"({', '.join(grid.names)}), {self.controls.size} controls "
+                f"({', '.join(self.controls.names)}), {target}, {len(self.avoid)} avoid "
+                f"region{'s' if len(self.avoid) != 1 else ''}, {self.scheme.name} scheme, "
+                f"{self.generator} generator{source})")
 
     def __reduce__(self):
         # only the definition travels: cached grids, masks and the chain (138 MB on the paper grid)

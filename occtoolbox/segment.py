@@ -57,7 +57,7 @@ def _description_hash(description: Mapping) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class SegmentController:
     """A solved segment: cost-to-go V, policy and expected time U, queryable anywhere.
 
@@ -91,6 +91,15 @@ class SegmentController:
                 n and (policy.min() < 0 or policy.max() >= self.controls.size)):
             # a negative index would silently wrap to the last control
             raise ArgumentError(f"policy_grid must hold control indices in [0, {self.controls.size})")
+
+    def __repr__(self) -> str:
+        outside = self.time_grid > 0
+        u_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
+        name = self.description.get("name", "segment") if self.description else "segment"
+        return (f"SegmentController({name!r}: {'x'.join(map(str, self.grid.shape))} grid "
+                f"({', '.join(self.grid.names)}), {self.controls.size} controls, U in "
+                f"[{u_min:.4g}, {float(self.time_grid.max()):.4g}] outside the target, problem hash "
+                f"{self.problem_hash[:12]})")
 
     # ----------------------------------------------------------------- lookups
     def _lookup(self, values: np.ndarray, x, lookup: str) -> np.ndarray:

@@ -152,3 +152,17 @@ def test_embedded_definition_reloads_whatever_the_key_order(tmp_path, problems_d
 
     canonical = json.loads(json.dumps(_jsonable(b.definition), sort_keys=True))
     assert problem_from_dict(canonical).hash == a.hash
+
+
+def test_reprs_are_short_and_say_what_matters():
+    """repr(SegmentProblem) was 1,982 characters and repr(SegmentController) 3,631 (issue 12)."""
+    from occtoolbox import load_problem, solve_segment
+    from occtoolbox.problems import path
+
+    problem = load_problem(path("brownian_exit_1d.toml"))
+    controller, _, _ = solve_segment(problem)
+    for text, words in ((repr(problem), ["brownian_exit_1d", "41 grid", "3 controls", "upwind"]),
+                        (repr(controller), ["brownian_exit_1d", "U in [", problem.hash[:12]])):
+        assert len(text) < 300, text
+        for word in words:
+            assert word in text, (word, text)
