@@ -360,20 +360,7 @@ def cmd_converge(args) -> int:
                              method=args.method, progress=not args.quiet)
     if args.plot:
         plot(study, args.plot)
-    rows = [f"{study.problem} ({study.scheme} scheme): {len(study.levels)} levels, "
-            f"{study.seconds:.1f} s"]
-    for lv in study.levels:
-        rows.append(f"  level h = {lv.h:.3g} x file: grid {'x'.join(map(str, lv.shape))}, "
-                    f"HJB {lv.hjb_seconds:.1f} s ({lv.hjb_iterations} iterations), "
-                    f"Kolmogorov {lv.bk_seconds:.1f} s")
-    rows.extend(f"  skipped {why}" for why in study.skipped)
-    for s in study.states:
-        state = ",".join(f"{k}={v:.4g}" for k, v in s.state.items())
-        est = "n/a" if s.extrapolated is None else f"{s.extrapolated:.5g} +- {s.uncertainty:.2g}"
-        order = "n/a" if s.order is None else f"{s.order:.2f}"
-        rows.append(f"{state}: U = {', '.join(f'{u:.5g}' for u in s.U)} (coarse to fine); "
-                    f"order {order}; extrapolated {est} ({s.note})")
-    _emit(args, study.to_dict(), "\n".join(rows))
+    _emit(args, study.to_dict(), study.report())
     return 0
 
 

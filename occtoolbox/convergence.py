@@ -116,15 +116,26 @@ class ConvergenceStudy:
                 "states": [s.to_dict() for s in self.states], "skipped": list(self.skipped),
                 "seconds": round(self.seconds, 3)}
 
-    def __repr__(self) -> str:
-        lines = [f"ConvergenceStudy({self.problem}, scheme {self.scheme}, "
-                 f"{len(self.levels)} levels, {self.seconds:.1f} s)"]
+    def report(self) -> str:
+        """The study as text: a line per level, per skipped level and per state."""
+        rows = [f"{self.problem} ({self.scheme} scheme): {len(self.levels)} levels, "
+                f"{self.seconds:.1f} s"]
+        for lv in self.levels:
+            rows.append(f"  level h = {lv.h:.3g} x file: grid {'x'.join(map(str, lv.shape))}, "
+                        f"HJB {lv.hjb_seconds:.1f} s ({lv.hjb_iterations} iterations), "
+                        f"Kolmogorov {lv.bk_seconds:.1f} s")
+        rows.extend(f"  skipped {why}" for why in self.skipped)
         for s in self.states:
-            est = "n/a" if s.extrapolated is None else f"{s.extrapolated:.4g} +- {s.uncertainty:.2g}"
+            state = ",".join(f"{k}={v:.4g}" for k, v in s.state.items())
+            est = ("n/a" if s.extrapolated is None else
+                   f"{s.extrapolated:.5g} +- {s.uncertainty:.2g}")
             order = "n/a" if s.order is None else f"{s.order:.2f}"
-            lines.append(f"  {s.state}: U {', '.join(f'{u:.4g}' for u in s.U)}; order {order}; "
-                         f"extrapolated {est}")
-        return "\n".join(lines)
+            rows.append(f"{state}: U = {', '.join(f'{u:.5g}' for u in s.U)} (coarse to fine); "
+                        f"order {order}; extrapolated {est} ({s.note})")
+        return "\n".join(rows)
+
+    def __repr__(self) -> str:
+        return f"ConvergenceStudy(\n{self.report()}\n)"
 
 
 def observed_order(u1: float, u2: float, u3: float, r21: float, r32: float

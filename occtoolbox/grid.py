@@ -222,10 +222,11 @@ class Grid:
             flat = flat * axis.n + k
         return flat
 
-    def interpolate(self, values: np.ndarray, x) -> np.ndarray:
-        """Multilinear interpolation of grid ``values`` (flat) at states ``x``, periodic wrap."""
+    def corner_weights(self, x) -> tuple[np.ndarray, np.ndarray]:
+        """Flat indices and multilinear weights of the ``2^ndim`` grid points around each state of
+        ``x``, both of shape ``(n, 2^ndim)``; periodic axes wrap, bounded ones are clipped. Corner
+        ``c`` takes the upper point on axis ``d`` where bit ``d`` of ``c`` is set."""
         x = self.as_points(x)
-        values = np.asarray(values).reshape(self.shape)
         lower, weights = [], []
         for d, axis in enumerate(self.axes):
             t = (axis.wrap(x[d]) - axis.lo) / axis.step
@@ -236,16 +237,28 @@ class Grid:
                 k = np.minimum(k, axis.n - 2)
             lower.append(k)
             weights.append(t - k)
-        out = np.zeros(x.shape[1])
-        for corner in range(2 ** self.ndim):
-            w = np.ones(x.shape[1])
+        n, corners = x.shape[1], 2 ** self.ndim
+        index = np.empty((n, corners), dtype=np.int64)
+        weight = np.empty((n, corners))
+        for corner in range(corners):
+            w = np.ones(n)
             idx = []
             for d, axis in enumerate(self.axes):
                 bit = (corner >> d) & 1
                 k = lower[d] + bit
                 idx.append(np.mod(k, axis.n) if axis.periodic else k)
                 w = w * (weights[d] if bit else 1.0 - weights[d])
-            out += w * values[tuple(idx)]
+            index[:, corner] = np.ravel_multi_index(tuple(idx), self.shape)
+            weight[:, corner] = w
+        return index, weight
+
+    def interpolate(self, values: np.ndarray, x) -> np.ndarray:
+        """Multilinear interpolation of grid ``values`` (flat) at states ``x``, periodic wrap."""
+        index, weight = self.corner_weights(x)
+        values = np.asarray(values).reshape(self.shape).ravel()  # refuses a wrong size
+        out = np.zeros(index.shape[0])
+        for corner in range(index.shape[1]):  # summed corner by corner, in a fixed order
+            out += weight[:, corner] * values[index[:, corner]]
         return out
 
     def parse_state(self, text_or_mapping) -> np.ndarray:

@@ -25,6 +25,8 @@ state and control, so every solver runs on it unchanged.
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 from scipy.special import log_ndtr, ndtr
 
@@ -47,34 +49,6 @@ def _mirror(grid, z: np.ndarray) -> np.ndarray:
             z[d] = axis.lo + np.abs(z[d] - axis.lo)
             z[d] = axis.hi - np.abs(axis.hi - z[d])
     return _clip(grid, z)
-
-
-def corners(grid, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flat indices and weights of the ``2^ndim`` nodes around each point of ``y`` (``(ndim, n)``).
-
-    Periodic axes wrap; bounded axes are clipped to the grid.
-    """
-    n = y.shape[1]
-    index = np.zeros((n, 1), dtype=np.int64)
-    weight = np.ones((n, 1))
-    stride = 1
-    for d in range(grid.ndim - 1, -1, -1):
-        axis = grid.axes[d]
-        t = (y[d] - axis.lo) / axis.step
-        if axis.periodic:
-            k = np.floor(t)
-            frac = t - k
-            k = np.mod(k.astype(np.int64), axis.n)
-            k1 = np.mod(k + 1, axis.n)
-        else:
-            t = np.clip(t, 0.0, axis.n - 1)
-            k = np.minimum(np.floor(t), axis.n - 2).astype(np.int64)
-            frac = t - k
-            k1 = k + 1
-        index = np.concatenate([index + (k * stride)[:, None], index + (k1 * stride)[:, None]], 1)
-        weight = np.concatenate([weight * (1.0 - frac)[:, None], weight * frac[:, None]], 1)
-        stride *= axis.n
-    return index, weight
 
 
 def noisy_axes(fields) -> list[int]:
@@ -215,45 +189,34 @@ def _restricted(target: Box, drop: list[str]) -> Box | None:
     return Box(rest) if rest else None
 
 
-def _layout(problem, fields):
-    axes = noisy_axes(fields)
-    branches = max(2 * len(axes), 1)
-    return axes, branches, branches * 2 ** problem.grid.ndim + 1
+class _Setup(NamedTuple):
+    """What every control's step shares: computed once per chain."""
+
+    axes: list[int]  # noisy axes
+    jumps: int  # 2 m 2^ndim + 1
+    target_node: int  # where the target branch points (-1: no target)
+    in_avoid: np.ndarray  # grid states inside the avoid set
+    watch: Box | None  # the target on the axes without noise, watched along the drift
 
 
-def _reserve(problem, controls: int, jumps: int, dtype) -> None:
-    # the chain (probabilities and int32 neighbours), the fixed-policy system (weights and
-    # neighbours) and the build's work arrays
-    n = problem.grid.size
-    require_memory(f"the semi-Lagrangian chain of {n:,} states x {controls} controls x {jumps} jumps",
-                   n * (controls * jumps * (np.dtype(dtype).itemsize + 4) + jumps * 12
-                        + 60 * problem.grid.ndim * 8),
-                   "use fewer grid points or controls, or the upwind scheme")
-
-
-def _step(problem, axes, drift, b, sigma, what: str):
+def _step(problem, setup: _Setup, drift, b, sigma, what: str):
     """One step's jumps from every grid state under ``drift``: probabilities ``(n, J)``, neighbours
     ``(n, J)`` and holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at the nodes."""
     grid = problem.grid
     x = problem.coordinates
     n = grid.size
+    axes, watch = setup.axes, setup.watch
     m = len(axes)
     branches = max(2 * m, 1)
     corners_per = 2 ** grid.ndim
-    J = branches * corners_per + 1
-    prob = np.zeros((n, J))
-    nbr = np.empty((n, J), dtype=np.int32)
-    has_target = problem.target is not None and bool(problem.target_mask.any())
-    target_node = int(np.argmax(problem.target_mask)) if has_target else 0
-    in_avoid = union_contains(problem.avoid, grid, x) if problem.avoid else np.zeros(n, bool)
+    prob = np.zeros((n, setup.jumps))
+    nbr = np.empty((n, setup.jumps), dtype=np.int32)
+    has_target = setup.target_node >= 0
     spread = 2.0 * problem.diffusion_factor
-    # the drift's path is watched against the target on the axes without noise; the noisy axes are
-    # handled by the branches and their bridges
-    watch = _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None
     tau = step_length(problem, b, sigma, m)
     moving = np.isfinite(tau) & ((np.abs(b) > 0).any(axis=0) | (sigma > 0).any(axis=0))
-    foot, taken, since = follow_drift(problem, x, drift, np.where(moving, tau, np.inf), in_avoid,
-                                      watch, what)
+    foot, taken, since = follow_drift(problem, x, drift, np.where(moving, tau, np.inf),
+                                      setup.in_avoid, watch, what)
     moving &= taken > 0
     branch_points = [(None, foot)] if m == 0 else []
     for d in axes:
@@ -275,13 +238,13 @@ def _step(problem, axes, drift, b, sigma, what: str):
                 rate = spread * m * sigma[d] ** 2
                 hit = np.maximum(hit, bridge_hit(problem, d, x, z, taken, since, rate))
         z = np.where(stays | (hit >= 1.0), clipped, _mirror(grid, z))
-        idx, w = corners(grid, z)
+        idx, w = grid.corner_weights(z)
         cols = slice(i * corners_per, (i + 1) * corners_per)
         prob[:, cols] = np.where(moving[:, None], w * ((1.0 - hit) / branches)[:, None], 0.0)
         nbr[:, cols] = idx
         to_target += hit / branches
     prob[:, -1] = np.where(moving, to_target, 0.0)
-    nbr[:, -1] = target_node
+    nbr[:, -1] = max(setup.target_node, 0)
     return prob, nbr, np.where(moving, taken, np.inf)
 
 
@@ -292,9 +255,22 @@ def transitions(problem, fields, dtype=np.float64):
     ``i 2^ndim ... (i + 1) 2^ndim - 1`` are the corners of branch ``i``; the last jump goes to the
     target and carries what the branches took there. Each control is held for the whole step.
     """
-    axes, _, J = _layout(problem, fields)
-    n, K = problem.grid.size, len(fields)
-    _reserve(problem, K, J, dtype)
+    grid = problem.grid
+    n, K = grid.size, len(fields)
+    axes = noisy_axes(fields)
+    J = max(2 * len(axes), 1) * 2 ** grid.ndim + 1
+    # the chain (probabilities and int32 neighbours), the fixed-policy system (weights and
+    # neighbours) and the build's work arrays
+    require_memory(f"the semi-Lagrangian chain of {n:,} states x {K} controls x {J} jumps",
+                   n * (K * J * (np.dtype(dtype).itemsize + 4) + J * 12 + 60 * grid.ndim * 8),
+                   "use fewer grid points or controls, or the upwind scheme")
+    has_target = problem.target is not None and bool(problem.target_mask.any())
+    setup = _Setup(
+        axes, J, int(np.argmax(problem.target_mask)) if has_target else -1,
+        union_contains(problem.avoid, grid, problem.coordinates) if problem.avoid else
+        np.zeros(n, dtype=bool),
+        # the noisy axes are handled by the branches and their bridges
+        _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None)
     prob = np.empty((n, K, J), dtype=dtype)
     nbr = np.empty((n, K, J), dtype=np.int32)
     dt = np.empty((n, K))
@@ -302,6 +278,6 @@ def transitions(problem, fields, dtype=np.float64):
         def drift(y, u=u):
             return problem.sde.evaluate(y, u)[0]
 
-        prob[:, k], nbr[:, k], dt[:, k] = _step(problem, axes, drift, b, sigma,
+        prob[:, k], nbr[:, k], dt[:, k] = _step(problem, setup, drift, b, sigma,
                                                 f"with control {u.tolist()}")
     return prob, nbr, dt
