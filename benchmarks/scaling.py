@@ -17,10 +17,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from occtoolbox import get_solver, problem_from_dict
+from occtoolbox import SolveOptions, build_chain, get_solver, problem_from_dict
 from occtoolbox.problem_file import read_toml
 from occtoolbox.problems import path as shipped
-from occtoolbox.solvers.common import SolveOptions
 
 from _machine import machine, peak_rss_mb
 from solve_paper_grid import reference_sweeps
@@ -44,10 +43,11 @@ def main() -> None:
     for n_r in (int(g) for g in args.grids.split(",")):
         problem = grid_problem(n_r)
         t0 = time.perf_counter()
-        chain = problem.chain
+        chain = build_chain(problem)
         t_chain = time.perf_counter() - t0
-        hjb = get_solver("mca-pi").solve(problem, options=SolveOptions(tol=1e-4, on_failure="ignore"))
-        bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy,
+        hjb = get_solver("mca-pi").solve(problem, chain,
+                                         options=SolveOptions(tol=1e-4, on_failure="ignore"))
+        bk = get_solver("kolmogorov").solve(problem, hjb.policy, chain,
                                             options=SolveOptions(tol=1e-6, on_failure="ignore"))
         sweep = reference_sweeps(chain, 10)
         total = t_chain + hjb.seconds + bk.seconds

@@ -26,11 +26,10 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
-from occtoolbox import get_solver, load_problem
+from occtoolbox import SolveOptions, build_chain, get_solver, load_problem
 from occtoolbox.problems import path as shipped
 from occtoolbox.solvers import kernels
-from occtoolbox.solvers.common import SolveOptions
-from occtoolbox.solvers.mca_vi import sweep_orders
+from occtoolbox.solvers.common import sweep_orders
 
 from _machine import machine, peak_rss_mb
 
@@ -72,13 +71,13 @@ def fresh_process(problem_file: str, method: str) -> dict:
 def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
     problem = load_problem(problem_file)
     t0 = time.perf_counter()
-    chain = problem.chain
+    chain = build_chain(problem)
     t_chain = time.perf_counter() - t0
-    hjb = get_solver(method).solve(problem, options=SolveOptions(tol=problem.settings.tol))
-    bk = get_solver("kolmogorov").solve(problem, policy=hjb.policy,
+    hjb = get_solver(method).solve(problem, chain, options=SolveOptions(tol=problem.settings.tol))
+    bk = get_solver("kolmogorov").solve(problem, hjb.policy, chain,
                                         options=SolveOptions(tol=problem.settings.bk_tol))
     peak = peak_rss_mb()
-    yardstick = chain if chain.structured else load_problem(shipped(PAPER)).chain
+    yardstick = chain if chain.structured else build_chain(load_problem(shipped(PAPER)))
     per_sweep = reference_sweeps(yardstick, reference) if reference else None
     return {
         "machine": machine(),

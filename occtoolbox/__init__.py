@@ -6,7 +6,10 @@ many such controllers with the Markov-inequality rule of Theorem 1.
 """
 
 from ._version import __version__
+from .bounds import conservative_switch_bound, switch_bound
 from .chain import MarkovChain, build_chain
+from .closed_loop import closed_loop
+from .convergence import grid_convergence
 from .dynamics import SDE, ControlSet
 from .errors import (
     ArgumentError,
@@ -15,6 +18,7 @@ from .errors import (
     ConvergenceWarning,
     DimensionError,
     DynamicsError,
+    MissingDependencyError,
     OcctError,
     OutputExistsError,
     OutputPathError,
@@ -25,24 +29,23 @@ from .errors import (
 )
 from .grid import Axis, Grid
 from .intercept import Pose, Scenario, SimulationOptions, check_fleet, load_fleet, load_scenario, simulate
+from .options import MinTimeOptions, SolveOptions
 from .problem import Costs, SegmentProblem, SolverSettings
 from .problem_file import load_problem, problem_from_dict
-from .registry import Solver, available_solvers, get_solver, register
+from .registry import (
+    HJBSolver,
+    MinTimeSolver,
+    PolicySolver,
+    Solver,
+    available_solvers,
+    get_solver,
+    register,
+)
 from .result import SolveResult
 from .scheme import Scheme
 from .segment import SegmentController, solve_segment
 from .sets import Box, HalfSpace
-from .supervisor import SwitchingSupervisor, conservative_switch_bound, switch_bound
-
-
-def __getattr__(name):
-    # SolveOptions lives with the backends; expose it lazily to keep import order simple.
-    if name == "SolveOptions":
-        from .solvers.common import SolveOptions
-
-        return SolveOptions
-    raise AttributeError(name)
-
+from .supervisor import SwitchingSupervisor
 
 __all__ = [
     "SDE",
@@ -57,11 +60,16 @@ __all__ = [
     "DimensionError",
     "DynamicsError",
     "Grid",
+    "HJBSolver",
     "HalfSpace",
     "MarkovChain",
+    "MinTimeOptions",
+    "MinTimeSolver",
+    "MissingDependencyError",
     "OcctError",
     "OutputExistsError",
     "OutputPathError",
+    "PolicySolver",
     "Pose",
     "ProblemFileError",
     "ResourceError",
@@ -81,8 +89,10 @@ __all__ = [
     "available_solvers",
     "build_chain",
     "check_fleet",
+    "closed_loop",
     "conservative_switch_bound",
     "get_solver",
+    "grid_convergence",
     "load_fleet",
     "load_problem",
     "load_scenario",

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import contextlib
 import io
+import json
+import math
 import os
 import sys
 import tempfile
@@ -139,3 +141,23 @@ def save_figure(fig, path: str | Path) -> Path:
         return write_atomic(path, buffer.getvalue(), overwrite=True)
     finally:
         plt.close(fig)
+
+
+def strict_json(obj):
+    """``obj`` as plain JSON data: numpy scalars and arrays become numbers and lists, and every
+    non-finite number (NaN, +-inf) becomes ``null``, so that any JSON reader accepts the output."""
+    if isinstance(obj, dict):
+        return {str(k): strict_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_json(v) for v in obj]
+    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):  # numpy scalars and arrays
+        return strict_json(obj.tolist())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)
+
+
+def dumps(payload, **kwargs) -> str:
+    return json.dumps(strict_json(payload), allow_nan=False, **kwargs)

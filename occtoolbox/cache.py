@@ -1,7 +1,9 @@
-"""The user's controller cache: solved segment controllers keyed by problem hash and version.
+r"""The user's controller cache: solved segment controllers keyed by problem hash and version.
 
-Entries live in one folder (``$OCCTOOLBOX_CACHE``, else ``$XDG_CACHE_HOME/occtoolbox``, else
-``~/.cache/occtoolbox``). Their names are derived from a sanitized problem name and the hash, and are
+Entries live in one folder: ``$OCCTOOLBOX_CACHE`` if set, else the platform's user cache folder from
+:mod:`platformdirs` (``$XDG_CACHE_HOME/occtoolbox`` or ``~/.cache/occtoolbox`` on Linux,
+``~/Library/Caches/occtoolbox`` on macOS, ``%LOCALAPPDATA%\occtoolbox\Cache`` on Windows).
+Their names are derived from a sanitized problem name and the hash, and are
 always inside that folder, whatever the problem calls itself. An entry that fails any check of
 :meth:`SegmentController.load` is solved again, never crashed on.
 """
@@ -13,6 +15,8 @@ import re
 import sys
 from pathlib import Path
 
+import platformdirs
+
 from ._version import __version__
 from .errors import ControllerFileError, OutputPathError, UnusableResultError
 from .problem import SegmentProblem
@@ -22,8 +26,11 @@ _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
 
 
 def cache_dir() -> Path:
-    base = os.environ.get("OCCTOOLBOX_CACHE") or os.environ.get("XDG_CACHE_HOME")
-    return Path(base) / "occtoolbox" if base else Path.home() / ".cache" / "occtoolbox"
+    """The controller cache folder (not created here)."""
+    base = os.environ.get("OCCTOOLBOX_CACHE")
+    if base:
+        return Path(base) / "occtoolbox"
+    return Path(platformdirs.user_cache_dir("occtoolbox", appauthor=False))
 
 
 def cache_path(problem: SegmentProblem) -> Path:

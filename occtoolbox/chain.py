@@ -45,6 +45,9 @@ class MarkovChain:
     status : ndarray of int8, shape (n,)
         :data:`INTERIOR`, :data:`TARGET` or :data:`AVOID`.
     penalty, discount : float
+    problem_hash : str
+        :attr:`SegmentProblem.hash` of the problem it was built from, so that a solver handed a
+        chain can refuse one of another problem.
     """
 
     prob: np.ndarray
@@ -57,6 +60,7 @@ class MarkovChain:
     min_running_cost: float
     shape: tuple[int, ...]
     periodic: tuple[bool, ...]
+    problem_hash: str = ""
 
     @property
     def n_states(self) -> int:
@@ -249,7 +253,7 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
     chain = MarkovChain(
         prob, neighbours, dt, cost_dt, status, float(problem.costs.penalty),
         float(problem.costs.discount), _min_running_cost(problem, cost_dt, dt),
-        grid.shape, tuple(bool(a.periodic) for a in grid.axes),
+        grid.shape, tuple(bool(a.periodic) for a in grid.axes), problem.hash,
     )
     check_consistency(chain, problem)
     return chain

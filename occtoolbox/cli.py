@@ -1,5 +1,5 @@
 """Command line: ``occtoolbox solve | query | check | converge | simulate | reproduce | mintime |
-validate``.
+export | validate``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
@@ -9,37 +9,16 @@ Each command imports what it needs when it runs, so ``occtoolbox --help`` starts
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
 
-from ._io import check_output_file, check_output_folder, write_atomic
+from ._io import check_output_file, dumps
 from ._version import __version__
 from .checks import MAX_SEED
-from .errors import OcctError, OutputPathError, UnusableResultError
-
-
-def strict_json(obj):
-    """``obj`` as plain JSON data: numpy scalars and arrays become numbers and lists, and every
-    non-finite number (NaN, +-inf) becomes ``null``, so that any JSON reader accepts the output."""
-    if isinstance(obj, dict):
-        return {str(k): strict_json(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [strict_json(v) for v in obj]
-    if hasattr(obj, "tolist") and not isinstance(obj, (str, bytes)):  # numpy scalars and arrays
-        return strict_json(obj.tolist())
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, (str, int, float, bool)) or obj is None:
-        return obj
-    return str(obj)
-
-
-def dumps(payload, **kwargs) -> str:
-    return json.dumps(strict_json(payload), allow_nan=False, **kwargs)
+from .errors import OcctError, UnusableResultError
 
 
 def _emit(args, payload: dict, text: str) -> None:
@@ -50,6 +29,7 @@ def _emit(args, payload: dict, text: str) -> None:
 
 # --------------------------------------------------------------------------- solve
 def cmd_solve(args) -> int:
+    from .chain import build_chain
     from .problem_file import load_problem
     from .segment import solve_segment, unusable_reasons
 
@@ -58,9 +38,10 @@ def cmd_solve(args) -> int:
     out = Path(args.out) if args.out else Path(args.problem).with_suffix(".npz")
     check_output_file(out, args.force)  # before the solve, not after it
     loaded = time.perf_counter()
-    _ = problem.chain  # built here so that its time is reported apart from the solvers'
+    chain = build_chain(problem)  # built here so that its time is reported apart from the solvers'
     built = time.perf_counter()
-    controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet)
+    controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet,
+                                        chain=chain)
     solved = time.perf_counter()
     reasons = unusable_reasons(controller, hjb, bk)
     if reasons and not args.allow_unconverged:
@@ -118,13 +99,6 @@ def cmd_query(args) -> int:
 
 
 # --------------------------------------------------------------------------- simulate
-def _controllers_line(solved: list) -> str:
-    if len(solved) == 1:
-        return f"controller {'from cache' if solved[0]['hit'] else 'solved'} ({solved[0]['cache']})"
-    hits = sum(e["hit"] for e in solved)
-    return f"{len(solved)} controllers, {hits} from cache, {len(solved) - hits} solved"
-
-
 def _scenario_options(args, scenario):
     sim = scenario.simulation
     changes = {}
@@ -159,105 +133,27 @@ def cmd_simulate(args) -> int:
 
 
 # --------------------------------------------------------------------------- reproduce
-PAPER = {
-    "switching": {"mean_time": 420.41, "ci95": [404.41, 436.41]},
-    "no_switching": {"mean_time": 513.95, "ci95": [497.32, 530.57]},
-    "max_switches": 9,
-    "switch_bound": 64,
-}
-FIGURES = ("fig3_switch_bound.png", "fig4_trajectories.png", "fig5_expected_times.png",
-           "fig6_switch_histogram.png", "results.json")
-
-
 def cmd_reproduce(args) -> int:
-    import numpy as np
+    from .intercept.reproduce import reproduce
 
-    from . import figures
-    from .intercept import load_fleet, load_scenario, simulate
-    from .problems import path as shipped
-    from .supervisor import conservative_switch_bound
-
-    out = check_output_folder(args.out, FIGURES, args.force)  # before any work
-    start = time.perf_counter()
-    scenario = load_scenario(args.scenario or shipped("five_vehicle_scenario.toml"))
-    controllers, solved = load_fleet(scenario, progress=not args.quiet)
-    t_solve = time.perf_counter() - start
-    options = _scenario_options(args, scenario)
-    sims = {}
-    for key, switching in (("switching", True), ("no_switching", False)):
-        sims[key] = simulate(controllers, replace(scenario, switching=switching), options,
-                             progress=not args.quiet)
-    # Figs. 4-5 show one realisation with switches: rerun the same seed recording that run.
-    # Show a run with the typical look of the paper's Fig. 4: three switches (or the most there
-    # are), and among those the capture time nearest the median.
-    sw = sims["switching"]
-    seen = np.bincount(sw.switches[sw.captured], minlength=4)[:4] if sw.captured.any() else [1]
-    want = max(k for k in range(len(seen)) if seen[k] > 0)
-    candidates = np.flatnonzero((sw.switches == want) & sw.captured)
-    median = np.nanmedian(sw.capture_time[candidates]) if candidates.size else 0.0
-    pick = int(candidates[np.argmin(np.abs(sw.capture_time[candidates] - median))]) \
-        if candidates.size else 0
-    shown = simulate(controllers, scenario, replace(options, record_run=pick))
-    shown.record["captured"] = bool(shown.captured[pick])
-    # the switch bound of Theorem 1(a) over the whole fleet: the smallest and largest U of any
-    summaries = [c.summary(p=0.05) for c in {id(c): c for c in controllers}.values()]
-    u_min = min(s["U_min"] for s in summaries)
-    u_max = max(s["U_max"] for s in summaries)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputPathError(f"cannot create the folder {out}: {exc.strerror}") from None
-    figures.fig3_switch_bound(u_min, u_max, out / FIGURES[0])
-    figures.fig4_trajectories(shown.record, out / FIGURES[1])
-    figures.fig5_expected_times(shown.record, out / FIGURES[2])
-    figures.fig6_histogram(sims["switching"], out / FIGURES[3])
-    results = {
-        "switching": sims["switching"].summary(),
-        "no_switching": sims["no_switching"].summary(),
-        "switch_bound": conservative_switch_bound(u_min, u_max, 0.05),
-        "U_min": u_min, "U_max": u_max,
-        "cis_disjoint": sims["switching"].mean_time()[1][1] < sims["no_switching"].mean_time()[1][0],
-        "theorem_a_holds": bool(sims["switching"].log.theorem_a_holds(options.runs).all()),
-        "paper": PAPER,
-        "shown_run": pick,
-        "cache": {"hit": all(e["hit"] for e in solved), "file": solved[0]["cache"],
-                  "problems": solved},
-        "seconds": {"controller": round(t_solve, 2), "total": round(time.perf_counter() - start, 2)},
-        "figures": [str(out / f) for f in FIGURES[:4]],
-    }
-    write_atomic(out / FIGURES[4], dumps(results, indent=2).encode(), overwrite=True)
-    sw, ns = results["switching"], results["no_switching"]
-    text = "\n".join([
-        f"{'':22s}{'occtoolbox':>30s}   {'paper':>26s}",
-        f"{'mean time, switching':22s}{sw['mean_time']:10.2f} [{sw['ci95'][0]:7.2f}, {sw['ci95'][1]:7.2f}]"
-        f"   {420.41:8.2f} [{404.41:7.2f}, {436.41:7.2f}]",
-        f"{'mean time, no switch':22s}{ns['mean_time']:10.2f} [{ns['ci95'][0]:7.2f}, {ns['ci95'][1]:7.2f}]"
-        f"   {513.95:8.2f} [{497.32:7.2f}, {530.57:7.2f}]",
-        f"{'max switches':22s}{sw['max_switches']:>30d}   {9:>26d}",
-        f"{'switch bound (p=0.05)':22s}{results['switch_bound']:>30d}   {64:>26d}",
-        f"{'uncaptured runs':22s}{sw['uncaptured']:>24d} / {ns['uncaptured']:<4d}",
-        f"runs {options.runs} each, seed {options.seed}; CIs disjoint: {results['cis_disjoint']}; "
-        f"Theorem 1(a) holds in every run: {results['theorem_a_holds']}",
-        f"{_controllers_line(solved)}, {t_solve:.1f} s; "
-        f"total {results['seconds']['total']:.1f} s",
-        f"figures and results.json in {out}/",
-    ])
-    _emit(args, results, text)
+    result = reproduce(args.out, args.scenario, runs=args.runs, seed=args.seed, overwrite=args.force,
+                       progress=not args.quiet)
+    _emit(args, result.to_dict(), result.report())
     return 0
 
 
 # --------------------------------------------------------------------------- mintime
 def cmd_mintime(args) -> int:
+    from .options import MinTimeOptions
     from .problem_file import load_problem
     from .registry import get_solver
-    from .solvers.casadi_mintime import MinTimeOptions
 
     problem = load_problem(args.problem)
     if args.plot:
         check_output_file(args.plot, args.force)
     x0 = problem.grid.parse_state(args.state)
-    solver = get_solver("casadi-mintime", kind="mintime")
-    result = solver.solve(problem, x0=x0, options=MinTimeOptions(
+    solver = get_solver("casadi-mintime", kind="mintime", problem=problem)
+    result = solver.solve(problem, x0, options=MinTimeOptions(
         intervals=args.intervals, rollout=not args.no_rollout))
     trajectory = []
     if "trajectory" in result.info:  # the best optimum found, confirmed or not
@@ -270,7 +166,7 @@ def cmd_mintime(args) -> int:
             point.update({name: float(v) for name, v in zip(problem.controls.names, u, strict=True)})
             trajectory.append(point)
         if args.plot:
-            from .figures import mintime_plot
+            from .plotting import mintime_plot
 
             mintime_plot(problem, result, args.plot)
     info = result.info
@@ -361,6 +257,20 @@ def cmd_converge(args) -> int:
     if args.plot:
         plot(study, args.plot)
     _emit(args, study.to_dict(), study.report())
+    return 0
+
+
+# --------------------------------------------------------------------------- export
+def cmd_export(args) -> int:
+    from .export import export_controller
+    from .segment import SegmentController
+
+    controller = SegmentController.load(args.controller)
+    written = export_controller(controller, args.out, args.format, overwrite=args.force)
+    text = (f"wrote {written['file']} ({args.format}"
+            + (f", {written['engine']} engine" if "engine" in written else "")
+            + f"): {', '.join(written['variables'])} on axes {', '.join(controller.grid.names)}")
+    _emit(args, written, text)
     return 0
 
 
@@ -488,12 +398,47 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_mintime)
 
+    p = common(sub.add_parser("export", help="a saved controller as netCDF or zarr (xarray; "
+                              "pip install 'occtoolbox[export]')"))
+    p.add_argument("controller", help="controller file written by solve")
+    p.add_argument("--format", choices=("netcdf", "zarr"), default="netcdf")
+    p.add_argument("--out", required=True, help="file (.nc) or folder (zarr) to write")
+    p.add_argument("--force", action="store_true", help="replace an existing output")
+    p.set_defaults(func=cmd_export)
+
     p = common(sub.add_parser("validate", help="cross-solver validation table"))
     p.add_argument("--quick", action="store_true", help="coarser grids (about a minute)")
     p.add_argument("--plot", help="PNG of the MCA vs CasADi convergence")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_validate)
     return parser
+
+
+def reference_markdown() -> str:
+    """The command-line reference page (docs/cli.md), generated from the parser itself."""
+    import os
+
+    saved = os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100"  # argparse wraps help to the terminal: fix it for the page
+    try:
+        parser = build_parser()
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        helps = {a.dest: a.help for a in sub._choices_actions}
+        lines = ["# Command line", "",
+                 "<!-- generated by occtoolbox.cli.reference_markdown(); tests/test_docs.py checks "
+                 "that it is current -->", "",
+                 "Every command that computes takes `--json` and then prints exactly one JSON object "
+                 "on stdout; progress and messages go to stderr. Errors print one line naming the "
+                 "file, key or argument, and exit with status 2.", ""]
+        for name, command in sub.choices.items():
+            lines += [f"## `occtoolbox {name}`", "", f"{helps[name][0].upper()}{helps[name][1:]}.",
+                      "", "```text", command.format_help().strip(), "```", ""]
+        return "\n".join(lines)
+    finally:
+        if saved is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = saved
 
 
 def main(argv=None) -> int:

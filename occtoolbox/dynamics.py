@@ -22,12 +22,18 @@ from .expressions import Expression
 VectorField = Callable[[np.ndarray, np.ndarray, Mapping[str, float]], np.ndarray]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class ControlSet:
     """A finite set of control vectors, shape ``(K, m)``, with names for each component."""
 
     names: tuple[str, ...]
     values: np.ndarray
+
+    def __repr__(self) -> str:
+        ranges = ", ".join(f"{n} in [{self.values[:, c].min():.4g}, {self.values[:, c].max():.4g}]"
+                           for c, n in enumerate(self.names[:4]))
+        more = f", +{len(self.names) - 4} more" if len(self.names) > 4 else ""
+        return f"ControlSet({self.values.shape[0]} values: {ranges}{more})"
 
     def __post_init__(self) -> None:
         if isinstance(self.names, str) or not all(isinstance(n, str) for n in self.names):
@@ -97,7 +103,7 @@ class ExpressionField:
             return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in self.expressions])
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class SDE:
     """Drift and diagonal diffusion of a controlled SDE, with parameter values.
 
@@ -113,6 +119,16 @@ class SDE:
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "params", MappingProxyType(dict(self.params)))
+
+    def __repr__(self) -> str:
+        kind = ("expressions" if self.drift_expressions is not None else
+                f"callables {getattr(self.drift, '__qualname__', type(self.drift).__name__)}, "
+                f"{getattr(self.diffusion, '__qualname__', type(self.diffusion).__name__)}")
+        params = ", ".join(f"{k}={v:.4g}" if isinstance(v, (int, float)) else k
+                           for k, v in list(self.params.items())[:6])
+        more = f", +{len(self.params) - 6} more" if len(self.params) > 6 else ""
+        text = f"SDE({kind}; parameters {params or 'none'}{more})"
+        return text if len(text) <= 200 else text[:196] + "...)"
 
     def __reduce__(self):
         # the parameters are held in a read-only mapping, which does not pickle: rebuild from a dict

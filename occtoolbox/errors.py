@@ -19,6 +19,10 @@ class SolverNotFoundError(OcctError, LookupError):
     """No solver is registered under that name, or its optional dependency is missing."""
 
 
+class MissingDependencyError(OcctError, ImportError):
+    """An optional package a feature needs is not installed; the message names the pip extra."""
+
+
 class ProblemFileError(OcctError, ValueError):
     """A problem or scenario file is invalid; the message names the file, the key and the fix."""
 

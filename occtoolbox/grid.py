@@ -152,12 +152,20 @@ class Axis:
         }
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, repr=False)
 class Grid:
     """Tensor-product grid; states are flattened in C order (first axis slowest)."""
 
     axes: tuple[Axis, ...]
     _names: tuple[str, ...] = field(init=False, repr=False)
+
+    def __repr__(self) -> str:
+        parts = []
+        for a in self.axes:
+            lo, hi = a.lo / a.scale, a.hi / a.scale
+            units = f" {a.units}" if a.units else ""
+            parts.append(f"{a.name} [{lo:.4g}, {hi:.4g}{')' if a.periodic else ']'}{units} x{a.n}")
+        return f"Grid({'; '.join(parts)}: {self.size:,} states)"
 
     def __post_init__(self) -> None:
         if not isinstance(self.axes, (tuple, list)) or not self.axes:

@@ -192,8 +192,8 @@ class SegmentProblem:
                 f"{self.generator} generator{source})")
 
     def __reduce__(self):
-        # only the definition travels: cached grids, masks and the chain (138 MB on the paper grid)
-        # are rebuilt on first use, and the read-only mapping of the file's contents becomes a dict
+        # only the definition travels: cached coordinates and masks are rebuilt on first use, and
+        # the read-only mapping of the file's contents becomes a dict
         values = {f.name: getattr(self, f.name) for f in fields(self)}
         if values["definition"] is not None:
             values["definition"] = dict(values["definition"])
@@ -213,13 +213,6 @@ class SegmentProblem:
     @cached_property
     def avoid_mask(self) -> np.ndarray:
         return union_contains(self.avoid, self.grid, self.coordinates) & ~self.target_mask
-
-    @cached_property
-    def chain(self):
-        """The Kushner-Dupuis chain, built once on first use and shared by all solvers."""
-        from .chain import build_chain
-
-        return build_chain(self)
 
     @property
     def diffusion_factor(self) -> float:

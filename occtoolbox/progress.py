@@ -1,4 +1,8 @@
-"""A small progress line on stderr: iteration and residual, redrawn in place on a terminal."""
+"""A small progress line on stderr: iteration and residual, redrawn in place on a terminal.
+
+It also carries the user's ``callback(iteration, residual, bound)`` of
+:class:`~occtoolbox.options.SolveOptions`, called at every update, drawn or not.
+"""
 
 from __future__ import annotations
 
@@ -14,8 +18,9 @@ class Progress:
     """
 
     def __init__(self, label: str, enabled: bool = True, interval: float = 0.2, stream=None,
-                 quantity: str = "residual"):
+                 quantity: str = "residual", callback=None):
         self.label = label
+        self.callback = callback
         self.quantity = quantity
         self.enabled = enabled
         self.stream = stream if stream is not None else sys.stderr
@@ -25,7 +30,10 @@ class Progress:
         self._start = time.perf_counter()
         self._last_iteration = None
 
-    def update(self, iteration: int, residual: float, extra: str = "") -> None:
+    def update(self, iteration: int, residual: float, extra: str = "",
+               bound: float | None = None) -> None:
+        if self.callback is not None:
+            self.callback(int(iteration), float(residual), None if bound is None else float(bound))
         if not self.enabled:
             return
         now = time.perf_counter()

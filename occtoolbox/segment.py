@@ -13,15 +13,17 @@ from pathlib import Path
 import numpy as np
 
 from ._io import check_output_file, write_atomic
+from .bounds import conservative_switch_bound
+from .chain import MarkovChain, build_chain
 from .checks import choice, require_memory
 from .dynamics import ControlSet
-from .errors import ArgumentError, ControllerFileError, DimensionError, OcctError
+from .errors import ArgumentError, ControllerFileError, DimensionError, MissingDependencyError, OcctError
 from .grid import Axis, Grid
+from .options import SolveOptions
 from .problem import SegmentProblem
 from .problem_file import problem_from_dict
 from .registry import get_solver
 from .result import SolveResult
-from .supervisor import conservative_switch_bound
 
 FORMAT = "occtoolbox-controller"
 #: Version 2: one digest over the metadata (definition included) and the arrays.
@@ -134,6 +136,66 @@ class SegmentController:
     def parse_state(self, text_or_mapping) -> np.ndarray:
         """A state in the axes' display units, e.g. ``"r=204,phi=0,alpha=0"`` (see Grid.parse_state)."""
         return self.grid.parse_state(text_or_mapping)
+
+    # ----------------------------------------------------------------- exports
+    def to_xarray(self):
+        """The controller as an :class:`xarray.Dataset`, for the PyData tools (netCDF, zarr, plots).
+
+        Variables ``V``, ``U`` and ``policy`` (the control index), and one variable per control
+        component holding its value, on dimensions named after the axes; coordinates in the axes'
+        display units (degrees for angle axes), with ``units`` and ``periodic`` attributes. The
+        dataset's attributes hold the problem's name, hash, source, scheme, control set, the
+        occtoolbox version and the full problem description as JSON, so that an exported file
+        still says what it was solved for.
+
+        Raises
+        ------
+        MissingDependencyError
+            If xarray is not installed (``pip install 'occtoolbox[export]'``).
+        """
+        try:
+            import xarray as xr
+        except ImportError:
+            raise MissingDependencyError("to_xarray needs xarray, which is not installed; install it "
+                                         "with pip install 'occtoolbox[export]'") from None
+        from ._version import __version__
+
+        dims = self.grid.names
+        shape = self.grid.shape
+        coords = {}
+        for axis in self.grid.axes:
+            coords[axis.name] = (axis.name, axis.points / axis.scale,
+                                 {"units": axis.units, "periodic": int(axis.periodic),
+                                  "long_name": f"{axis.name} grid coordinate"})
+        data = {
+            "V": (dims, self.value_grid.reshape(shape),
+                  {"long_name": "HJB cost-to-go V (avoid penalty included)"}),
+            "U": (dims, self.time_grid.reshape(shape),
+                  {"long_name": "expected time to the target under the policy (backward "
+                   "Kolmogorov)"}),
+            "policy": (dims, self.policy_grid.astype(np.int32).reshape(shape),
+                       {"long_name": "index into the control set",
+                        "control_names": ",".join(self.controls.names)}),
+        }
+        for c, name in enumerate(self.controls.names):
+            data[f"control_{name}"] = (dims, self.controls.values[self.policy_grid, c].reshape(shape),
+                                       {"long_name": f"control {name} of the policy"})
+        description = self.description or {}
+        attrs = {
+            "title": f"occtoolbox segment controller {description.get('name', 'segment')!r}",
+            "problem_name": str(description.get("name", "segment")),
+            "problem_hash": self.problem_hash,
+            "source": (self.problem.source if self.problem is not None and self.problem.source
+                       else ""),
+            "scheme": (self.problem.scheme.name if self.problem is not None else
+                       str(description.get("scheme", {}).get("name", "upwind"))),
+            "control_names": ",".join(self.controls.names),
+            "control_values": json.dumps(self.controls.values.tolist()),
+            "occtoolbox_version": __version__,
+            "description": json.dumps(_jsonable(description), sort_keys=True),
+            "stages": json.dumps(_jsonable({k: dict(v) for k, v in self.stages.items()})),
+        }
+        return xr.Dataset(data, coords=coords, attrs=attrs)
 
     # ----------------------------------------------------------------- summary
     def summary(self, p: float = 0.05) -> dict:
@@ -328,28 +390,33 @@ def _jsonable(obj):
 
 
 def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method: str | None = None,
-                  options=None, bk_options=None, progress: bool = False
+                  options: SolveOptions | None = None, bk_options: SolveOptions | None = None,
+                  progress: bool = False, chain: MarkovChain | None = None
                   ) -> tuple[SegmentController, SolveResult, SolveResult]:
     """Solve the HJB, then the Kolmogorov equation, and return the controller and both results.
+
+    The chain is built once (unless given) and handed to both backends.
 
     Parameters
     ----------
     method, bk_method : str, optional
-        Registry names; default from ``problem.settings``.
+        Registry names; default from ``problem.settings``. A backend that cannot take the problem
+        is refused before any work, with the reason.
     options, bk_options : SolveOptions, optional
         Default tolerances from ``problem.settings``.
+    chain : MarkovChain, optional
+        ``build_chain(problem)``, if the caller has it already.
     """
-    from .solvers.common import SolveOptions
-
     settings = problem.settings
-    hjb = get_solver(method or settings.hjb_method, kind="hjb")
-    bk = get_solver(bk_method or settings.bk_method, kind="policy")
+    hjb = get_solver(method or settings.hjb_method, kind="hjb", problem=problem)
+    bk = get_solver(bk_method or settings.bk_method, kind="policy", problem=problem)
     options = options or SolveOptions(tol=settings.tol, max_iterations=settings.max_iterations,
                                       progress=progress)
     bk_options = bk_options or SolveOptions(tol=settings.bk_tol, max_iterations=5000,
                                             progress=progress)
-    hjb_result = hjb.solve(problem, options=options)
-    bk_result = bk.solve(problem, policy=hjb_result.policy, options=bk_options)
+    chain = chain if chain is not None else build_chain(problem)
+    hjb_result = hjb.solve(problem, chain, options=options)
+    bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options)
     controller = SegmentController(
         problem.grid, problem.controls, hjb_result.value, bk_result.policy, bk_result.value,
         problem.hash, problem.describe(), problem,

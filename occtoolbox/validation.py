@@ -57,7 +57,7 @@ def _skip(case, quantity, reference, solver, why) -> Check:
 
 
 def _opts(tol, **kw):
-    from .solvers.common import SolveOptions
+    from .options import SolveOptions
 
     return SolveOptions(tol=tol, max_iterations=kw.pop("max_iterations", 1_000_000),
                         on_failure="ignore", **kw)

@@ -30,84 +30,19 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 
 import numpy as np
 
-from occtoolbox.checks import boolean, finite_points, integer, real
+from occtoolbox.checks import finite_points
 from occtoolbox.errors import ArgumentError, DimensionError
-from occtoolbox.registry import Solver, register
+from occtoolbox.options import MinTimeOptions
+from occtoolbox.registry import MinTimeSolver, register
 from occtoolbox.result import CONVERGED, FAILED, UNCERTAIN, SolveResult
 from occtoolbox.sets import Box, HalfSpace
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 TWO_PI = 2.0 * math.pi
-
-
-@dataclass(frozen=True)
-class MinTimeOptions:
-    """Discretisation, guesses and IPOPT settings of the minimum-time solver.
-
-    Parameters
-    ----------
-    intervals : int
-        Shooting intervals (piecewise-constant control pieces).
-    rk_steps : int
-        RK4 steps per interval.
-    horizon : float
-        Length of the forward simulations that build the initial guesses.
-    t_guess : float, optional
-        Override the final-time guess of every initial guess.
-    tol : float
-        IPOPT tolerance.
-    max_iter : int
-        IPOPT iteration limit per guess.
-    rollout : bool
-        Add the rollout of the coarse sigma = 0 MCA policy to the guesses (and use its time to
-        confirm the best value).
-    rollout_states : int
-        Grid states of that coarse problem (about; axes keep a node inside the target).
-    agree : float
-        Relative tolerance within which the rollout's time confirms the best value.
-    same : float
-        Relative tolerance within which two local optima count as one.
-    sharpness : float
-        ``kappa`` of the smooth box-avoid condition (larger: tighter to the box, stiffer).
-    switch_fractions : tuple of float
-        Switch times of the extreme-then-middle guesses, as fractions of the shortest guess time.
-    """
-
-    intervals: int = 80
-    rk_steps: int = 4
-    horizon: float = 1000.0
-    t_guess: float | None = None
-    tol: float = 1e-9
-    max_iter: int = 3000
-    rollout: bool = True
-    rollout_states: int = 40_000
-    agree: float = 0.02
-    same: float = 1e-4
-    sharpness: float = 200.0
-    switch_fractions: tuple[float, ...] = (0.15, 0.4)
-
-    def __post_init__(self) -> None:
-        integer("intervals", self.intervals, minimum=2, maximum=100_000)
-        integer("rk_steps", self.rk_steps, minimum=1, maximum=1000)
-        real("horizon", self.horizon, positive=True)
-        if self.t_guess is not None:
-            real("t_guess", self.t_guess, positive=True)
-        real("tol", self.tol, positive=True)
-        integer("max_iter", self.max_iter, minimum=1)
-        boolean("rollout", self.rollout)
-        integer("rollout_states", self.rollout_states, minimum=8, maximum=10**8)
-        for name in ("agree", "same"):
-            if not 0 < real(name, getattr(self, name), positive=True) < 1:
-                raise ArgumentError(f"{name} must lie in (0, 1), got {getattr(self, name)}")
-        real("sharpness", self.sharpness, positive=True)
-        object.__setattr__(self, "switch_fractions", tuple(self.switch_fractions))
-        for frac in self.switch_fractions:
-            if not 0 < real("switch_fractions", frac, positive=True) < 1:
-                raise ArgumentError(f"switch_fractions must lie in (0, 1), got {frac}")
 
 
 def _target_distance(problem, x: np.ndarray) -> np.ndarray:
@@ -243,8 +178,8 @@ def rollout_policy(problem, states: int):
 
     Cached per (problem, states). Returns ``(None, note)`` when no such policy can be built.
     """
+    from occtoolbox.options import SolveOptions
     from occtoolbox.registry import get_solver
-    from occtoolbox.solvers.common import SolveOptions
 
     key = (problem.hash, states)
     if key in _ROLLOUTS:
@@ -277,7 +212,7 @@ def rollout_policy(problem, states: int):
 
 
 @register
-class CasadiMinTime(Solver):
+class CasadiMinTime(MinTimeSolver):
     """Deterministic minimum time from one initial state (validation of the stochastic solvers)."""
 
     name = "casadi-mintime"
@@ -295,7 +230,7 @@ class CasadiMinTime(Solver):
             return False, "casadi-mintime supports half-space and box avoid sets only"
         return True, ""
 
-    def solve(self, problem, x0=None, options: MinTimeOptions | None = None,
+    def solve(self, problem, x0, *, options: MinTimeOptions | None = None,
               guess_policies=()) -> SolveResult:
         """Minimum time from ``x0`` (internal units).
 

@@ -1,68 +1,27 @@
-"""Options, stopping rules and result assembly shared by the MCA backends."""
+"""Stopping rules, sweeps, greedy policies and result assembly shared by the MCA backends.
+
+Every helper that more than one backend uses lives here, so that no backend imports another.
+"""
 
 from __future__ import annotations
 
 import math
 import warnings
-from dataclasses import dataclass
 
 import numpy as np
 
-from occtoolbox.chain import TARGET
-from occtoolbox.checks import boolean, choice, integer, real
+from occtoolbox.chain import TARGET, MarkovChain, build_chain
 from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning
+from occtoolbox.options import SolveOptions
 from occtoolbox.result import CONVERGED, SolveResult
 
 from . import kernels
 
-ON_FAILURE = ("warn", "raise", "ignore")
+__all__ = ["TIE_FACTOR", "SolveOptions", "chain_for", "error_bound", "final_policy", "finish",
+           "greedy_residual", "initial_value", "sweep_orders"]
+
 #: Controls whose values differ by less than this times the requested tolerance count as tied.
 TIE_FACTOR = 4.0
-
-
-@dataclass(frozen=True)
-class SolveOptions:
-    """Stopping rules and reporting for one solve.
-
-    Parameters
-    ----------
-    tol : float
-        HJB: bound on max |V - V*| (cost units). Kolmogorov: bound on max |U - U*| / max U*.
-    max_iterations : int
-        Sweeps (VI), policy updates (PI) or Krylov iterations (Kolmogorov).
-    on_failure : {'warn', 'raise', 'ignore'}
-        What a solve that did not converge does besides setting ``status``.
-    progress : bool
-        Show a progress line on stderr.
-    check_every : int
-        Value iteration computes the error bound every this many sweeps.
-    rel_tol : float
-        HJB solvers also stop once the bound is at most ``rel_tol * max |V|``. The default 0 makes
-        ``tol`` the only criterion; the coarse-to-fine start uses a relative one, because its
-        coarse grids need only give a good first policy, not an accurate value.
-    """
-
-    tol: float = 1e-4
-    max_iterations: int = 100_000
-    on_failure: str = "warn"
-    progress: bool = False
-    check_every: int = 25
-    rel_tol: float = 0.0
-
-    def __post_init__(self) -> None:
-        real("tol", self.tol, positive=True)
-        integer("max_iterations", self.max_iterations, minimum=1)
-        choice("on_failure", self.on_failure, ON_FAILURE)
-        boolean("progress", self.progress)
-        integer("check_every", self.check_every, minimum=1)
-        if not 0 <= real("rel_tol", self.rel_tol) < 1:
-            raise ArgumentError(f"rel_tol must be a number in [0, 1), got {self.rel_tol!r}")
-
-    def limit(self, value: np.ndarray, free: np.ndarray) -> float:
-        """The error bound at which an HJB solve stops: ``max(tol, rel_tol * max |V|)``."""
-        if self.rel_tol == 0 or not free.any():
-            return self.tol
-        return max(self.tol, self.rel_tol * float(np.max(np.abs(value[free]))))
 
 
 def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost: float,
@@ -84,6 +43,45 @@ def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost:
     if rho == 0.0:
         return 0.0
     return rho * horizon
+
+
+def chain_for(problem, chain: MarkovChain | None) -> MarkovChain:
+    """The chain a backend works on: the one it was handed (checked to be ``problem``'s), or a new one.
+
+    ``solve_segment`` builds the chain once and hands it to every backend; a backend called on its own
+    builds it here.
+    """
+    if chain is None:
+        return build_chain(problem)
+    if not isinstance(chain, MarkovChain):
+        raise ArgumentError(f"chain must be a MarkovChain (occtoolbox.build_chain(problem)), got "
+                            f"{type(chain).__name__}")
+    if chain.problem_hash != problem.hash or chain.shape != problem.grid.shape:
+        raise ArgumentError(f"the chain given was built for another problem (hash "
+                            f"{chain.problem_hash[:12] or '?'}, not {problem.hash[:12]} of "
+                            f"{problem.name!r}); pass build_chain(problem), or no chain")
+    return chain
+
+
+def initial_value(chain: MarkovChain) -> np.ndarray:
+    """The HJB's start: boundary values on absorbing states, 0 elsewhere."""
+    return chain.boundary_values(hjb=True)
+
+
+def sweep_orders(chain: MarkovChain) -> tuple[np.ndarray, np.ndarray]:
+    """Forward and backward Gauss-Seidel orders over the HJB's free states."""
+    free = np.flatnonzero(chain.free_mask(hjb=True)).astype(np.int64)
+    return free, free[::-1].copy()
+
+
+def greedy_residual(chain: MarkovChain, V: np.ndarray):
+    """Greedy policy w.r.t. V, the Bellman residual rate (T V - V) / dt, and the free mask."""
+    policy = np.zeros(chain.n_states, dtype=np.int64)
+    rate = np.empty(chain.n_states)
+    free = chain.free_mask(hjb=True)
+    kernels.bellman_residual(V, chain.prob, chain.neighbours, chain.dt, chain.cost_dt,
+                             chain.discount, free, policy, rate)
+    return policy, rate, free
 
 
 def final_policy(chain, value: np.ndarray, tie: float) -> np.ndarray:

@@ -15,26 +15,29 @@ import numpy as np
 
 from occtoolbox.chain import TARGET
 from occtoolbox.errors import ArgumentError
+from occtoolbox.options import SolveOptions
 from occtoolbox.progress import Progress
-from occtoolbox.registry import Solver, register
+from occtoolbox.registry import PolicySolver, register
 
-from .common import SolveOptions, finish
+from .common import chain_for, finish
 from .linear import PolicySystem, hierarchy_for
 
 
 @register
-class Kolmogorov(Solver):
+class Kolmogorov(PolicySolver):
+    """Expected time to the target under a fixed policy, by GMRES on the policy's linear system."""
+
     name = "kolmogorov"
     kind = "policy"
 
-    def solve(self, problem, policy=None, options: SolveOptions | None = None, chain=None,
+    def solve(self, problem, policy, chain=None, *, options: SolveOptions | None = None,
               value0=None):
         """U for ``policy`` (a control index per state, avoid states included: the HJB solvers
         return the greedy action there, computed as if the state were interior)."""
         options = options or SolveOptions(tol=1e-6)
-        chain = chain or problem.chain
         if policy is None:
             raise ArgumentError("kolmogorov needs the policy (an index into the control set per state)")
+        chain = chain_for(problem, chain)
         policy = np.asarray(policy)
         if policy.shape != (chain.n_states,):
             raise ArgumentError(f"policy must have shape ({chain.n_states},), got {policy.shape}")
@@ -49,7 +52,7 @@ class Kolmogorov(Solver):
         boundary = np.zeros(chain.n_states)
         system = PolicySystem(chain, full_policy, free, boundary, chain.dt, 0.0,
                               hierarchy_for(chain, free))
-        progress = Progress(f"bk {self.name}", options.progress)
+        progress = Progress(f"bk {self.name}", options.progress, callback=options.callback)
         U, info = system.solve(value0, options.tol, options.max_iterations, progress)
         progress.close(info.iterations, info.residual)
         finite = bool(np.all(np.isfinite(U)))

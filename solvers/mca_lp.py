@@ -14,10 +14,10 @@ import scipy.sparse as sp
 
 from occtoolbox._io import stdout_to_stderr
 from occtoolbox.errors import ArgumentError
-from occtoolbox.registry import Solver, register
+from occtoolbox.options import SolveOptions
+from occtoolbox.registry import HJBSolver, register
 
-from .common import SolveOptions, error_bound, finish
-from .mca_vi import greedy_residual
+from .common import chain_for, error_bound, finish, greedy_residual
 
 #: Constraint rows (free states x controls) above which the LP is refused.
 MAX_ROWS = 60_000
@@ -25,27 +25,31 @@ PREFERRED = ("HIGHS", "CLARABEL", "SCS")
 
 
 @register
-class LinearProgram(Solver):
+class LinearProgram(HJBSolver):
+    """The MCA Bellman equation as one LP (small grids only): an independent check on VI and PI."""
+
     name = "mca-lp"
     kind = "hjb"
     requires = ("cvxpy",)
     install_hint = "install it with pip install 'occtoolbox[lp]'"
 
     def can_solve(self, problem) -> tuple[bool, str]:
-        rows = int((problem.chain.status == 0).sum()) * problem.controls.size
+        free = ~(problem.target_mask | problem.avoid_mask)  # the chain's INTERIOR states
+        rows = int(free.sum()) * problem.controls.size
         if rows > MAX_ROWS:
             return False, (f"the LP would have {rows:,} constraints (limit {MAX_ROWS:,}); an LP this "
                            "size can take hours. Use method='mca-pi' or 'mca-vi'")
         return True, ""
 
-    def solve(self, problem, options: SolveOptions | None = None, chain=None, value0=None):
+    def solve(self, problem, chain=None, *, options: SolveOptions | None = None, value0=None):
+        """The LP's optimum (``value0`` is not used: the LP needs no start)."""
         import cvxpy as cp
 
         ok, why = self.can_solve(problem)
         if not ok:
             raise ArgumentError(why)
         options = options or SolveOptions()
-        chain = chain or problem.chain
+        chain = chain_for(problem, chain)
         start = time.perf_counter()
         free = chain.free_mask(hjb=True)
         boundary = chain.boundary_values(hjb=True)
@@ -92,6 +96,8 @@ class LinearProgram(Solver):
         policy, rate, _ = greedy_residual(chain, value)
         residual = float(np.abs(rate[free]).max()) if free.any() else 0.0
         bound = error_bound(rate, value, free, chain.min_running_cost, chain.discount)
+        if options.callback is not None:  # one "iteration": the LP solve
+            options.callback(1, residual, bound)
         message = (f"{solver} status {lp.status}; Bellman residual {residual:.3g}, error bound "
                    f"{bound:.3g}" + ("" if converged else "; the LP was not solved to optimality"))
         return finish(self.name, value, policy, 1, residual, time.perf_counter() - start, converged,

@@ -7,16 +7,17 @@ from dataclasses import replace
 
 import numpy as np
 
+from occtoolbox.chain import build_chain
 from occtoolbox.errors import DynamicsError
 from occtoolbox.grid import Axis, Grid
+from occtoolbox.options import SolveOptions
 from occtoolbox.progress import NO_PROGRESS, Progress
-from occtoolbox.registry import Solver, register
+from occtoolbox.registry import HJBSolver, register
 from occtoolbox.threads import adaptive_threads
 
 from . import kernels
-from .common import SolveOptions, error_bound, finish
+from .common import chain_for, error_bound, finish, greedy_residual, initial_value, sweep_orders
 from .linear import PolicySystem, hierarchy_for
-from .mca_vi import greedy_residual, initial_value, sweep_orders
 
 
 def make_proper(chain, policy: np.ndarray, free: np.ndarray) -> int:
@@ -94,7 +95,7 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         levels.append(coarse)
     quiet = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000, on_failure="ignore",
                          check_every=50, rel_tol=CASCADE_REL_TOL)
-    result = PolicyIteration().solve(levels[-1], quiet, cascade=False)
+    result = PolicyIteration().iterate(levels[-1], build_chain(levels[-1]), quiet)
     if not result.success:  # no warm start rather than a wrong one
         return None
     V = result.value
@@ -102,7 +103,7 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         return V
     for i in range(len(levels) - 2, 0, -1):
         V0 = levels[i + 1].grid.interpolate(V, levels[i].coordinates)
-        result = PolicyIteration().solve(levels[i], quiet, value0=V0, cascade=False)
+        result = PolicyIteration().iterate(levels[i], build_chain(levels[i]), quiet, value0=V0)
         if not result.success:
             return None
         V = result.value
@@ -110,7 +111,7 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
 
 
 @register
-class PolicyIteration(Solver):
+class PolicyIteration(HJBSolver):
     """Inexact policy iteration.
 
     Each policy is evaluated by :class:`solvers.linear.PolicySystem` to a residual that tightens with
@@ -121,14 +122,18 @@ class PolicyIteration(Solver):
     name = "mca-pi"
     kind = "hjb"
 
-    def solve(self, problem, options: SolveOptions | None = None, value0=None, chain=None,
-              cascade: bool = True):
+    def solve(self, problem, chain=None, *, options: SolveOptions | None = None, value0=None):
+        """Policy iteration; without ``value0`` it starts from the coarse-to-fine cascade."""
+        chain = chain_for(problem, chain)
+        options = options or SolveOptions()
+        return self.iterate(problem, chain, options, value0, cascade=value0 is None)
+
+    def iterate(self, problem, chain, options: SolveOptions, value0=None, cascade: bool = False):
+        """Policy iteration on ``chain`` from ``value0`` (or the cascade's start, with ``cascade``)."""
         with adaptive_threads() as adapt_threads:
             return self._solve(problem, options, value0, chain, cascade, adapt_threads)
 
     def _solve(self, problem, options, value0, chain, cascade, adapt_threads):
-        options = options or SolveOptions()
-        chain = chain or problem.chain
         start = time.perf_counter()
         free = chain.free_mask(hjb=True)
         boundary = chain.boundary_values(hjb=True)
@@ -141,7 +146,7 @@ class PolicyIteration(Solver):
             kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt,
                                      chain.cost_dt, chain.discount, forward if i % 2 == 0 else backward)
         hierarchy = hierarchy_for(chain, free)
-        progress = Progress(f"hjb {self.name}", options.progress)
+        progress = Progress(f"hjb {self.name}", options.progress, callback=options.callback)
         policy, rate, _ = greedy_residual(chain, V)
         bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
         rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
@@ -192,7 +197,7 @@ class PolicyIteration(Solver):
             policy, rate, _ = greedy_residual(chain, V)
             rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
             bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
-            progress.update(updates, rho, f"bound {bound:.2e} krylov {krylov}")
+            progress.update(updates, rho, f"bound {bound:.2e} krylov {krylov}", bound=bound)
         progress.close(updates, rho, f"bound {bound:.2e} krylov {krylov}")
         limit = options.limit(V, free)
         converged = bound <= limit

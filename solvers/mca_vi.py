@@ -6,36 +6,17 @@ import time
 
 import numpy as np
 
-from occtoolbox.chain import MarkovChain
+from occtoolbox.options import SolveOptions
 from occtoolbox.progress import Progress
-from occtoolbox.registry import Solver, register
+from occtoolbox.registry import HJBSolver, register
 from occtoolbox.threads import adaptive_threads
 
 from . import kernels
-from .common import SolveOptions, error_bound, finish
-
-
-def initial_value(chain: MarkovChain) -> np.ndarray:
-    return chain.boundary_values(hjb=True)
-
-
-def sweep_orders(chain: MarkovChain) -> tuple[np.ndarray, np.ndarray]:
-    free = np.flatnonzero(chain.free_mask(hjb=True)).astype(np.int64)
-    return free, free[::-1].copy()
-
-
-def greedy_residual(chain: MarkovChain, V: np.ndarray):
-    """Greedy policy w.r.t. V, and the Bellman residual rate (T V - V) / dt."""
-    policy = np.zeros(chain.n_states, dtype=np.int64)
-    rate = np.empty(chain.n_states)
-    free = chain.free_mask(hjb=True)
-    kernels.bellman_residual(V, chain.prob, chain.neighbours, chain.dt, chain.cost_dt,
-                             chain.discount, free, policy, rate)
-    return policy, rate, free
+from .common import chain_for, error_bound, finish, greedy_residual, initial_value, sweep_orders
 
 
 @register
-class ValueIteration(Solver):
+class ValueIteration(HJBSolver):
     """Gauss-Seidel value iteration, alternating forward and backward sweeps.
 
     Stops when the error bound of :func:`solvers.common.error_bound`, computed from the Jacobi
@@ -47,18 +28,17 @@ class ValueIteration(Solver):
     name = "mca-vi"
     kind = "hjb"
 
-    def solve(self, problem, options: SolveOptions | None = None, value0=None, chain=None):
+    def solve(self, problem, chain=None, *, options: SolveOptions | None = None, value0=None):
+        chain = chain_for(problem, chain)
         with adaptive_threads() as adapt_threads:
-            return self._solve(problem, options, value0, chain, adapt_threads)
+            return self._solve(chain, options or SolveOptions(), value0, adapt_threads)
 
-    def _solve(self, problem, options, value0, chain, adapt_threads):
-        options = options or SolveOptions()
-        chain = chain or problem.chain
+    def _solve(self, chain, options, value0, adapt_threads):
         start = time.perf_counter()
         V = initial_value(chain) if value0 is None else np.array(value0, dtype=float)
         policy = np.zeros(chain.n_states, dtype=np.int64)
         forward, backward = sweep_orders(chain)
-        progress = Progress(f"hjb {self.name}", options.progress)
+        progress = Progress(f"hjb {self.name}", options.progress, callback=options.callback)
         bound = np.inf
         sweeps = 0
         rate = np.zeros(chain.n_states)
@@ -72,7 +52,8 @@ class ValueIteration(Solver):
                 sweeps += 1
             policy, rate, free = greedy_residual(chain, V)
             bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
-            progress.update(sweeps, float(np.abs(rate).max()), f"bound {bound:.2e}")
+            progress.update(sweeps, float(np.abs(rate[free]).max()) if free.any() else 0.0,
+                            f"bound {bound:.2e}", bound=bound)
             if not np.all(np.isfinite(V[free])):
                 break
             if bound <= options.limit(V, free):

@@ -538,7 +538,7 @@ def test_json_has_no_nan_or_infinity(small_files, capsys, tmp_path, monkeypatch)
 
 
 def test_strict_json_helper():
-    from occtoolbox.cli import dumps
+    from occtoolbox._io import dumps
 
     text = dumps({"a": math.nan, "b": [math.inf, -math.inf, 1.5], "c": np.float64("nan"),
                   "d": np.array([1.0, np.nan]), "e": np.int64(3)})
@@ -592,11 +592,27 @@ def test_switch_bound_when_no_switch_is_needed():
     assert conservative_switch_bound(1.0, 10.0, 0.05) == 1 + math.ceil(math.log(0.1) / math.log(0.95))
 
 
+def test_old_names_of_expected_times_still_work_with_a_warning():
+    """Expected times are U or times, never u (issue 12); the old keywords and log fields remain for
+    one release, with a DeprecationWarning, and give the same results."""
+    sup = SwitchingSupervisor(p=0.1)
+    with pytest.warns(DeprecationWarning, match="'u0' is now 'times'"):
+        sup.start(u0=[[10.0, 20.0], [5.0, 1.0]])
+    with pytest.warns(DeprecationWarning, match="'u' is now 'times'"):
+        active = sup.update(1.0, u=[[10.0, 8.0], [5.0, 1.0]])
+    assert active.tolist() == [1, 1]
+    with pytest.warns(DeprecationWarning, match="U_from"):
+        assert sup.log.u_from == sup.log.U_from == [10.0]
+    with pytest.warns(DeprecationWarning, match="'u_min' is now 'U_min'"):
+        assert conservative_switch_bound(u_min=1.0, u_max=10.0, p=0.05) == \
+            conservative_switch_bound(1.0, 10.0, 0.05)
+
+
 def test_supervisor_update_arguments():
     sup = SwitchingSupervisor(p=0.1)
     sup.start([[10.0, 20.0], [5.0, 1.0]])
     with pytest.raises(ArgumentError, match="t must be a number"):
-        sup.update(t="x", u=[[10.0, 20.0], [5.0, 1.0]])
+        sup.update(t="x", times=[[10.0, 20.0], [5.0, 1.0]])
     with pytest.raises(DimensionError, match="running"):
         sup.update(1.0, [[10.0, 20.0], [5.0, 1.0]], running=np.ones(3, dtype=bool))
     with pytest.raises(ArgumentError):

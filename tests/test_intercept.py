@@ -82,8 +82,8 @@ def test_theorem_1_on_simulated_runs(small_intercept_controller, scenario, looku
     res = simulate(small_intercept_controller, replace(scenario, threshold=thr), opts)
     from occtoolbox import switch_bound
 
-    u0 = np.asarray(res.log.initial_u)
-    bounds = np.array([switch_bound(u, thr, scenario.p) for u in u0])
+    U0 = np.asarray(res.log.U_initial)
+    bounds = np.array([switch_bound(U, thr, scenario.p) for U in U0])
     assert (res.switches <= bounds).all()
     assert (res.switches > 0).any()
 

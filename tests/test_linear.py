@@ -8,6 +8,7 @@ import pytest
 import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
+from occtoolbox import build_chain
 from occtoolbox.solvers import kernels
 from occtoolbox.solvers.linear import Hierarchy, LineSmoother, PolicySystem, smoother_blocks
 
@@ -91,7 +92,7 @@ def assembled(system):
 
 def test_gmres_matches_direct_solve(small_intercept_controller, small_intercept):
     """The preconditioned GMRES solution of the Kolmogorov system equals SuperLU's to its bound."""
-    chain = small_intercept.chain
+    chain = build_chain(small_intercept)
     free = chain.free_mask(hjb=False)
     policy = small_intercept_controller.policy_grid.ravel()
     system = PolicySystem(chain, policy, free, np.zeros(chain.n_states), chain.dt, 0.0,
@@ -107,13 +108,12 @@ def test_gmres_matches_direct_solve(small_intercept_controller, small_intercept)
 def test_parallel_solve_is_deterministic():
     """The two-colour block smoothers and the chunked Gram-Schmidt reductions give bitwise-equal
     solutions at 1 and 2 threads, on a grid large enough (23,040 states) to use the parallel paths."""
-    from occtoolbox import get_solver
-    from occtoolbox.solvers.common import SolveOptions
+    from occtoolbox import SolveOptions, get_solver
 
     from reference_problems import coarse_intercept
 
     problem = coarse_intercept(40, "parallel_check")
-    chain = problem.chain
+    chain = build_chain(problem)
     hierarchy = Hierarchy(chain, chain.free_mask(hjb=True))
     assert hierarchy.blocks[0] is not None and kernels.CHUNK < chain.n_states
     before = numba.get_num_threads()

@@ -36,7 +36,8 @@ TAUT_STRING = math.sqrt(5) + 2 + math.hypot(1.9, 0.9)
 
 @needs_casadi
 def test_box_avoid_set_matches_the_taut_string():
-    from occtoolbox.solvers.casadi_mintime import MinTimeOptions, resimulate
+    from occtoolbox.options import MinTimeOptions
+    from occtoolbox.solvers.casadi_mintime import resimulate
 
     problem = problem_from_dict(AROUND_A_BOX)
     solver = get_solver("casadi-mintime")
@@ -98,7 +99,8 @@ def test_local_optima_group_and_sort():
     ((253.9, 253.9), 118.56, UNCERTAIN, "missed the global one"),   # two guesses, but the
 ])                                                                  # rollout is faster
 def test_status_is_converged_only_when_confirmed(values, rollout, status, says):
-    from occtoolbox.solvers.casadi_mintime import MinTimeOptions, _confirm, local_optima
+    from occtoolbox.options import MinTimeOptions
+    from occtoolbox.solvers.casadi_mintime import _confirm, local_optima
 
     optima = local_optima(_attempts(*values), 1e-4)
     got, message = _confirm(optima[0]["T"], optima, rollout, MinTimeOptions())
@@ -139,7 +141,7 @@ def test_mintime_cli_reports_local_optima(problems_dir, capsys):
 ])
 def test_bad_mintime_options_are_refused(field, value, says):
     from occtoolbox import ArgumentError
-    from occtoolbox.solvers.casadi_mintime import MinTimeOptions
+    from occtoolbox.options import MinTimeOptions
 
     with pytest.raises(ArgumentError) as info:
         MinTimeOptions(**{field: value})

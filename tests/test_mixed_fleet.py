@@ -18,7 +18,7 @@ import pytest
 
 from occtoolbox import ArgumentError, Pose, SimulationOptions, load_scenario, simulate, solve_segment
 from occtoolbox.intercept import Fleet, Scenario, load_fleet, relative_state
-from occtoolbox.intercept_kernels import advance, observe
+from occtoolbox.intercept.kernels import advance, observe
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ import numba
 import numpy as np
 import pytest
 
+from occtoolbox import build_chain
 from occtoolbox.solvers import kernels
 
 
@@ -28,7 +29,7 @@ def run_kernels(chain, V):
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 threads")
 def test_parallel_kernels_are_deterministic(small_intercept):
-    chain = small_intercept.chain
+    chain = build_chain(small_intercept)
     V = np.random.default_rng(1).uniform(0, 500, chain.n_states)
     results = []
     before = numba.get_num_threads()

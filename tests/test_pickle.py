@@ -10,7 +10,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 import pytest
 
-from occtoolbox import load_problem, solve_segment
+from occtoolbox import build_chain, load_problem, solve_segment
 from occtoolbox.problems import path
 
 from reference_problems import coarse_intercept
@@ -37,7 +37,8 @@ def test_shipped_problems_pickle_small_and_equal(name):
 def test_a_built_chain_does_not_travel():
     problem = coarse_intercept(20, "pickle")
     before = len(pickle.dumps(problem))
-    assert problem.chain.nbytes > 100 * before
+    chain = build_chain(problem)  # fills the problem's cached coordinates and masks
+    assert chain.nbytes > 100 * before
     assert len(pickle.dumps(problem)) == before
 
 

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, ProblemFileError, SegmentProblem
+from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, ProblemFileError, SegmentProblem, SolveOptions
 from occtoolbox.chain import build_chain
 from occtoolbox.errors import ArgumentError
 from occtoolbox.problem_file import load_problem, problem_from_dict, read_toml
@@ -15,7 +15,6 @@ from occtoolbox.problems import path
 from occtoolbox.scheme import Scheme
 from occtoolbox.segment import solve_segment
 from occtoolbox.semi_lagrangian import bridge_hit
-from occtoolbox.solvers.common import SolveOptions
 
 from reference_problems import brownian_exact, brownian_exit
 
@@ -108,7 +107,7 @@ def test_scheme_in_problem_file(tmp_path):
     data["scheme"] = {"name": "semi-lagrangian", "courant": 2, "substeps": 3}
     problem = problem_from_dict(data, "sl.toml")
     assert problem.scheme == Scheme("semi-lagrangian", courant=2.0, substeps=3)
-    chain = problem.chain
+    chain = build_chain(problem)
     assert not chain.structured and chain.neighbours.shape == (problem.grid.size, 3, 2 * 8 + 1)
     for bad, key in (({"name": "upwinds"}, "scheme.name"), ({"name": "semi-lagrangian", "tau": 1},
                      "scheme.tau"), ({"name": "semi-lagrangian", "courant": -1}, "scheme.courant"),
@@ -145,7 +144,7 @@ def test_semi_lagrangian_solvers_agree_on_coarse_intercept():
     _, vi, _ = solve_segment(problem, method="mca-vi", options=tight)
     _, pi, bk = solve_segment(problem, method="mca-pi", options=tight)
     assert vi.success and pi.success and bk.success
-    free = problem.chain.status == 0
+    free = build_chain(problem).status == 0
     assert np.abs(vi.value[free] - pi.value[free]).max() <= vi.error_bound + pi.error_bound
     assert np.isfinite(bk.value).all() and (bk.value >= 0).all()
 

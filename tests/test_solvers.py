@@ -8,13 +8,14 @@ import pytest
 from occtoolbox import (
     ConvergenceError,
     ConvergenceWarning,
+    SolveOptions,
     SolverNotFoundError,
     available_solvers,
+    build_chain,
     get_solver,
     load_problem,
 )
 from occtoolbox.scheme import Scheme
-from occtoolbox.solvers.common import SolveOptions
 
 from reference_problems import REFERENCES, Axis, brownian_exact, brownian_exit
 
@@ -53,7 +54,8 @@ def test_pure_drift_is_exact():
     ref = REFERENCES[1]
     res = get_solver("mca-vi").solve(ref.problem, options=TIGHT)
     np.testing.assert_allclose(res.value, ref.exact(ref.problem.coordinates), atol=1e-9, rtol=0)
-    assert (ref.problem.controls.values[res.policy[ref.problem.chain.status == 0], 0] == 0.8).all()
+    free = build_chain(ref.problem).status == 0
+    assert (ref.problem.controls.values[res.policy[free], 0] == 0.8).all()
 
 
 @pytest.mark.parametrize("scheme", ["upwind", "semi-lagrangian"])
@@ -92,7 +94,7 @@ def test_value_and_policy_iteration_agree(problems_dir, name):
     assert vi.success and pi.success
     assert np.abs(vi.value - pi.value).max() <= vi.error_bound + pi.error_bound
     # policies agree except where two controls tie to within the solve tolerance
-    free = problem.chain.status == 0
+    free = build_chain(problem).status == 0
     differ = free & (vi.policy != pi.policy)
     assert differ.sum() <= 0.01 * free.sum()
 
@@ -136,8 +138,9 @@ def test_kolmogorov_agrees_with_monte_carlo(case, small_intercept_controller):
         ctrl = small_intercept_controller
         problem, U, policy = ctrl.problem, ctrl.time_grid, ctrl.policy_grid
         starts = [int(np.argmax(U)), int(np.argmax(problem.avoid_mask))]
+    chain = build_chain(problem)
     for s in starts:
-        t = simulate_chain(problem.chain, policy, s, 4000, rng)
+        t = simulate_chain(chain, policy, s, 4000, rng)
         half = 2.576 * t.std(ddof=1) / np.sqrt(t.size)  # 99% CI
         assert abs(t.mean() - U[s]) <= half, (s, t.mean(), U[s], half)
 
@@ -218,7 +221,7 @@ def test_bad_solver_arguments_are_refused():
     problem = brownian_exit(11)
     bk = get_solver("kolmogorov")
     with pytest.raises(ArgumentError, match="needs the policy"):
-        bk.solve(problem)
+        bk.solve(problem, None)
     with pytest.raises(ArgumentError, match=r"shape \(11,\)"):
         bk.solve(problem, policy=np.zeros(5, dtype=int))
     with pytest.raises(ArgumentError, match=r"in \[0, 3\)"):

@@ -102,7 +102,7 @@ def test_lp_refuses_large_grids(problems_dir):
 
 
 def test_lp_matches_value_iteration_on_double_integrator(problems_dir):
-    from occtoolbox.solvers.common import SolveOptions
+    from occtoolbox import SolveOptions
 
     problem = load_problem(problems_dir / "double_integrator_2d.toml")
     lp = get_solver("mca-lp").solve(problem)

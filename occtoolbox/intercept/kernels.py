@@ -7,7 +7,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from .table_kernels import grid_lookup, in_box
+from occtoolbox.table_kernels import grid_lookup, in_box
 
 TWO_PI = 2.0 * math.pi
 
@@ -18,11 +18,11 @@ def _wrap(a):
 
 
 @njit(cache=True, parallel=True)
-def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, u, target_lo,
-            target_hi, span, tol, linear, running, U_out, u_out, inside_out):
-    """Relative state (19)-(21) of every (run, vehicle), its U and u, and whether it is in the target.
+def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, turn, target_lo,
+            target_hi, span, tol, linear, running, U_out, turn_out, inside_out):
+    """Relative state (19)-(21) of every (run, vehicle), its U and turn rate, and whether it is in the target.
 
-    Vehicle ``j`` reads its own controller: the tables ``U`` and ``u`` hold every controller's flat
+    Vehicle ``j`` reads its own controller: the tables ``U`` and ``turn`` hold every controller's flat
     table end to end, vehicle ``j``'s at ``[start[j], start[j] + size[j])``, and row ``j`` of the
     grid and target arrays (``lo``, ``step``, ``n``, ``periodic``, ``target_lo``, ``target_hi``,
     ``span``, ``tol``) describes it. Vehicles sharing a controller share its table.
@@ -36,7 +36,7 @@ def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, u, 
     for j in range(N):
         # this vehicle's table and grid, taken once: views inside the parallel loop cost more
         # (atomic reference counts) than the lookups
-        U_j, u_j = U[start[j]:start[j] + size[j]], u[start[j]:start[j] + size[j]]
+        U_j, turn_j = U[start[j]:start[j] + size[j]], turn[start[j]:start[j] + size[j]]
         lo_j, step_j, n_j, periodic_j = lo[j], step[j], n[j], periodic[j]
         t_lo, t_hi, span_j, tol_j = target_lo[j], target_hi[j], span[j], tol[j]
         for i in prange(runs):
@@ -49,11 +49,11 @@ def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, u, 
             X[2, i] = _wrap(gth[i, j] - pth[i])
             inside_out[i, j] = in_box(X, i, t_lo, t_hi, periodic_j, span_j, tol_j)
             U_out[i, j] = grid_lookup(U_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
-            u_out[i, j] = grid_lookup(u_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
+            turn_out[i, j] = grid_lookup(turn_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
 
 
 @njit(cache=True, parallel=True)
-def advance(px, py, pth, gx, gy, gth, u, noise, running, v_a, v_g, sigma_sqrt_dt, dt):
+def advance(px, py, pth, gx, gy, gth, turn, noise, running, v_a, v_g, sigma_sqrt_dt, dt):
     """One explicit Euler step of the pursuer (1)-(3) and the ground vehicles (4)-(6).
 
     ``v_g`` and ``sigma_sqrt_dt`` hold one value per vehicle: each moves with its own problem's
@@ -66,7 +66,7 @@ def advance(px, py, pth, gx, gy, gth, u, noise, running, v_a, v_g, sigma_sqrt_dt
         c, s = math.cos(pth[i]), math.sin(pth[i])
         px[i] += v_a * c * dt
         py[i] += v_a * s * dt
-        pth[i] += u[i] * dt
+        pth[i] += turn[i] * dt
         for j in range(N):
             gx[i, j] += v_g[j] * math.cos(gth[i, j]) * dt
             gy[i, j] += v_g[j] * math.sin(gth[i, j]) * dt

@@ -1,4 +1,4 @@
-"""Multi-vehicle intercept: a Dubins pursuer switching among segment controllers (paper, sec. 4).
+"""Monte Carlo of the multi-vehicle intercept: a Dubins pursuer switching among segment controllers.
 
 The pursuer follows eqs. (1)-(3) with the active controller's heading rate; each ground vehicle
 follows (4)-(6) with a random-walk heading. Relative coordinates are (19)-(21). Runs are vectorised
@@ -9,112 +9,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .checks import boolean, choice, integer, probability, real, require_memory, seed
-from .errors import ArgumentError, ProblemFileError, ResourceError
-from .intercept_kernels import advance, observe
-from .problem import SegmentProblem
-from .problem_file import check_keys, number, read_toml
-from .progress import Progress
-from .segment import LOOKUPS, SegmentController
-from .sets import BOUNDARY_TOLERANCE
-from .supervisor import SwitchingSupervisor, SwitchLog
+from occtoolbox.checks import require_memory
+from occtoolbox.errors import ArgumentError, ResourceError
+from occtoolbox.problem import SegmentProblem
+from occtoolbox.progress import Progress
+from occtoolbox.segment import SegmentController
+from occtoolbox.sets import BOUNDARY_TOLERANCE
+from occtoolbox.supervisor import SwitchingSupervisor, SwitchLog
+
+from .kernels import advance, observe
+from .scenario import MAX_WORK, Scenario, SimulationOptions
 
 REQUIRED_PARAMETERS = ("v_A", "v_G", "sigma")
-
-
-@dataclass(frozen=True)
-class Pose:
-    """Planar position and heading (radians)."""
-
-    x: float
-    y: float
-    heading: float
-
-    def __post_init__(self) -> None:
-        for name in ("x", "y", "heading"):
-            object.__setattr__(self, name, real(f"pose {name}", getattr(self, name)))
-
-
-#: Longest simulation accepted, in time steps (max_time / dt).
-MAX_STEPS = 10_000_000
-#: Largest Monte Carlo accepted, in vehicle-steps (runs x vehicles x steps, an upper bound since
-#: captured runs stop): about an hour on 2 cores. Split bigger studies into several seeds.
-MAX_WORK = 1e11
-
-
-@dataclass(frozen=True)
-class SimulationOptions:
-    """Time step, runs and lookup. Paper mode: ``dt=1``, explicit Euler, nearest lookup."""
-
-    dt: float = 1.0
-    runs: int = 1000
-    seed: int = 0
-    max_time: float = 5000.0
-    lookup: str = "nearest"
-    record_run: int | None = 0
-
-    def __post_init__(self) -> None:
-        object.__setattr__(self, "dt", real("dt", self.dt, positive=True))
-        object.__setattr__(self, "runs", integer("runs", self.runs, minimum=1, maximum=10**9))
-        object.__setattr__(self, "seed", seed("seed", self.seed))
-        object.__setattr__(self, "max_time", real("max_time", self.max_time, positive=True))
-        choice("lookup", self.lookup, LOOKUPS)
-        if self.record_run is not None:
-            object.__setattr__(self, "record_run", integer("record_run", self.record_run, minimum=0))
-        if self.steps > MAX_STEPS:
-            raise ResourceError(f"max_time / dt = {self.max_time:g} / {self.dt:g} = {self.steps:,} "
-                                f"steps, more than the {MAX_STEPS:,} allowed; raise dt or lower "
-                                "max_time")
-
-    @property
-    def steps(self) -> int:
-        """Time steps after the start: ``floor(max_time / dt)``."""
-        return int(math.floor(self.max_time / self.dt + 1e-9))
-
-
-@dataclass(frozen=True)
-class Scenario:
-    """A pursuer, N >= 1 ground vehicles, switching settings and simulation options.
-
-    ``problem`` is the segment problem every vehicle uses unless ``vehicle_problems`` gives one
-    problem file per vehicle (a mixed fleet).
-    """
-
-    problem: Path
-    pursuer: Pose
-    vehicles: tuple[Pose, ...]
-    p: float = 0.05
-    threshold: float | None = None
-    switching: bool = True
-    simulation: SimulationOptions = field(default_factory=SimulationOptions)
-    source: str | None = None
-    vehicle_problems: tuple[Path, ...] = ()
-
-    def __post_init__(self) -> None:
-        if not isinstance(self.pursuer, Pose) or not all(isinstance(v, Pose) for v in self.vehicles):
-            raise ArgumentError("the pursuer and every vehicle must be Pose objects")
-        object.__setattr__(self, "vehicles", tuple(self.vehicles))
-        object.__setattr__(self, "vehicle_problems", tuple(Path(p) for p in self.vehicle_problems))
-        if self.vehicle_problems and len(self.vehicle_problems) != len(self.vehicles):
-            raise ArgumentError(f"vehicle_problems names {len(self.vehicle_problems)} problem "
-                                f"files for {len(self.vehicles)} vehicles; give one per vehicle, "
-                                "or none to share `problem`")
-        object.__setattr__(self, "p", probability("switching p", self.p))
-        if self.threshold is not None:
-            object.__setattr__(self, "threshold", real("threshold", self.threshold, positive=True))
-        boolean("switching", self.switching)
-        if not isinstance(self.simulation, SimulationOptions):
-            raise ArgumentError("simulation must be a SimulationOptions")
-
-    @property
-    def problems(self) -> tuple[Path, ...]:
-        """The problem file of each vehicle."""
-        return self.vehicle_problems or (Path(self.problem),) * len(self.vehicles)
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -135,7 +46,7 @@ def relative_state(px, py, ptheta, gx, gy, gtheta) -> np.ndarray:
     return np.stack([r, phi, alpha])
 
 
-@dataclass
+@dataclass(repr=False)
 class SimulationResult:
     """Capture times (NaN where not captured by ``max_time``), switch counts and the switch log."""
 
@@ -145,6 +56,12 @@ class SimulationResult:
     captured_by: np.ndarray
     max_time: float
     record: dict | None = None
+
+    def __repr__(self) -> str:
+        mean, (lo, hi) = self.mean_time()
+        return (f"SimulationResult({self.capture_time.size:,} runs: mean time {mean:.2f} "
+                f"[{lo:.2f}, {hi:.2f}] over captured runs, {self.uncaptured} uncaptured by "
+                f"t = {self.max_time:g}, switches 0-{int(self.switches.max()) if self.switches.size else 0})")
 
     @property
     def captured(self) -> np.ndarray:
@@ -193,8 +110,8 @@ def histogram_ci(counts: np.ndarray, n: int, z: float = 1.96) -> tuple[np.ndarra
 class Fleet:
     """Per-vehicle physics and lookup tables for the numba kernels, one row per vehicle.
 
-    Vehicles sharing a controller share its tables; each distinct controller's U and u are stored
-    once, end to end, in ``U`` and ``u``.
+    Vehicles sharing a controller share its tables; each distinct controller's expected times and
+    control values are stored once, end to end, in ``U`` and ``control``.
     """
 
     v_a: float
@@ -213,12 +130,12 @@ class Fleet:
         rows = [_grid_rows(c) for c in controllers]
         per_vehicle = [np.ascontiguousarray(np.stack(col)) for col in zip(*rows, strict=True)]
         U = np.concatenate([np.asarray(c.time_grid, dtype=float) for c in unique])
-        u = np.concatenate([np.asarray(c.u_values, dtype=float) for c in unique])
+        control = np.concatenate([np.asarray(c.u_values, dtype=float) for c in unique])
         params = [c.problem.sde.params for c in controllers]
         return cls(v_a=float(params[0]["v_A"]),
                    v_g=np.array([float(p["v_G"]) for p in params]),
                    sigma=np.array([float(p["sigma"]) for p in params]),
-                   tables=(starts[which], sizes[which], *per_vehicle[:4], U, u, *per_vehicle[4:]))
+                   tables=(starts[which], sizes[which], *per_vehicle[:4], U, control, *per_vehicle[4:]))
 
 
 def _grid_rows(controller: SegmentController) -> tuple:
@@ -292,8 +209,8 @@ def load_fleet(scenario: Scenario, progress: bool = False) -> tuple[list[Segment
     solved : list of dict
         Per distinct problem: ``problem`` (file), ``cache`` (file) and ``hit`` (from the cache).
     """
-    from .cache import cached_controller
-    from .problem_file import load_problem
+    from occtoolbox.cache import cached_controller
+    from occtoolbox.problem_file import load_problem
 
     by_path: dict[Path, SegmentProblem] = {}
     for path in scenario.problems:
@@ -366,28 +283,28 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         record = {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
     bar = Progress("simulate", progress, quantity="runs left")
     rows = np.arange(runs)
-    u_all = np.zeros((runs, n_vehicles))
+    times_all = np.zeros((runs, n_vehicles))
     ctrl_all = np.zeros((runs, n_vehicles))
     inside = np.zeros((runs, n_vehicles), dtype=bool)
     linear = options.lookup == "linear"
     for k in range(steps + 1):
         t = k * dt
-        observe(px, py, pth, gx, gy, gth, *fleet.tables, linear, running, u_all, ctrl_all, inside)
+        observe(px, py, pth, gx, gy, gth, *fleet.tables, linear, running, times_all, ctrl_all, inside)
         new = running & inside.any(axis=1)
         capture[new] = t
         captured_by[new] = np.argmax(inside[new], axis=1)
         running &= ~new
         if k == 0:
-            supervisor.start(u_all)
+            supervisor.start(times_all)
         else:
-            supervisor.update(t, u_all, running)
+            supervisor.update(t, times_all, running)
         active = supervisor.active
         if record is not None and (running[rec] or new[rec]):
             record["t"].append(t)
             record["pursuer"].append((px[rec], py[rec], pth[rec]))
             record["vehicles"].append(np.stack([gx[rec], gy[rec]], axis=1).copy())
             record["active"].append(int(active[rec]))
-            record["U"].append(u_all[rec].copy())
+            record["U"].append(times_all[rec].copy())
         if not running.any() or k == steps:
             break
         noise = rng.standard_normal((runs, n_vehicles))
@@ -400,97 +317,3 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         record["switches"] = supervisor.log.events(rec)
     switches = supervisor.log.counts(runs)
     return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record)
-
-
-# --------------------------------------------------------------------------- scenario files
-SCENARIO_KEYS = {"problem", "description", "pursuer", "vehicle", "switching", "simulation"}
-POSE_KEYS = {"x", "y", "heading_deg"}
-VEHICLE_KEYS = POSE_KEYS | {"problem"}
-SWITCHING_KEYS = {"p", "threshold", "enabled"}
-SIMULATION_KEYS = {"dt", "runs", "seed", "max_time", "lookup"}
-
-
-def _pose(path, key, table, allowed=POSE_KEYS) -> Pose:
-    if not isinstance(table, dict):
-        raise ProblemFileError(path, key, "expected a table with x, y, heading_deg")
-    check_keys(path, key, table, allowed)
-    for k in POSE_KEYS:
-        if k not in table:
-            raise ProblemFileError(path, f"{key}.{k}", "missing; a pose needs x, y and heading_deg")
-    return Pose(number(path, f"{key}.x", table["x"]), number(path, f"{key}.y", table["y"]),
-                math.radians(number(path, f"{key}.heading_deg", table["heading_deg"])))
-
-
-def load_scenario(path: str | Path) -> Scenario:
-    """Parse a scenario file; errors name the key and the fix."""
-
-    path = Path(path)
-    data = read_toml(path)
-    check_keys(path, "", data, SCENARIO_KEYS)
-    if "pursuer" not in data:
-        raise ProblemFileError(path, "pursuer", "missing [pursuer] table with x, y, heading_deg")
-    pursuer = _pose(path, "pursuer", data["pursuer"])
-    vehicles = data.get("vehicle")
-    if not isinstance(vehicles, list) or not vehicles:
-        raise ProblemFileError(path, "vehicle", "give at least one [[vehicle]] with x, y, heading_deg")
-    poses = tuple(_pose(path, f"vehicle[{i}]", v, VEHICLE_KEYS) for i, v in enumerate(vehicles))
-    shared = _problem_path(path, "problem", data["problem"]) if "problem" in data else None
-    own = []
-    for i, v in enumerate(vehicles):
-        if "problem" in v:
-            own.append(_problem_path(path, f"vehicle[{i}].problem", v["problem"]))
-        elif shared is None:
-            raise ProblemFileError(path, "problem", f"missing, and vehicle[{i}] names no problem "
-                                   "of its own; give the segment problem file, relative to this "
-                                   "scenario file")
-        else:
-            own.append(shared)
-    problem = shared or own[0]
-    vehicle_problems = tuple(own) if any(p != problem for p in own) else ()
-
-    sw = data.get("switching", {})
-    if not isinstance(sw, dict):
-        raise ProblemFileError(path, "switching", "expected a table")
-    check_keys(path, "switching", sw, SWITCHING_KEYS)
-    p = number(path, "switching.p", sw.get("p", 0.05))
-    if not 0 < p < 1:
-        raise ProblemFileError(path, "switching.p", f"must lie in (0, 1), got {p}")
-    threshold = sw.get("threshold")
-    if threshold is not None:
-        threshold = number(path, "switching.threshold", threshold, positive=True)
-    enabled = sw.get("enabled", True)
-    if not isinstance(enabled, bool):
-        raise ProblemFileError(path, "switching.enabled", "must be true or false")
-
-    sim = data.get("simulation", {})
-    if not isinstance(sim, dict):
-        raise ProblemFileError(path, "simulation", "expected a table")
-    check_keys(path, "simulation", sim, SIMULATION_KEYS)
-    kwargs = {}
-    for key in ("dt", "max_time"):
-        if key in sim:
-            kwargs[key] = number(path, f"simulation.{key}", sim[key], positive=True)
-    for key in ("runs", "seed"):
-        if key in sim:
-            v = sim[key]
-            if isinstance(v, bool) or not isinstance(v, int) or v < (1 if key == "runs" else 0):
-                raise ProblemFileError(path, f"simulation.{key}", "must be a "
-                                       f"{'positive' if key == 'runs' else 'non-negative'} integer")
-            kwargs[key] = v
-    if "lookup" in sim:
-        if sim["lookup"] not in LOOKUPS:
-            raise ProblemFileError(path, "simulation.lookup", f"must be one of {list(LOOKUPS)}")
-        kwargs["lookup"] = sim["lookup"]
-    return Scenario(problem, pursuer, poses, p, threshold, enabled, SimulationOptions(**kwargs),
-                    str(path), vehicle_problems)
-
-
-def _problem_path(path: Path, key: str, value) -> Path:
-    """A problem file named in a scenario, relative to the scenario file."""
-    if not isinstance(value, str) or not value:
-        raise ProblemFileError(path, key, "expected the problem file's path, relative to this "
-                               "scenario file")
-    problem = (path.parent / value).resolve()
-    if not problem.is_file():
-        raise ProblemFileError(path, key, f"{problem} does not exist; fix the relative path")
-    return problem

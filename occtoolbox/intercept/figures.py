@@ -10,9 +10,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from ._io import save_figure
-from .intercept import SimulationResult, histogram_ci
-from .supervisor import conservative_switch_bound
+from occtoolbox._io import save_figure
+from occtoolbox.bounds import conservative_switch_bound
+
+from .simulate import SimulationResult, histogram_ci
 
 COLOURS = ["tab:red", "tab:green", "tab:cyan", "black", "tab:purple", "tab:orange", "tab:brown"]
 
@@ -102,22 +103,3 @@ def fig6_histogram(result: SimulationResult, path: Path) -> Path:
 
 
 _save = save_figure
-
-
-def mintime_plot(problem, result, path: Path) -> Path:
-    """State components and control of a minimum-time trajectory, against time."""
-    tr = result.info["trajectory"]
-    n = problem.grid.ndim
-    fig, axes = plt.subplots(n + 1, 1, figsize=(6, 1.8 * (n + 1)), sharex=True)
-    for d, axis in enumerate(problem.grid.axes):
-        axes[d].plot(tr["t"], tr["x"][d] / axis.scale, color="tab:blue")
-        axes[d].set_ylabel(f"{axis.name}{' [' + axis.units + ']' if axis.units else ''}")
-        axes[d].grid(alpha=0.3)
-    for c, name in enumerate(problem.controls.names):
-        axes[n].step(tr["t"][:-1], tr["u"][c], where="post", label=name)
-    axes[n].set_ylabel("control")
-    axes[n].set_xlabel("t")
-    axes[n].grid(alpha=0.3)
-    label = "T*" if result.success else f"T ({result.status})"
-    axes[0].set_title(f"{problem.name}: {label} = {float(result.value):.4g}")
-    return _save(fig, path)

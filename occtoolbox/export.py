@@ -1,0 +1,109 @@
+"""Controllers out to the formats the PyData world reads: netCDF and zarr, through xarray.
+
+Both go through :meth:`SegmentController.to_xarray`. Writes are atomic: the data goes to a temporary
+file (netCDF) or folder (zarr) beside the destination and is renamed into place, so an interrupted
+export leaves nothing half-written, and an existing destination is replaced only with ``overwrite``.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from ._io import check_output_file
+from .errors import MissingDependencyError, OutputExistsError, OutputPathError
+from .segment import SegmentController
+
+#: netCDF engines in order of preference, with the modules each needs: netCDF-4 (HDF5) files
+#: first, then classic netCDF-3 through scipy, which every install has.
+NETCDF_ENGINES = ((("h5netcdf", "h5py"), "h5netcdf", "NETCDF4"), (("netCDF4",), "netcdf4", "NETCDF4"),
+                  (("scipy",), "scipy", "NETCDF3_64BIT"))
+FORMATS = ("netcdf", "zarr")
+
+
+def _need(module: str, what: str) -> None:
+    if importlib.util.find_spec(module) is None:
+        raise MissingDependencyError(f"{what} needs {module}, which is not installed; install it with "
+                                     "pip install 'occtoolbox[export]'")
+
+
+def _write(write, path: Path) -> None:
+    """Run a writer, turning its failures into one message that names the destination."""
+    try:
+        write()
+    except ImportError as exc:
+        raise MissingDependencyError(f"writing {path} failed: {exc}; install the writers with pip "
+                                     "install 'occtoolbox[export]'") from exc
+    except (OSError, ValueError, TypeError) as exc:
+        raise OutputPathError(f"writing {path} failed ({type(exc).__name__}: {exc}); nothing was "
+                              "written there") from exc
+
+
+def export_controller(controller: SegmentController, path: str | Path, format: str = "netcdf",
+                      overwrite: bool = False) -> dict:
+    """Write ``controller`` as netCDF (``.nc``) or zarr (a folder); returns what was written.
+
+    Returns
+    -------
+    dict
+        ``file``, ``format``, ``engine`` (netCDF) and ``variables``.
+
+    Raises
+    ------
+    OutputExistsError
+        If ``path`` exists and ``overwrite`` is False.
+    MissingDependencyError
+        If xarray or the format's writer is not installed.
+    """
+    if format not in FORMATS:
+        from .errors import ArgumentError
+
+        raise ArgumentError(f"format must be one of {FORMATS}, got {format!r}")
+    _need("xarray", f"export to {format}")
+    path = Path(path)
+    if format == "netcdf":
+        check_output_file(path, overwrite, hint="overwrite=True (CLI: --force)")
+        engine = next(((e, f) for m, e, f in NETCDF_ENGINES
+                       if all(importlib.util.find_spec(x) for x in m)), None)
+        if engine is None:
+            raise MissingDependencyError("netCDF export needs h5netcdf, netCDF4 or scipy; install "
+                                         "them with pip install 'occtoolbox[export]'")
+        dataset = controller.to_xarray()
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        os.close(fd)
+        try:
+            _write(lambda: dataset.to_netcdf(tmp, engine=engine[0], format=engine[1]), path)
+            if path.exists() and not overwrite:  # created meanwhile by someone else
+                raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force)")
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        return {"file": str(path), "format": "netcdf", "engine": engine[0],
+                "netcdf_format": engine[1], "variables": sorted(dataset.data_vars)}
+    _need("zarr", "export to zarr")
+    if path.exists() and not overwrite:
+        raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{path} is a file; a zarr store is a folder: give another --out")
+    if not path.parent.is_dir():
+        raise OutputPathError(f"the folder {path.parent} does not exist; create it first")
+    dataset = controller.to_xarray()
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        # zarr format 2 with consolidated metadata: the layout every zarr reader knows
+        _write(lambda: dataset.to_zarr(tmp, mode="w", zarr_format=2, consolidated=True), path)
+        if path.exists():
+            old = path.with_name(f".{path.name}.old")
+            os.replace(path, old)
+            os.replace(tmp, path)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+    return {"file": str(path), "format": "zarr", "variables": sorted(dataset.data_vars)}
