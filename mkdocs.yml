@@ -5,11 +5,14 @@ theme:
   name: material
 nav:
   - Home: index.md
+  - Getting started: getting-started.md
+  - Examples: examples/index.md
   - Problem files: problem-files.md
   - Method: method.md
   - Switching: switching.md
   - Validation: validation.md
   - Performance: performance.md
+  - Command line: cli.md
   - API reference: reference/api.md
 plugins:
   - search
