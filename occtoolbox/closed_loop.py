@@ -321,9 +321,9 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     seed_ = seed("seed", seed_)
     correction = boolean("correction", correction)
     dt = default_dt(problem) if dt is None else real("dt", dt, positive=True)
-    u_max = float(np.max(controller.time_grid))
+    U_max = float(np.max(controller.time_grid))
     max_time = real("max_time", max_time, positive=True) if max_time is not None else \
-        max(10.0 * u_max, 100.0 * dt)
+        max(10.0 * U_max, 100.0 * dt)
     steps = int(math.ceil(max_time / dt))
     paths = runs * x0.shape[1]
     if float(paths) * steps > MAX_PATH_STEPS:

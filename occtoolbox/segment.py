@@ -96,11 +96,11 @@ class SegmentController:
 
     def __repr__(self) -> str:
         outside = self.time_grid > 0
-        u_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
+        U_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
         name = self.description.get("name", "segment") if self.description else "segment"
         return (f"SegmentController({name!r}: {'x'.join(map(str, self.grid.shape))} grid "
                 f"({', '.join(self.grid.names)}), {self.controls.size} controls, U in "
-                f"[{u_min:.4g}, {float(self.time_grid.max()):.4g}] outside the target, problem hash "
+                f"[{U_min:.4g}, {float(self.time_grid.max()):.4g}] outside the target, problem hash "
                 f"{self.problem_hash[:12]})")
 
     # ----------------------------------------------------------------- lookups
@@ -201,14 +201,14 @@ class SegmentController:
     def summary(self, p: float = 0.05) -> dict:
         """States, U range outside the target, and the conservative switch bound of Fig. 3."""
         outside = self.time_grid > 0
-        u_max = float(self.time_grid.max())
-        u_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
+        U_max = float(self.time_grid.max())
+        U_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
         return {
             "states": int(self.grid.size),
             **{k: dict(v) for k, v in self.stages.items()},
-            "U_max": u_max,
-            "U_min": u_min,
-            "switch_bound": conservative_switch_bound(u_min, u_max, p) if u_min > 0 else None,
+            "U_max": U_max,
+            "U_min": U_min,
+            "switch_bound": conservative_switch_bound(U_min, U_max, p) if U_min > 0 else None,
         }
 
     # ----------------------------------------------------------------- files

@@ -18,17 +18,17 @@ from .simulate import SimulationResult, histogram_ci
 COLOURS = ["tab:red", "tab:green", "tab:cyan", "black", "tab:purple", "tab:orange", "tab:brown"]
 
 
-def fig3_switch_bound(u_min: float, u_max: float, path: Path) -> Path:
+def fig3_switch_bound(U_min: float, U_max: float, path: Path) -> Path:
     p = np.linspace(0.01, 0.5, 100)
-    bound = [conservative_switch_bound(u_min, u_max, float(q)) for q in p]
+    bound = [conservative_switch_bound(U_min, U_max, float(q)) for q in p]
     fig, ax = plt.subplots(figsize=(5, 3.5))
     ax.plot(p, bound, color="tab:blue")
-    b05 = conservative_switch_bound(u_min, u_max, 0.05)
+    b05 = conservative_switch_bound(U_min, U_max, 0.05)
     ax.plot([0.05], [b05], "o", color="tab:red")
     ax.annotate(f"p = 0.05: {b05}", (0.05, b05), textcoords="offset points", xytext=(10, 5))
     ax.set_xlabel("p")
     ax.set_ylabel(r"$\bar s^b$")
-    ax.set_title(f"Conservative switch bound (U in [{u_min:.1f}, {u_max:.1f}])")
+    ax.set_title(f"Conservative switch bound (U in [{U_min:.1f}, {U_max:.1f}])")
     ax.grid(alpha=0.3)
     return _save(fig, path)
 
