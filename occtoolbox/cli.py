@@ -1,5 +1,5 @@
-"""Command line: ``occtoolbox solve | query | check | converge | simulate | reproduce | mintime |
-export | validate``.
+"""Command line: ``occtoolbox solve | query | check | converge | simulate | reproduce | study |
+mintime | export | validate``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
@@ -260,6 +260,49 @@ def cmd_converge(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- study
+def cmd_study(args) -> int:
+    from .intercept.study import load_study, run_study
+
+    spec = load_study(args.study).with_sizes(runs=args.runs, draws=args.draws)
+    client = None
+    if args.scheduler:
+        from distributed import Client
+
+        try:
+            client = Client(args.scheduler, timeout=30)
+        except OSError as exc:
+            raise OcctError(f"cannot reach the Dask scheduler at {args.scheduler} ({exc}); check the "
+                            "address, or run without --scheduler for a local cluster") from None
+    try:
+        result = run_study(spec, client=client, out=args.out or f"occtoolbox-study-{spec.name}",
+                           resume=args.resume, overwrite=args.force, workers=args.workers,
+                           progress=not args.quiet)
+    finally:
+        if client is not None:
+            client.close()
+    s = result.summary
+    ratio = s["ratio"]
+    lines = [f"study        {s['name']} ({args.study}): {s['cells']} cells x {s['draws']} draws x "
+             f"{s['runs']} runs per mode, {s['seconds']:.1f} s",
+             f"{'cell':30s} {'median ratio':>12s} {'IQR':>17s}"]
+    for cell in s["per_cell"]:
+        label = ", ".join(f"{k.removeprefix('parameters.')}={v}" for k, v in cell.items()
+                          if k not in ("cell", "draws_done", "median_ratio", "q25", "q75")) or "base"
+        if cell["median_ratio"] is None:
+            lines.append(f"{label[:30]:30s} {'n/a':>12s}")
+        else:
+            lines.append(f"{label[:30]:30s} {cell['median_ratio']:12.3f} [{cell['q25']:.3f}, "
+                         f"{cell['q75']:.3f}]")
+    lines.append(f"all cells    median ratio {ratio['median']:.3f}, IQR [{ratio['q25']:.3f}, "
+                 f"{ratio['q75']:.3f}] (paper: 420.41 / 513.95 = 0.818)" if ratio["median"] is not None
+                 else "all cells    no ratio (no draw captured in both modes)")
+    lines.append(f"results      {result.out}/results.parquet, summary.json and figures"
+                 + ("" if s["complete"] else " (incomplete: rerun with --resume)"))
+    _emit(args, s, "\n".join(lines))
+    return 0
+
+
 # --------------------------------------------------------------------------- export
 def cmd_export(args) -> int:
     from .export import export_controller
@@ -397,6 +440,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="PNG file for the state and control trajectories")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_mintime)
+
+    p = common(sub.add_parser("study", help="a parameter sweep or scenario ensemble on Dask "
+                              "(pip install 'occtoolbox[study]')"))
+    p.add_argument("study", help="study file (TOML), e.g. problems/studies/p_sweep.toml")
+    where = p.add_mutually_exclusive_group()
+    where.add_argument("--workers", type=_bounded_int(1, 1024),
+                       help="processes of the local cluster (default: one per core)")
+    where.add_argument("--scheduler", help="address of an existing Dask scheduler, "
+                       "e.g. tcp://host:8786")
+    p.add_argument("--out", help="folder for results.parquet, summary.json and figures "
+                   "(default: occtoolbox-study-NAME)")
+    p.add_argument("--resume", action="store_true", help="compute only the cells --out is missing")
+    p.add_argument("--force", action="store_true", help="start again in a non-empty --out")
+    p.add_argument("--runs", type=_bounded_int(2, 10**7), help="Monte Carlo runs per draw and mode "
+                   "(overrides the file)")
+    p.add_argument("--draws", type=_bounded_int(1, 10**6), help="scenario draws per cell "
+                   "(overrides the file)")
+    p.set_defaults(func=cmd_study)
 
     p = common(sub.add_parser("export", help="a saved controller as netCDF or zarr (xarray; "
                               "pip install 'occtoolbox[export]')"))

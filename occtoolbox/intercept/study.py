@@ -1,0 +1,567 @@
+"""Studies of the intercept at scale: parameter sweeps and scenario ensembles, run on Dask.
+
+A study file (``problems/studies/*.toml``) names a base scenario, the axes of a sweep and how each
+draw's scenario is made. Every combination of axis values is a *cell*; every cell runs the same
+``draws`` scenarios (common random numbers across cells), each with ``runs`` Monte Carlo runs in
+both modes, switching and not (common random numbers across modes). A cell is one Dask task; its
+rows are written atomically to ``OUT/cells/`` as soon as it finishes, so a study stopped at any
+point (Ctrl-C, ``kill -9``) restarts with ``--resume`` and computes only the missing cells. Each
+distinct segment problem (by hash) is solved once per study, saved in ``OUT/controllers/`` and
+shared by every cell that needs it.
+
+Seeds depend only on the study's seed and the draw, never on the worker, the order or the number of
+workers, so the final table is the same for any cluster.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import tempfile
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from occtoolbox._io import dumps, write_atomic
+from occtoolbox.errors import ArgumentError, MissingDependencyError, OutputExistsError, ProblemFileError
+from occtoolbox.problem_file import check_keys, number, problem_from_dict, read_toml
+from occtoolbox.progress import Progress
+
+from .scenario import Pose, Scenario, load_scenario
+
+STUDY_KEYS = {"name", "description", "base", "draws", "runs", "seed", "axes", "scenario"}
+#: Axes a study may sweep, besides ``parameters.<name>`` of the segment problem.
+PLAIN_AXES = {"p", "threshold", "lookup", "dt", "vehicles"}
+SCENARIO_KEYS = {"vehicles", "r", "bearing_deg", "heading_deg", "conditions", "vehicle"}
+VEHICLE_KEYS = {"r", "bearing_deg", "heading_deg"}
+CONDITIONS = ("one_inside_rmax", "first_outside_rmax")
+DISTRIBUTIONS = ("uniform", "fixed")
+#: Scenario draws tried per accepted one before a condition is called impossible.
+MAX_REJECTIONS = 10_000
+#: Set to a file path, this makes the first cell task that finds the file absent create it and kill
+#: its own worker process: the fault-injection hook of tests/test_study.py (Dask must retry it).
+FAULT_ONCE_ENV = "OCCTOOLBOX_STUDY_FAULT_ONCE"
+FIGURES = ("ratio_ecdf.png", "benefit_vs_p.png", "switch_histograms.png")
+
+
+# --------------------------------------------------------------------------- the study file
+@dataclass(frozen=True)
+class Distribution:
+    """A scalar distribution of a study file: ``{uniform = [lo, hi]}`` or ``{fixed = value}``."""
+
+    kind: str
+    args: tuple[float, ...]
+
+    def sample(self, rng: np.random.Generator) -> float:
+        if self.kind == "fixed":
+            return self.args[0]
+        return float(rng.uniform(*self.args))
+
+
+@dataclass(frozen=True)
+class ScenarioDistribution:
+    """How a draw places the vehicles around the pursuer (origin, heading 0): per vehicle a range r,
+    a bearing and a heading (degrees), and conditions every accepted draw meets."""
+
+    vehicles: tuple[tuple[Distribution, Distribution, Distribution], ...]
+    conditions: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class StudySpec:
+    """A parsed study file: the base scenario, the axes, the draws and where they come from."""
+
+    name: str
+    source: str
+    base: Scenario
+    axes: tuple[tuple[str, tuple], ...]
+    draws: int
+    runs: int
+    seed: int
+    distribution: ScenarioDistribution | None = None
+    problem_data: Mapping = field(default_factory=dict)
+
+    def __repr__(self) -> str:
+        axes = ", ".join(f"{n} x{len(v)}" for n, v in self.axes) or "no axes"
+        return (f"StudySpec({self.name!r}: {len(self.cells())} cells ({axes}), {self.draws} draws x "
+                f"{self.runs} runs per mode)")
+
+    def cells(self) -> list[dict]:
+        """Every combination of axis values, in file order (the last axis fastest)."""
+        names = [n for n, _ in self.axes]
+        return [dict(zip(names, values, strict=True))
+                for values in itertools.product(*(v for _, v in self.axes))]
+
+    def digest(self) -> str:
+        """What determines the results: the file's content and the base files it reads."""
+        payload = {"axes": [[n, list(v)] for n, v in self.axes], "draws": self.draws,
+                   "runs": self.runs, "seed": self.seed, "problem": self.problem_data,
+                   "base": _scenario_record(self.base),
+                   "distribution": None if self.distribution is None else repr(self.distribution)}
+        return hashlib.sha256(dumps(payload, sort_keys=True).encode()).hexdigest()[:16]
+
+    def with_sizes(self, runs: int | None = None, draws: int | None = None) -> StudySpec:
+        """The same study with ``runs`` and ``draws`` overridden (``--runs``, ``--draws``)."""
+        return replace(self, runs=self.runs if runs is None else int(runs),
+                       draws=self.draws if draws is None else int(draws))
+
+
+def _scenario_record(scenario: Scenario) -> dict:
+    return {"pursuer": [scenario.pursuer.x, scenario.pursuer.y, scenario.pursuer.heading],
+            "vehicles": [[v.x, v.y, v.heading] for v in scenario.vehicles], "p": scenario.p,
+            "threshold": scenario.threshold, "dt": scenario.simulation.dt,
+            "lookup": scenario.simulation.lookup, "max_time": scenario.simulation.max_time}
+
+
+def _distribution(path, key, value) -> Distribution:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return Distribution("fixed", (number(path, key, value),))
+    if not isinstance(value, dict) or len(value) != 1 or next(iter(value)) not in DISTRIBUTIONS:
+        raise ProblemFileError(path, key, "expected a number or one of {uniform = [lo, hi]}, "
+                               "{fixed = value}")
+    kind, args = next(iter(value.items()))
+    if kind == "fixed":
+        return Distribution("fixed", (number(path, f"{key}.fixed", args),))
+    if not (isinstance(args, list) and len(args) == 2):
+        raise ProblemFileError(path, f"{key}.uniform", "expected [lo, hi]")
+    lo, hi = (number(path, f"{key}.uniform", a) for a in args)
+    if not lo < hi:
+        raise ProblemFileError(path, f"{key}.uniform", f"needs lo < hi, got [{lo:g}, {hi:g}]")
+    return Distribution("uniform", (lo, hi))
+
+
+def _scenario_distribution(path, table) -> ScenarioDistribution:
+    if not isinstance(table, dict):
+        raise ProblemFileError(path, "scenario", "expected a table")
+    check_keys(path, "scenario", table, SCENARIO_KEYS)
+    count = table.get("vehicles")
+    if isinstance(count, bool) or not isinstance(count, int) or count < 1:
+        raise ProblemFileError(path, "scenario.vehicles", "must be a positive integer")
+    shared = {k: _distribution(path, f"scenario.{k}", table[k]) for k in VEHICLE_KEYS if k in table}
+    own = table.get("vehicle", [])
+    if not isinstance(own, list) or len(own) > count:
+        raise ProblemFileError(path, "scenario.vehicle", f"give at most {count} [[scenario.vehicle]] "
+                               "tables, one per vehicle in order")
+    vehicles = []
+    for i in range(count):
+        entry = own[i] if i < len(own) else {}
+        if not isinstance(entry, dict):
+            raise ProblemFileError(path, f"scenario.vehicle[{i}]", "expected a table")
+        check_keys(path, f"scenario.vehicle[{i}]", entry, VEHICLE_KEYS)
+        parts = []
+        for k in ("r", "bearing_deg", "heading_deg"):
+            if k in entry:
+                parts.append(_distribution(path, f"scenario.vehicle[{i}].{k}", entry[k]))
+            elif k in shared:
+                parts.append(shared[k])
+            else:
+                raise ProblemFileError(path, f"scenario.{k}", f"missing for vehicle {i}; give it in "
+                                       "[scenario] or in that vehicle's [[scenario.vehicle]]")
+        if parts[0].args[0] <= 0:  # the lowest range a draw can take
+            raise ProblemFileError(path, f"scenario.vehicle[{i}].r", "ranges must be positive")
+        vehicles.append(tuple(parts))
+    conditions = table.get("conditions", [])
+    if not isinstance(conditions, list) or any(c not in CONDITIONS for c in conditions):
+        raise ProblemFileError(path, "scenario.conditions", f"expected a list of {list(CONDITIONS)}")
+    return ScenarioDistribution(tuple(vehicles), tuple(conditions))
+
+
+def _axis_values(path, name: str, values, problem_params) -> tuple:
+    key = f"axes.{name}"
+    if not isinstance(values, list) or not values:
+        raise ProblemFileError(path, key, "expected a non-empty list of values")
+    if name.startswith("parameters."):
+        param = name.removeprefix("parameters.")
+        if param not in problem_params:
+            raise ProblemFileError(path, key, f"the segment problem has no parameter {param!r}; its "
+                                   f"parameters are {sorted(problem_params)}")
+        return tuple(v if isinstance(v, str) else number(path, key, v) for v in values)
+    if name not in PLAIN_AXES:
+        raise ProblemFileError(path, key, f"unknown axis; use one of {sorted(PLAIN_AXES)} or "
+                               "parameters.<name> of the segment problem")
+    if name == "lookup":
+        if any(v not in ("nearest", "linear") for v in values):
+            raise ProblemFileError(path, key, "values must be 'nearest' or 'linear'")
+        return tuple(values)
+    if name == "vehicles":
+        if any(isinstance(v, bool) or not isinstance(v, int) or v < 1 for v in values):
+            raise ProblemFileError(path, key, "values must be positive integers")
+        return tuple(values)
+    out = tuple(number(path, key, v) for v in values)
+    if name == "p" and any(not 0 < v < 1 for v in out):
+        raise ProblemFileError(path, key, "p must lie in (0, 1)")
+    if name == "threshold" and any(v < 0 for v in out):
+        raise ProblemFileError(path, key, "thresholds are >= 0 (0: no threshold)")
+    if name == "dt" and any(v <= 0 for v in out):
+        raise ProblemFileError(path, key, "dt must be positive")
+    return out
+
+
+def load_study(path: str | Path) -> StudySpec:
+    """Parse a study file; every mistake names the file, the key and the fix."""
+    path = Path(path)
+    data = read_toml(path)
+    check_keys(path, "", data, STUDY_KEYS)
+    if "base" not in data or not isinstance(data["base"], str):
+        raise ProblemFileError(path, "base", "missing: the base scenario file, relative to this file")
+    base_path = (path.parent / data["base"]).resolve()
+    if not base_path.is_file():
+        raise ProblemFileError(path, "base", f"{base_path} does not exist; fix the relative path")
+    base = load_scenario(base_path)
+    if base.vehicle_problems:
+        raise ProblemFileError(path, "base", "a study sweeps one segment problem; its base scenario "
+                               "must not give each vehicle its own problem file")
+    problem_data = read_toml(base.problem)
+    problem_params = problem_data.get("parameters", {})
+    sizes = {}
+    for key, default, low in (("draws", 1, 1), ("runs", base.simulation.runs, 2), ("seed", 0, 0)):
+        value = data.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ProblemFileError(path, key, f"must be an integer >= {low}")
+        sizes[key] = value
+    axes_table = data.get("axes", {})
+    if not isinstance(axes_table, dict):
+        raise ProblemFileError(path, "axes", "expected a table of lists")
+    axes = tuple((name, _axis_values(path, name, values, problem_params))
+                 for name, values in axes_table.items())
+    distribution = None
+    if "scenario" in data:
+        distribution = _scenario_distribution(path, data["scenario"])
+    elif any(name == "vehicles" for name, _ in axes):
+        raise ProblemFileError(path, "axes.vehicles", "sweeping the number of vehicles needs a "
+                               "[scenario] distribution to draw them from")
+    return StudySpec(str(data.get("name", path.stem)), str(path), base, axes, sizes["draws"],
+                     sizes["runs"], sizes["seed"], distribution, problem_data)
+
+
+# --------------------------------------------------------------------------- one cell
+def _problem_for(spec: StudySpec, cell: Mapping):
+    data = json.loads(json.dumps(spec.problem_data))  # a deep copy of plain data
+    for name, value in cell.items():
+        if name.startswith("parameters."):
+            data.setdefault("parameters", {})[name.removeprefix("parameters.")] = value
+    return problem_from_dict(data, spec.base.problem)
+
+
+def _draw_scenario(spec: StudySpec, cell: Mapping, draw: int, controller) -> tuple[Scenario, int]:
+    """The scenario of one draw, the same in every cell (its seed is the study's and the draw's),
+    and how many draws the conditions rejected first."""
+    base = spec.base
+    options = replace(base.simulation, runs=spec.runs, record_run=None,
+                      seed=int(np.random.SeedSequence([spec.seed, draw, 1]).generate_state(1)[0]),
+                      dt=float(cell.get("dt", base.simulation.dt)),
+                      lookup=str(cell.get("lookup", base.simulation.lookup)))
+    threshold = cell.get("threshold", base.threshold)
+    threshold = None if threshold in (None, 0, 0.0) else float(threshold)
+    scenario = replace(base, p=float(cell.get("p", base.p)), threshold=threshold, simulation=options,
+                       switching=True)
+    if spec.distribution is None:
+        return scenario, 0
+    count = int(cell.get("vehicles", len(spec.distribution.vehicles)))
+    laws = [spec.distribution.vehicles[min(i, len(spec.distribution.vehicles) - 1)]
+            for i in range(count)]
+    rng = np.random.default_rng(np.random.SeedSequence([spec.seed, draw, 0]))
+    r_max = controller.grid.axes[0].hi
+    for rejected in range(MAX_REJECTIONS):
+        poses, relative = [], []
+        for r_law, bearing_law, heading_law in laws:
+            r = r_law.sample(rng)
+            bearing = math.radians(bearing_law.sample(rng))
+            heading = math.radians(heading_law.sample(rng))
+            poses.append(Pose(r * math.cos(bearing), r * math.sin(bearing), heading))
+            relative.append((r, bearing, heading))
+        if _accepted(spec.distribution.conditions, relative, r_max, controller):
+            return replace(scenario, vehicles=tuple(poses)), rejected
+    raise ArgumentError(f"{spec.source}: no draw in {MAX_REJECTIONS:,} met the conditions "
+                        f"{list(spec.distribution.conditions)}; widen the [scenario] ranges")
+
+
+def _accepted(conditions, relative, r_max, controller) -> bool:
+    inside = [r <= r_max for r, _, _ in relative]
+    if "one_inside_rmax" in conditions and sum(inside) != 1:
+        return False
+    if "first_outside_rmax" in conditions:
+        # the supervisor's first choice: argmin U over the vehicles, from the pursuer at the origin
+        x = np.array([[r, _wrap(b), _wrap(h)] for r, b, h in relative]).T
+        first = int(np.argmin(controller.expected_time(x)))
+        if inside[first]:
+            return False
+    return True
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: int = 0) -> list[dict]:
+    """Rows of one cell: per draw and mode, the mean capture time, its CI, switches and misses."""
+    from .simulate import simulate
+
+    fault = os.environ.get(FAULT_ONCE_ENV)
+    if fault and not os.path.exists(fault):
+        Path(fault).write_text(str(os.getpid()))
+        os._exit(137)  # a worker dying mid-task, as kill -9 would leave it
+    if threads:
+        import numba
+
+        numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
+    rows = []
+    for draw in range(spec.draws):
+        scenario, rejected = _draw_scenario(spec, cell, draw, controller)
+        for mode, switching in (("switching", True), ("no_switching", False)):
+            result = simulate(controller, replace(scenario, switching=switching))
+            mean, (lo, hi) = result.mean_time()
+            rows.append({
+                "cell": index, "draw": draw, "mode": mode,
+                **{f"in_{k}": v for k, v in cell.items()},
+                "p": scenario.p, "threshold": scenario.threshold or 0.0,
+                "vehicles": len(scenario.vehicles), "dt": scenario.simulation.dt,
+                "lookup": scenario.simulation.lookup, "runs": scenario.simulation.runs,
+                "seed": scenario.simulation.seed, "rejected_draws": rejected,
+                "mean_time": mean, "ci_lo": lo, "ci_hi": hi,
+                "mean_switches": float(result.switches.mean()),
+                "max_switches": int(result.switches.max()),
+                "zero_switch_fraction": float(np.mean(result.switches == 0)),
+                "switch_counts": np.bincount(result.switches).tolist(),
+                "uncaptured": result.uncaptured,
+                "first_active": int(result.log.initial_active[0]),
+                "first_active_r": float(np.hypot(scenario.vehicles[result.log.initial_active[0]].x,
+                                                 scenario.vehicles[result.log.initial_active[0]].y)),
+            })
+    return rows
+
+
+def segment_controller(definition: Mapping, source: str, path: str):
+    """A study's controller of one segment: read from ``path`` when a valid file is there (a resumed
+    study, or a recomputation after a worker was lost), solved otherwise."""
+    from occtoolbox.errors import ControllerFileError
+    from occtoolbox.segment import SegmentController, solve_segment, unusable_reasons
+
+    problem = problem_from_dict(definition, source)
+    if os.path.isfile(path):
+        try:
+            return SegmentController.load(path, problem=problem)
+        except ControllerFileError:
+            pass  # stale or damaged: solve again, and the driver replaces the file
+    controller, hjb, bk = solve_segment(problem)
+    reasons = unusable_reasons(controller, hjb, bk)
+    if reasons:
+        raise ArgumentError(f"{source}: the segment of a study cell is unusable: {'; '.join(reasons)}")
+    return controller
+
+
+# --------------------------------------------------------------------------- the engine
+@dataclass(frozen=True)
+class StudyResult:
+    """Where a study's files are and what it found."""
+
+    out: Path
+    summary: dict
+
+    def __repr__(self) -> str:
+        s = self.summary
+        return (f"StudyResult({s['name']!r}: {s['cells']} cells, {s['rows']} rows, "
+                f"{'complete' if s['complete'] else 'incomplete'}, {s['seconds']:.1f} s, in "
+                f"{str(self.out)!r})")
+
+    def table(self):
+        """The results as a pyarrow Table (``results.parquet``)."""
+        import pyarrow.parquet as pq
+
+        return pq.read_table(self.out / "results.parquet")
+
+
+def _need_study_extra() -> None:
+    import importlib.util
+
+    for module in ("distributed", "pyarrow"):
+        if importlib.util.find_spec(module) is None:
+            raise MissingDependencyError(f"studies need {module}, which is not installed; install "
+                                         "them with pip install 'occtoolbox[study]'")
+
+
+def _write_rows(path: Path, rows: list[dict]) -> None:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pa.Table.from_pylist(rows)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        with open(tmp, "rb") as fh:
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool) -> set[int]:
+    """Create or check the output folder; returns the cells already done."""
+    marker = out / "study.json"
+    record = {"name": spec.name, "source": spec.source, "digest": spec.digest(),
+              "cells": len(spec.cells())}
+    if out.exists() and any(out.iterdir()):
+        if resume and marker.is_file():
+            old = json.loads(marker.read_text())
+            if old.get("digest") != record["digest"]:
+                raise OutputExistsError(f"{out} holds the results of another study (or of this one "
+                                        "with other runs, draws or files); choose another --out")
+            return {int(p.stem.split("-")[1]) for p in (out / "cells").glob("cell-*.parquet")}
+        if not overwrite:
+            raise OutputExistsError(f"{out} is not empty; pass --resume to finish the study it "
+                                    "holds, --force to start it again, or another --out")
+        for sub in ("cells", "controllers"):
+            for p in (out / sub).glob("*") if (out / sub).is_dir() else ():
+                p.unlink()
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    (out / "controllers").mkdir(exist_ok=True)
+    write_atomic(marker, dumps(record, indent=2).encode(), overwrite=True)
+    return set()
+
+
+def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study", resume: bool = False,
+              overwrite: bool = False, workers: int | None = None, progress: bool = False
+              ) -> StudyResult:
+    """Run every missing cell of ``spec`` on Dask and write ``results.parquet``, ``summary.json`` and
+    the figures into ``out``.
+
+    Parameters
+    ----------
+    client : distributed.Client, optional
+        An existing cluster's client (``--scheduler``). Without one a LocalCluster of processes is
+        started, ``workers`` of them (default: one per core), each with one Dask thread and its share
+        of the cores for numba.
+    resume : bool
+        Keep the cells ``out`` already holds (from an interrupted run of the same study).
+    overwrite : bool
+        Start again in a non-empty ``out``.
+    """
+    _need_study_extra()
+    from distributed import Client, LocalCluster, as_completed
+
+    out = Path(out)
+    cells = spec.cells()
+    done = _prepare_out(out, spec, resume, overwrite)
+    start = time.perf_counter()
+    own = client is None
+    cluster = None
+    try:
+        if own:
+            n = workers or os.cpu_count() or 1
+            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                   dashboard_address=None)
+            client = Client(cluster)
+            threads = max(1, (os.cpu_count() or 1) // n)
+        else:
+            threads = 1  # an external cluster sizes its own workers
+        todo = [i for i in range(len(cells)) if i not in done]
+        controllers = _controllers(spec, [cells[i] for i in todo], out, client)
+        futures = {}
+        for i in todo:
+            problem_hash = _problem_for(spec, cells[i]).hash
+            future = client.submit(run_cell, spec, i, cells[i], controllers[problem_hash], threads,
+                                   key=f"cell-{i}-{spec.digest()}", pure=False)
+            futures[future] = i
+        bar = Progress(f"study {spec.name}", progress, quantity="cells done")
+        finished = len(done)
+        for future in as_completed(futures):
+            i = futures[future]
+            _write_rows(out / "cells" / f"cell-{i:05d}.parquet", future.result())
+            finished += 1
+            elapsed = time.perf_counter() - start
+            rate = (finished - len(done)) / max(elapsed, 1e-9)
+            eta = (len(cells) - finished) / rate if rate > 0 else math.inf
+            bar.update(finished, float(finished), f"of {len(cells)}, ETA {eta:.0f} s")
+        bar.close(finished, float(finished), f"of {len(cells)}")
+    finally:
+        if own:
+            if client is not None:
+                client.close()
+            if cluster is not None:
+                cluster.close()
+    return _finish(spec, out, len(cells), time.perf_counter() - start)
+
+
+def _controllers(spec: StudySpec, cells: list[dict], out: Path, client) -> dict:
+    """One future per distinct segment (by hash), solved once per study and kept in ``out``.
+
+    Each is a task, not scattered data, so that Dask can compute it again if the worker holding it
+    dies; the file in ``out/controllers`` makes that, and a resumed study, a read instead of a solve.
+    """
+    futures = {}
+    for cell in cells:
+        problem = _problem_for(spec, cell)
+        if problem.hash in futures:
+            continue
+        path = out / "controllers" / f"{problem.hash[:16]}.npz"
+        definition = json.loads(json.dumps(dict(problem.definition)))
+        future = client.submit(segment_controller, definition, str(spec.base.problem),
+                               str(path.resolve()), key=f"segment-{problem.hash[:16]}")
+        if not path.is_file():
+            future.result().save(path, overwrite=True)  # the study's own folder
+        futures[problem.hash] = future
+    return futures
+
+
+def _finish(spec: StudySpec, out: Path, n_cells: int, seconds: float) -> StudyResult:
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    parts = sorted((out / "cells").glob("cell-*.parquet"))
+    tables = [pq.read_table(p) for p in parts]
+    table = pa.concat_tables(tables, promote_options="default") if tables else pa.table({})
+    if tables:
+        fd, tmp = tempfile.mkstemp(prefix=".results.", suffix=".tmp", dir=out)
+        os.close(fd)
+        pq.write_table(table.sort_by([("cell", "ascending"), ("draw", "ascending"),
+                                      ("mode", "descending")]), tmp)
+        os.replace(tmp, out / "results.parquet")
+    rows = table.to_pylist() if tables else []
+    ratios = _ratios(rows)
+    summary = {
+        "name": spec.name, "source": spec.source, "cells": n_cells, "rows": len(rows),
+        "complete": len(parts) == n_cells, "seconds": round(seconds, 2),
+        "draws": spec.draws, "runs": spec.runs, "seed": spec.seed,
+        "axes": {n: list(v) for n, v in spec.axes},
+        "ratio": {"median": _q(ratios, 0.5), "q25": _q(ratios, 0.25), "q75": _q(ratios, 0.75)},
+        "per_cell": _per_cell(spec, rows),
+        "files": ["results.parquet", "summary.json", *FIGURES],
+    }
+    write_atomic(out / "summary.json", dumps(summary, indent=2).encode(), overwrite=True)
+    if rows:
+        from . import study_figures
+
+        study_figures.draw_all(spec, rows, out)
+    return StudyResult(out, summary)
+
+
+def _ratios(rows, cell: int | None = None) -> list[float]:
+    """Switching mean time over no-switching mean time, per (cell, draw) with both modes captured."""
+    pairs: dict[tuple, dict] = {}
+    for row in rows:
+        if cell is None or row["cell"] == cell:
+            pairs.setdefault((row["cell"], row["draw"]), {})[row["mode"]] = row["mean_time"]
+    return [m["switching"] / m["no_switching"] for m in pairs.values()
+            if len(m) == 2 and all(v is not None and math.isfinite(v) for v in m.values())
+            and m["no_switching"] > 0]
+
+
+def _q(values, q: float):
+    return float(np.quantile(values, q)) if values else None
+
+
+def _per_cell(spec: StudySpec, rows) -> list[dict]:
+    out = []
+    for i, cell in enumerate(spec.cells()):
+        ratios = _ratios(rows, i)
+        out.append({"cell": i, **cell, "draws_done": len(ratios), "median_ratio": _q(ratios, 0.5),
+                    "q25": _q(ratios, 0.25), "q75": _q(ratios, 0.75)})
+    return out

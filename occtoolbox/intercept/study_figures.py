@@ -1,0 +1,84 @@
+"""Figures of a study: the switching/no-switching ratio per cell (ECDF), the benefit against p, and
+the switch-count histograms."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from occtoolbox._io import save_figure
+
+
+def _label(cell: dict) -> str:
+    return ", ".join(f"{k.removeprefix('parameters.')}={v}" for k, v in cell.items()) or "base"
+
+
+def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
+    from .study import FIGURES, _ratios
+
+    cells = spec.cells()
+    paths = []
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for i, cell in enumerate(cells):
+        ratios = np.sort(_ratios(rows, i))
+        if ratios.size:
+            ax.step(ratios, np.arange(1, ratios.size + 1) / ratios.size, where="post",
+                    label=_label(cell))
+    ax.axvline(1.0, color="k", lw=0.8)
+    ax.axvline(0.818, color="tab:red", lw=0.8, ls="--", label="paper (420.41 / 513.95)")
+    ax.set_xlabel("mean time with switching / without, per draw")
+    ax.set_ylabel("fraction of draws")
+    ax.set_title(f"{spec.name}: {spec.draws} draws x {spec.runs} runs per cell")
+    ax.grid(alpha=0.3)
+    if len(cells) <= 12:
+        ax.legend(fontsize=7)
+    paths.append(save_figure(fig, out / FIGURES[0]))
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    others = sorted({tuple((k, v) for k, v in c.items() if k != "p") for c in cells})
+    for other in others:
+        members = [(i, c) for i, c in enumerate(cells)
+                   if tuple((k, v) for k, v in c.items() if k != "p") == other]
+        ps, med, lo, hi = [], [], [], []
+        for i, c in members:
+            ratios = _ratios(rows, i)
+            if ratios:
+                ps.append(c.get("p", spec.base.p))
+                q25, q50, q75 = np.quantile(ratios, [0.25, 0.5, 0.75])
+                med.append(1 - q50)
+                lo.append(q50 - q25)
+                hi.append(q75 - q50)
+        if ps:
+            ax.errorbar(ps, med, yerr=[lo, hi], marker="o", capsize=3,
+                        label=_label(dict(other)) if other else "median, IQR")
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xlabel("p")
+    ax.set_ylabel("benefit: 1 - median ratio")
+    ax.set_title("what switching buys, against p")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    paths.append(save_figure(fig, out / FIGURES[1]))
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    width = 0.8 / max(1, len(cells))
+    for i, cell in enumerate(cells):
+        counts = [r["switch_counts"] for r in rows if r["cell"] == i and r["mode"] == "switching"]
+        if not counts:
+            continue
+        total = np.zeros(max(len(c) for c in counts))
+        for c in counts:
+            total[:len(c)] += c
+        ax.bar(np.arange(total.size) + i * width, total / total.sum(), width=width,
+               label=_label(cell))
+    ax.set_xlabel("switches per run")
+    ax.set_ylabel("fraction of runs")
+    ax.set_title("switch counts with switching")
+    if len(cells) <= 12:
+        ax.legend(fontsize=7)
+    paths.append(save_figure(fig, out / FIGURES[2]))
+    return paths

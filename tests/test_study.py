@@ -1,0 +1,168 @@
+"""Studies on Dask (issue 11): the same table for any number of workers, an external scheduler, a
+resumed run after kill -9 of the whole process group, and a worker killed mid-task; every case with
+a real LocalCluster of processes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("distributed", reason="the study extra is not installed")
+pytest.importorskip("pyarrow", reason="the study extra is not installed")
+
+from occtoolbox import ProblemFileError  # noqa: E402
+from occtoolbox.errors import OutputExistsError  # noqa: E402
+from occtoolbox.intercept import study as study_module  # noqa: E402
+from occtoolbox.intercept.study import load_study, run_study  # noqa: E402
+
+from reference_problems import coarse_intercept_text  # noqa: E402
+
+STUDY = """
+name = "tiny"
+base = "scenario.toml"
+draws = 3
+runs = 150
+seed = 11
+
+[axes]
+p = [0.05, 0.2]
+"parameters.v_G" = [0.4, 0.5]
+
+[scenario]
+vehicles = 3
+r = { uniform = [205.0, 400.0] }
+bearing_deg = { uniform = [-180.0, 180.0] }
+heading_deg = { uniform = [-180.0, 180.0] }
+conditions = ["one_inside_rmax", "first_outside_rmax"]
+
+[[scenario.vehicle]]
+r = { uniform = [30.0, 204.0] }
+"""
+
+
+@pytest.fixture(scope="module")
+def study_dir(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("study")
+    (folder / "coarse.toml").write_text(coarse_intercept_text())
+    from occtoolbox.problems import path
+
+    scenario = path("five_vehicle_scenario.toml").read_text()
+    (folder / "scenario.toml").write_text(
+        scenario.replace('problem = "multi_vehicle_intercept.toml"', 'problem = "coarse.toml"'))
+    (folder / "study.toml").write_text(STUDY)
+    return folder
+
+
+def rows(result) -> list[dict]:
+    return result.table().to_pylist()
+
+
+@pytest.fixture(scope="module")
+def reference(study_dir):
+    """The uninterrupted run on two workers."""
+    return run_study(load_study(study_dir / "study.toml"), out=study_dir / "reference", workers=2)
+
+
+def test_reference_run_is_complete_and_tidy(reference):
+    s = reference.summary
+    assert s["complete"] and s["cells"] == 4 and s["rows"] == 4 * 3 * 2
+    table = rows(reference)
+    assert {r["mode"] for r in table} == {"switching", "no_switching"}
+    # common random numbers: both modes of a draw share the scenario seed
+    by_draw = {}
+    for r in table:
+        by_draw.setdefault((r["cell"], r["draw"]), set()).add(r["seed"])
+    assert all(len(seeds) == 1 for seeds in by_draw.values())
+    # every draw meets the conditions: the first active vehicle is beyond R_max
+    assert all(r["first_active_r"] > 204 for r in table)
+    # two distinct segments (v_G 0.4 and 0.5), each solved once
+    assert len(list((reference.out / "controllers").glob("*.npz"))) == 2
+    for name in study_module.FIGURES:
+        assert (reference.out / name).stat().st_size > 5_000
+
+
+def test_one_worker_and_an_external_scheduler_give_the_same_table(study_dir, reference):
+    from distributed import Client, LocalCluster
+
+    spec = load_study(study_dir / "study.toml")
+    one = run_study(spec, out=study_dir / "one", workers=1)
+    assert rows(one) == rows(reference)
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        external = run_study(spec, client=client, out=study_dir / "external")
+    assert rows(external) == rows(reference)
+
+
+def test_resume_after_kill_9_of_the_process_group(study_dir, reference):
+    out = study_dir / "killed"
+    command = [sys.executable, "-m", "occtoolbox", "study", str(study_dir / "study.toml"),
+               "--out", str(out), "--workers", "1", "--quiet"]
+    proc = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline = time.time() + 240
+    cells = out / "cells"
+    while time.time() < deadline and not (cells.is_dir() and list(cells.glob("cell-*.parquet"))):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = {p.name: p.stat().st_mtime_ns for p in cells.glob("cell-*.parquet")}
+    assert 1 <= len(done) < 4, done
+    assert not (out / "results.parquet").exists()
+    with pytest.raises(OutputExistsError, match="--resume"):
+        run_study(load_study(study_dir / "study.toml"), out=out, workers=1)
+    resumed = run_study(load_study(study_dir / "study.toml"), out=out, workers=1, resume=True)
+    assert rows(resumed) == rows(reference)
+    for name, mtime in done.items():  # the cells written before the kill were not computed again
+        assert (cells / name).stat().st_mtime_ns == mtime
+
+
+def test_a_worker_killed_mid_task_is_retried(study_dir, reference, monkeypatch):
+    marker = study_dir / "fault-happened"
+    monkeypatch.setenv(study_module.FAULT_ONCE_ENV, str(marker))  # inherited by the workers
+    result = run_study(load_study(study_dir / "study.toml"), out=study_dir / "fault", workers=2)
+    assert marker.is_file()  # one task did kill its worker process
+    assert rows(result) == rows(reference)
+
+
+def test_sizes_from_the_command_line_override_the_file(study_dir):
+    spec = load_study(study_dir / "study.toml").with_sizes(runs=20, draws=1)
+    assert (spec.runs, spec.draws) == (20, 1)
+    assert spec.digest() != load_study(study_dir / "study.toml").digest()
+
+
+@pytest.mark.parametrize("edit, key", [
+    ('"parameters.v_G" = [0.4, 0.5]', "axes.parameters.nope"),
+    ("p = [0.05, 0.2]", "axes.speed"),
+    ("p = [0.05, 0.2]", "axes.p"),
+    ('conditions = ["one_inside_rmax", "first_outside_rmax"]', "scenario.conditions"),
+    ('base = "scenario.toml"', "base"),
+])
+def test_bad_study_files_name_the_key(study_dir, tmp_path, edit, key):
+    replacement = {
+        "axes.parameters.nope": '"parameters.nope" = [1.0]',
+        "axes.speed": "speed = [1.0]",
+        "axes.p": "p = [1.5]",
+        "scenario.conditions": 'conditions = ["everyone_inside"]',
+        "base": 'base = "missing.toml"',
+    }[key]
+    for name in ("coarse.toml", "scenario.toml"):
+        (tmp_path / name).write_text((study_dir / name).read_text())
+    (tmp_path / "study.toml").write_text(STUDY.replace(edit, replacement))
+    with pytest.raises(ProblemFileError, match=key.replace(".", r"\.")):
+        load_study(tmp_path / "study.toml")
+
+
+def test_shipped_studies_parse():
+    from occtoolbox.problems import path
+
+    sweep = load_study(path("studies/p_sweep.toml"))
+    assert len(sweep.cells()) == 8 and sweep.distribution.conditions
+    ensemble = load_study(path("studies/paper_ensemble.toml"))
+    assert ensemble.cells() == [{}] and ensemble.draws >= 20
+    assert Path(ensemble.base.problem).name == "multi_vehicle_intercept.toml"
