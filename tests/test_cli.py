@@ -83,6 +83,13 @@ def test_reproduce_writes_figures_and_refuses_overwrite(small_files, capsys, tmp
         assert f.stat().st_size > 5000 and f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert json.loads((out / "results.json").read_text())["switching"]["runs"] == 60
     assert r["cache"]["hit"] is False and r["theorem_a_holds"]
+    # the fixed scenario over 5 seeds, the first being the table's own run
+    assert r["seeds"]["seeds"] == [r["seeds"]["seeds"][0] + k for k in range(5)]
+    assert r["seeds"]["switching"]["means"][0] == r["switching"]["mean_time"]
+    # Theorem 1(b) with the threshold: no run switches more often than its bound (9)
+    assert r["threshold"]["bound_holds"] and r["threshold"]["max_switches"] <= \
+        r["threshold"]["switch_bound"]
+    assert r["ensemble"] is None  # only for the shipped scenario, whose problem it uses
     before = (out / "results.json").read_bytes()
     assert main(["reproduce", "--out", str(out), "--scenario", str(scenario), "--quiet"]) == 2
     assert "--force" in capsys.readouterr().err
@@ -111,3 +118,19 @@ def test_bad_command_arguments_give_one_line_errors(small_files, capsys, problem
     assert main(["mintime", str(problems_dir / "double_integrator_2d.toml"), "--state", "x=1"]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and "missing ['v']" in err
+
+
+@pytest.mark.slow
+def test_reproduce_reports_the_ensemble_and_keeps_the_table(tmp_path, monkeypatch):
+    """The shipped reproduction: the seed-2017 table is unchanged, and the paper-conditioned
+    ensemble of 20 draws is reported next to the paper's ratio."""
+    from occtoolbox.intercept.reproduce import PAPER_RATIO, reproduce
+
+    monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
+    r = reproduce(tmp_path / "out").to_dict()
+    assert round(r["switching"]["mean_time"], 2) == 525.23
+    assert round(r["no_switching"]["mean_time"], 2) == 732.98
+    ens = r["ensemble"]
+    assert ens["draws"] == 20 and len(ens["ratios"]) == 20 and ens["uncaptured"] == 0
+    assert ens["iqr"][0] <= ens["median_ratio"] <= ens["iqr"][1]
+    assert ens["paper_ratio"] == pytest.approx(PAPER_RATIO)

@@ -16,12 +16,12 @@ import pytest
 pytest.importorskip("distributed", reason="the study extra is not installed")
 pytest.importorskip("pyarrow", reason="the study extra is not installed")
 
-from occtoolbox import ProblemFileError  # noqa: E402
-from occtoolbox.errors import OutputExistsError  # noqa: E402
-from occtoolbox.intercept import study as study_module  # noqa: E402
-from occtoolbox.intercept.study import load_study, run_study  # noqa: E402
+from occtoolbox import ProblemFileError
+from occtoolbox.errors import OutputExistsError
+from occtoolbox.intercept import study as study_module
+from occtoolbox.intercept.study import load_study, run_study
 
-from reference_problems import coarse_intercept_text  # noqa: E402
+from reference_problems import coarse_intercept_text
 
 STUDY = """
 name = "tiny"
@@ -49,6 +49,9 @@ r = { uniform = [30.0, 204.0] }
 @pytest.fixture(scope="module")
 def study_dir(tmp_path_factory):
     folder = tmp_path_factory.mktemp("study")
+    # the workers (other processes, started with this environment) keep their controllers here
+    saved = os.environ.get("OCCTOOLBOX_CACHE")
+    os.environ["OCCTOOLBOX_CACHE"] = str(folder / "cache")
     (folder / "coarse.toml").write_text(coarse_intercept_text())
     from occtoolbox.problems import path
 
@@ -56,7 +59,11 @@ def study_dir(tmp_path_factory):
     (folder / "scenario.toml").write_text(
         scenario.replace('problem = "multi_vehicle_intercept.toml"', 'problem = "coarse.toml"'))
     (folder / "study.toml").write_text(STUDY)
-    return folder
+    yield folder
+    if saved is None:
+        os.environ.pop("OCCTOOLBOX_CACHE", None)
+    else:
+        os.environ["OCCTOOLBOX_CACHE"] = saved
 
 
 def rows(result) -> list[dict]:
@@ -166,3 +173,14 @@ def test_shipped_studies_parse():
     ensemble = load_study(path("studies/paper_ensemble.toml"))
     assert ensemble.cells() == [{}] and ensemble.draws >= 20
     assert Path(ensemble.base.problem).name == "multi_vehicle_intercept.toml"
+
+
+def test_cells_split_into_pieces_give_the_same_table(study_dir, reference, monkeypatch):
+    """A cell with more draws than a task takes is split (the 1000-draw ensemble is one cell); the
+    split is invisible in the results."""
+    monkeypatch.setattr(study_module, "DRAWS_PER_TASK", 2)
+    spec = load_study(study_dir / "study.toml")
+    assert study_module.pieces(spec)[:2] == [(0, 0, 2), (0, 2, 3)]
+    split = run_study(spec, out=study_dir / "split", workers=2)
+    assert len(list((split.out / "cells").glob("*.parquet"))) == 8 and split.summary["complete"]
+    assert rows(split) == rows(reference)

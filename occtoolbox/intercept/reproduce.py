@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from occtoolbox._io import check_output_folder, dumps, write_atomic
-from occtoolbox.bounds import conservative_switch_bound
+from occtoolbox.bounds import conservative_switch_bound, switch_bound
 from occtoolbox.errors import OutputPathError
 
 from .scenario import Scenario, load_scenario
@@ -27,6 +27,11 @@ PAPER = {
     "max_switches": 9,
     "switch_bound": 64,
 }
+#: The paper's ratio of mean capture times, switching over no switching.
+PAPER_RATIO = 420.41 / 513.95
+#: Theorem 1(b)'s threshold in the reproduction's second switching run: switching stops once the
+#: active expected time is below it, and the bound (9) then caps the switches of every run.
+THRESHOLD = 50.0
 #: What :func:`reproduce` writes into its folder.
 FIGURES = ("fig3_switch_bound.png", "fig4_trajectories.png", "fig5_expected_times.png",
            "fig6_switch_histogram.png", "results.json")
@@ -61,6 +66,22 @@ class ReproduceResult:
         else:
             hits = sum(e["hit"] for e in solved)
             line = f"{len(solved)} controllers, {hits} from cache, {len(solved) - hits} solved"
+        seeds, thr, ens = r["seeds"], r["threshold"], r.get("ensemble")
+        extra = [
+            f"over {len(seeds['seeds'])} seeds {seeds['seeds'][0]}-{seeds['seeds'][-1]}: switching "
+            f"{seeds['switching']['mean']:.2f} (range {seeds['switching']['min']:.2f}-"
+            f"{seeds['switching']['max']:.2f}), no switching {seeds['no_switching']['mean']:.2f} "
+            f"(range {seeds['no_switching']['min']:.2f}-{seeds['no_switching']['max']:.2f})",
+            f"threshold {thr['threshold']:g} (Theorem 1(b)): switching {thr['mean_time']:.2f} "
+            f"[{thr['ci95'][0]:.2f}, {thr['ci95'][1]:.2f}], max switches {thr['max_switches']} <= "
+            f"bound {thr['switch_bound']}",
+        ]
+        if ens:
+            extra.append(
+                f"paper-conditioned ensemble: {ens['draws']} draws x {ens['runs']} runs, ratio "
+                f"switching/no switching median {ens['median_ratio']:.3f}, IQR "
+                f"[{ens['iqr'][0]:.3f}, {ens['iqr'][1]:.3f}] (paper {PAPER_RATIO:.3f}; fixed "
+                f"scenario {sw['mean_time'] / ns['mean_time']:.3f})")
         return "\n".join([
             f"{'':22s}{'occtoolbox':>30s}   {'paper':>26s}",
             f"{'mean time, switching':22s}{sw['mean_time']:10.2f} [{sw['ci95'][0]:7.2f}, "
@@ -74,6 +95,7 @@ class ReproduceResult:
             f"{'uncaptured runs':22s}{sw['uncaptured']:>24d} / {ns['uncaptured']:<4d}",
             f"runs {self.runs} each, seed {self.seed}; CIs disjoint: {r['cis_disjoint']}; "
             f"Theorem 1(a) holds in every run: {r['theorem_a_holds']}",
+            *extra,
             f"{line}, {r['seconds']['controller']:.1f} s; total {r['seconds']['total']:.1f} s",
             f"figures and results.json in {self.out}/",
         ])
@@ -92,9 +114,45 @@ def _shown_run(result) -> int:
     return int(candidates[np.argmin(np.abs(result.capture_time[candidates] - median))])
 
 
+def _seed_spread(controllers, scenario, options, first: dict, seeds: int) -> dict:
+    """The fixed scenario's means over ``seeds`` consecutive seeds (the first already run)."""
+    means = {"switching": [first["switching"].mean_time()[0]],
+             "no_switching": [first["no_switching"].mean_time()[0]]}
+    for k in range(1, seeds):
+        for key, switching in (("switching", True), ("no_switching", False)):
+            result = simulate(controllers, replace(scenario, switching=switching),
+                              replace(options, seed=options.seed + k, record_run=None))
+            means[key].append(result.mean_time()[0])
+    return {"seeds": [options.seed + k for k in range(seeds)],
+            **{key: {"means": m, "mean": float(np.mean(m)), "min": float(np.min(m)),
+                     "max": float(np.max(m))} for key, m in means.items()}}
+
+
+def _ensemble(draws: int, runs: int | None, progress: bool) -> dict:
+    """The paper-conditioned ensemble (problems/studies/paper_ensemble.toml), in this process."""
+    from occtoolbox.cache import cached_controller
+    from occtoolbox.problems import path as shipped
+
+    from .study import _problem_for, _ratios, load_study, run_cell
+
+    start = time.perf_counter()
+    spec = load_study(shipped("studies/paper_ensemble.toml")).with_sizes(runs=runs, draws=draws)
+    controller, _, _ = cached_controller(_problem_for(spec, {}), progress=progress)
+    rows = run_cell(spec, 0, {}, controller)
+    ratios = _ratios(rows)
+    switching = [r for r in rows if r["mode"] == "switching"]
+    q25, q50, q75 = (float(q) for q in np.quantile(ratios, [0.25, 0.5, 0.75]))
+    return {"draws": spec.draws, "runs": spec.runs, "seed": spec.seed, "median_ratio": q50,
+            "iqr": [q25, q75], "ratios": ratios, "paper_ratio": PAPER_RATIO,
+            "zero_switch_fraction": float(np.mean([r["zero_switch_fraction"] for r in switching])),
+            "max_switches": int(max(r["max_switches"] for r in switching)),
+            "uncaptured": int(sum(r["uncaptured"] for r in rows)),
+            "seconds": round(time.perf_counter() - start, 2)}
+
+
 def reproduce(out: str | Path = "occtoolbox-reproduce", scenario: str | Path | Scenario | None = None,
               runs: int | None = None, seed: int | None = None, overwrite: bool = False,
-              progress: bool = False) -> ReproduceResult:
+              progress: bool = False, seeds: int = 5, ensemble_draws: int = 20) -> ReproduceResult:
     """Run the section 4 study and write Figs. 3-6 and ``results.json`` into ``out``.
 
     Parameters
@@ -108,6 +166,11 @@ def reproduce(out: str | Path = "occtoolbox-reproduce", scenario: str | Path | S
     overwrite : bool
         Replace existing files of the study in ``out`` (otherwise they raise
         :class:`~occtoolbox.errors.OutputExistsError` before anything is computed).
+    seeds : int
+        The fixed scenario is also run with this many consecutive seeds, and their spread reported.
+    ensemble_draws : int
+        Draws of the paper-conditioned ensemble (0: none). It uses the paper's problem, so it runs
+        only for the shipped scenario.
     """
     from occtoolbox.problems import path as shipped
 
@@ -115,6 +178,7 @@ def reproduce(out: str | Path = "occtoolbox-reproduce", scenario: str | Path | S
 
     folder = check_output_folder(out, FIGURES, overwrite)  # before any work
     start = time.perf_counter()
+    shipped_scenario = scenario is None
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario or shipped("five_vehicle_scenario.toml"))
     controllers, solved = load_fleet(scenario, progress=progress)
@@ -140,6 +204,15 @@ def reproduce(out: str | Path = "occtoolbox-reproduce", scenario: str | Path | S
     figures.fig4_trajectories(shown.record, folder / FIGURES[1])
     figures.fig5_expected_times(shown.record, folder / FIGURES[2])
     figures.fig6_histogram(sims["switching"], folder / FIGURES[3])
+    spread = _seed_spread(controllers, scenario, options, sims, seeds)
+    thresholded = simulate(controllers, replace(scenario, threshold=THRESHOLD),
+                           replace(options, record_run=None))
+    bounds = [switch_bound(u, THRESHOLD, scenario.p) if u > 0 else 0
+              for u in np.asarray(thresholded.log.U_initial)]
+    threshold = {"threshold": THRESHOLD, **thresholded.summary(), "switch_bound": max(bounds),
+                 "bound_holds": bool(np.all(thresholded.switches <= np.asarray(bounds)))}
+    ensemble = _ensemble(ensemble_draws, None, progress) if ensemble_draws and shipped_scenario \
+        else None
     results = {
         "switching": sims["switching"].summary(),
         "no_switching": sims["no_switching"].summary(),
@@ -149,6 +222,9 @@ def reproduce(out: str | Path = "occtoolbox-reproduce", scenario: str | Path | S
         "theorem_a_holds": bool(sims["switching"].log.theorem_a_holds(options.runs).all()),
         "paper": PAPER,
         "shown_run": pick,
+        "seeds": spread,
+        "threshold": threshold,
+        "ensemble": ensemble,
         "cache": {"hit": all(e["hit"] for e in solved), "file": solved[0]["cache"],
                   "problems": solved},
         "seconds": {"controller": round(t_solve, 2), "total": round(time.perf_counter() - start, 2)},

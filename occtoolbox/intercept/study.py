@@ -48,6 +48,10 @@ MAX_REJECTIONS = 10_000
 #: its own worker process: the fault-injection hook of tests/test_study.py (Dask must retry it).
 FAULT_ONCE_ENV = "OCCTOOLBOX_STUDY_FAULT_ONCE"
 FIGURES = ("ratio_ecdf.png", "benefit_vs_p.png", "switch_histograms.png")
+#: Draws per task: a cell with more draws is split, so that one big cell (the 1000-draw ensemble)
+#: still spreads over the workers. Fixed, not sized to the cluster, so that a study resumed on
+#: another number of workers finds the same pieces.
+DRAWS_PER_TASK = 25
 
 
 # --------------------------------------------------------------------------- the study file
@@ -264,6 +268,7 @@ def _draw_scenario(spec: StudySpec, cell: Mapping, draw: int, controller) -> tup
     if spec.distribution is None:
         return scenario, 0
     count = int(cell.get("vehicles", len(spec.distribution.vehicles)))
+    # a 'vehicles' axis beyond [scenario] vehicles draws the extra ones from the last law
     laws = [spec.distribution.vehicles[min(i, len(spec.distribution.vehicles) - 1)]
             for i in range(count)]
     rng = np.random.default_rng(np.random.SeedSequence([spec.seed, draw, 0]))
@@ -277,7 +282,8 @@ def _draw_scenario(spec: StudySpec, cell: Mapping, draw: int, controller) -> tup
             poses.append(Pose(r * math.cos(bearing), r * math.sin(bearing), heading))
             relative.append((r, bearing, heading))
         if _accepted(spec.distribution.conditions, relative, r_max, controller):
-            return replace(scenario, vehicles=tuple(poses)), rejected
+            # drawn geometry is relative to a pursuer at the origin heading east
+            return replace(scenario, pursuer=Pose(0.0, 0.0, 0.0), vehicles=tuple(poses)), rejected
     raise ArgumentError(f"{spec.source}: no draw in {MAX_REJECTIONS:,} met the conditions "
                         f"{list(spec.distribution.conditions)}; widen the [scenario] ranges")
 
@@ -299,8 +305,20 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2 * math.pi) - math.pi
 
 
-def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: int = 0) -> list[dict]:
-    """Rows of one cell: per draw and mode, the mean capture time, its CI, switches and misses."""
+def pieces(spec: StudySpec) -> list[tuple[int, int, int]]:
+    """The study's tasks: ``(cell, first draw, end draw)``, at most :data:`DRAWS_PER_TASK` draws each."""
+    return [(i, lo, min(lo + DRAWS_PER_TASK, spec.draws))
+            for i in range(len(spec.cells())) for lo in range(0, spec.draws, DRAWS_PER_TASK)]
+
+
+def _piece_file(out: Path, piece: tuple[int, int, int]) -> Path:
+    return out / "cells" / f"cell-{piece[0]:05d}-{piece[1]:07d}.parquet"
+
+
+def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: int = 0,
+             draws: tuple[int, int] | None = None) -> list[dict]:
+    """Rows of one cell (or of its draws ``[lo, hi)``): per draw and mode, the mean capture time,
+    its CI, switches and misses."""
     from .simulate import simulate
 
     fault = os.environ.get(FAULT_ONCE_ENV)
@@ -312,7 +330,7 @@ def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: in
 
         numba.set_num_threads(max(1, min(threads, numba.config.NUMBA_NUM_THREADS)))
     rows = []
-    for draw in range(spec.draws):
+    for draw in range(*(draws or (0, spec.draws))):
         scenario, rejected = _draw_scenario(spec, cell, draw, controller)
         for mode, switching in (("switching", True), ("no_switching", False)):
             result = simulate(controller, replace(scenario, switching=switching))
@@ -339,21 +357,20 @@ def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: in
 
 def segment_controller(definition: Mapping, source: str, path: str):
     """A study's controller of one segment: read from ``path`` when a valid file is there (a resumed
-    study, or a recomputation after a worker was lost), solved otherwise."""
+    study, or a recomputation after a worker was lost), else from the user's controller cache of
+    the worker's machine, solved and cached there if it is missing (so a segment is solved once,
+    not once per study)."""
+    from occtoolbox.cache import cached_controller
     from occtoolbox.errors import ControllerFileError
-    from occtoolbox.segment import SegmentController, solve_segment, unusable_reasons
+    from occtoolbox.segment import SegmentController
 
     problem = problem_from_dict(definition, source)
     if os.path.isfile(path):
         try:
             return SegmentController.load(path, problem=problem)
         except ControllerFileError:
-            pass  # stale or damaged: solve again, and the driver replaces the file
-    controller, hjb, bk = solve_segment(problem)
-    reasons = unusable_reasons(controller, hjb, bk)
-    if reasons:
-        raise ArgumentError(f"{source}: the segment of a study cell is unusable: {'; '.join(reasons)}")
-    return controller
+            pass  # stale or damaged: take the cache's or solve again; the driver replaces the file
+    return cached_controller(problem)[0]  # raises UnusableResultError for an unusable solve
 
 
 # --------------------------------------------------------------------------- the engine
@@ -403,8 +420,8 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
             os.unlink(tmp)
 
 
-def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool) -> set[int]:
-    """Create or check the output folder; returns the cells already done."""
+def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool) -> set[Path]:
+    """Create or check the output folder; returns the files of the pieces already done."""
     marker = out / "study.json"
     record = {"name": spec.name, "source": spec.source, "digest": spec.digest(),
               "cells": len(spec.cells())}
@@ -414,7 +431,7 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool) -> s
             if old.get("digest") != record["digest"]:
                 raise OutputExistsError(f"{out} holds the results of another study (or of this one "
                                         "with other runs, draws or files); choose another --out")
-            return {int(p.stem.split("-")[1]) for p in (out / "cells").glob("cell-*.parquet")}
+            return set((out / "cells").glob("cell-*.parquet"))
         if not overwrite:
             raise OutputExistsError(f"{out} is not empty; pass --resume to finish the study it "
                                     "holds, --force to start it again, or another --out")
@@ -451,6 +468,7 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
     cells = spec.cells()
     done = _prepare_out(out, spec, resume, overwrite)
     start = time.perf_counter()
+    stages = {}
     own = client is None
     cluster = None
     try:
@@ -462,32 +480,37 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
             threads = max(1, (os.cpu_count() or 1) // n)
         else:
             threads = 1  # an external cluster sizes its own workers
-        todo = [i for i in range(len(cells)) if i not in done]
-        controllers = _controllers(spec, [cells[i] for i in todo], out, client)
+        stages["cluster"] = time.perf_counter() - start
+        every = pieces(spec)
+        todo = [piece for piece in every if _piece_file(out, piece) not in done]
+        controllers = _controllers(spec, [cells[i] for i in {piece[0] for piece in todo}], out,
+                                   client)
+        stages["segments"] = time.perf_counter() - start - stages["cluster"]
         futures = {}
-        for i in todo:
+        for piece in todo:
+            i, lo, hi = piece
             problem_hash = _problem_for(spec, cells[i]).hash
             future = client.submit(run_cell, spec, i, cells[i], controllers[problem_hash], threads,
-                                   key=f"cell-{i}-{spec.digest()}", pure=False)
-            futures[future] = i
-        bar = Progress(f"study {spec.name}", progress, quantity="cells done")
-        finished = len(done)
+                                   (lo, hi), key=f"cell-{i}-{lo}-{spec.digest()}", pure=False)
+            futures[future] = piece
+        bar = Progress(f"study {spec.name}", progress, quantity="tasks done")
+        finished = len(every) - len(todo)
         for future in as_completed(futures):
-            i = futures[future]
-            _write_rows(out / "cells" / f"cell-{i:05d}.parquet", future.result())
+            _write_rows(_piece_file(out, futures[future]), future.result())
             finished += 1
             elapsed = time.perf_counter() - start
-            rate = (finished - len(done)) / max(elapsed, 1e-9)
-            eta = (len(cells) - finished) / rate if rate > 0 else math.inf
-            bar.update(finished, float(finished), f"of {len(cells)}, ETA {eta:.0f} s")
-        bar.close(finished, float(finished), f"of {len(cells)}")
+            rate = (finished - len(every) + len(todo)) / max(elapsed, 1e-9)
+            eta = (len(every) - finished) / rate if rate > 0 else math.inf
+            bar.update(finished, float(finished), f"of {len(every)}, ETA {eta:.0f} s")
+        bar.close(finished, float(finished), f"of {len(every)}")
+        stages["tasks"] = time.perf_counter() - start - stages["cluster"] - stages["segments"]
     finally:
         if own:
             if client is not None:
                 client.close()
             if cluster is not None:
                 cluster.close()
-    return _finish(spec, out, len(cells), time.perf_counter() - start)
+    return _finish(spec, out, time.perf_counter() - start, stages)
 
 
 def _controllers(spec: StudySpec, cells: list[dict], out: Path, client) -> dict:
@@ -511,11 +534,12 @@ def _controllers(spec: StudySpec, cells: list[dict], out: Path, client) -> dict:
     return futures
 
 
-def _finish(spec: StudySpec, out: Path, n_cells: int, seconds: float) -> StudyResult:
+def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping) -> StudyResult:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
     parts = sorted((out / "cells").glob("cell-*.parquet"))
+    n_cells = len(spec.cells())
     tables = [pq.read_table(p) for p in parts]
     table = pa.concat_tables(tables, promote_options="default") if tables else pa.table({})
     if tables:
@@ -528,7 +552,9 @@ def _finish(spec: StudySpec, out: Path, n_cells: int, seconds: float) -> StudyRe
     ratios = _ratios(rows)
     summary = {
         "name": spec.name, "source": spec.source, "cells": n_cells, "rows": len(rows),
-        "complete": len(parts) == n_cells, "seconds": round(seconds, 2),
+        "complete": {p.name for p in parts} == {_piece_file(out, x).name for x in pieces(spec)},
+        "seconds": round(seconds, 2),
+        "stages": {k: round(v, 2) for k, v in stages.items()},
         "draws": spec.draws, "runs": spec.runs, "seed": spec.seed,
         "axes": {n: list(v) for n, v in spec.axes},
         "ratio": {"median": _q(ratios, 0.5), "q25": _q(ratios, 0.25), "q75": _q(ratios, 0.75)},
