@@ -133,17 +133,17 @@ def _ensemble(draws: int, runs: int | None, progress: bool) -> dict:
     from occtoolbox.cache import cached_controller
     from occtoolbox.problems import path as shipped
 
-    from .study import _problem_for, _ratios, load_study, run_cell
+    from .study import _problem_for, draw_ratios, load_study, run_cell
 
     start = time.perf_counter()
     spec = load_study(shipped("studies/paper_ensemble.toml")).with_sizes(runs=runs, draws=draws)
     controller, _, _ = cached_controller(_problem_for(spec, {}), progress=progress)
     rows = run_cell(spec, 0, {}, controller)
-    ratios = _ratios(rows)
+    ratio = draw_ratios(rows)
     switching = [r for r in rows if r["mode"] == "switching"]
-    q25, q50, q75 = (float(q) for q in np.quantile(ratios, [0.25, 0.5, 0.75]))
+    q25, q50, q75 = (float(q) for q in np.quantile(ratio, [0.25, 0.5, 0.75]))
     return {"draws": spec.draws, "runs": spec.runs, "seed": spec.seed, "median_ratio": q50,
-            "iqr": [q25, q75], "ratios": ratios, "paper_ratio": PAPER_RATIO,
+            "iqr": [q25, q75], "ratios": ratio, "paper_ratio": PAPER_RATIO,
             "zero_switch_fraction": float(np.mean([r["zero_switch_fraction"] for r in switching])),
             "max_switches": int(max(r["max_switches"] for r in switching)),
             "uncaptured": int(sum(r["uncaptured"] for r in rows)),

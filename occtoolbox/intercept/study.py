@@ -34,6 +34,7 @@ from occtoolbox.problem_file import check_keys, number, problem_from_dict, read_
 from occtoolbox.progress import Progress
 
 from .scenario import Pose, Scenario, load_scenario
+from .study_figures import FIGURES, draw_all, draw_ratios
 
 STUDY_KEYS = {"name", "description", "base", "draws", "runs", "seed", "axes", "scenario"}
 #: Axes a study may sweep, besides ``parameters.<name>`` of the segment problem.
@@ -47,7 +48,6 @@ MAX_REJECTIONS = 10_000
 #: Set to a file path, this makes the first cell task that finds the file absent create it and kill
 #: its own worker process: the fault-injection hook of tests/test_study.py (Dask must retry it).
 FAULT_ONCE_ENV = "OCCTOOLBOX_STUDY_FAULT_ONCE"
-FIGURES = ("ratio_ecdf.png", "benefit_vs_p.png", "switch_histograms.png")
 #: Draws per task: a cell with more draws is split, so that one big cell (the 1000-draw ensemble)
 #: still spreads over the workers. Fixed, not sized to the cluster, so that a study resumed on
 #: another number of workers finds the same pieces.
@@ -549,7 +549,7 @@ def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping) -> Stud
                                       ("mode", "descending")]), tmp)
         os.replace(tmp, out / "results.parquet")
     rows = table.to_pylist() if tables else []
-    ratios = _ratios(rows)
+    ratios = draw_ratios(rows)
     summary = {
         "name": spec.name, "source": spec.source, "cells": n_cells, "rows": len(rows),
         "complete": {p.name for p in parts} == {_piece_file(out, x).name for x in pieces(spec)},
@@ -563,21 +563,8 @@ def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping) -> Stud
     }
     write_atomic(out / "summary.json", dumps(summary, indent=2).encode(), overwrite=True)
     if rows:
-        from . import study_figures
-
-        study_figures.draw_all(spec, rows, out)
+        draw_all(spec, rows, out)
     return StudyResult(out, summary)
-
-
-def _ratios(rows, cell: int | None = None) -> list[float]:
-    """Switching mean time over no-switching mean time, per (cell, draw) with both modes captured."""
-    pairs: dict[tuple, dict] = {}
-    for row in rows:
-        if cell is None or row["cell"] == cell:
-            pairs.setdefault((row["cell"], row["draw"]), {})[row["mode"]] = row["mean_time"]
-    return [m["switching"] / m["no_switching"] for m in pairs.values()
-            if len(m) == 2 and all(v is not None and math.isfinite(v) for v in m.values())
-            and m["no_switching"] > 0]
 
 
 def _q(values, q: float):
@@ -587,7 +574,7 @@ def _q(values, q: float):
 def _per_cell(spec: StudySpec, rows) -> list[dict]:
     out = []
     for i, cell in enumerate(spec.cells()):
-        ratios = _ratios(rows, i)
+        ratios = draw_ratios(rows, i)
         out.append({"cell": i, **cell, "draws_done": len(ratios), "median_ratio": _q(ratios, 0.5),
                     "q25": _q(ratios, 0.25), "q75": _q(ratios, 0.75)})
     return out

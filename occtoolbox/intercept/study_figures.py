@@ -1,8 +1,9 @@
 """Figures of a study: the switching/no-switching ratio per cell (ECDF), the benefit against p, and
-the switch-count histograms."""
+the switch-count histograms; and the ratio they show."""
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import matplotlib
@@ -13,19 +14,31 @@ import numpy as np
 
 from occtoolbox._io import save_figure
 
+#: The figures a study writes into its folder.
+FIGURES = ("ratio_ecdf.png", "benefit_vs_p.png", "switch_histograms.png")
+
+
+def draw_ratios(rows, cell: int | None = None) -> list[float]:
+    """Switching mean time over no-switching mean time, per (cell, draw) with both modes captured."""
+    pairs: dict[tuple, dict] = {}
+    for row in rows:
+        if cell is None or row["cell"] == cell:
+            pairs.setdefault((row["cell"], row["draw"]), {})[row["mode"]] = row["mean_time"]
+    return [m["switching"] / m["no_switching"] for m in pairs.values()
+            if len(m) == 2 and all(v is not None and math.isfinite(v) for v in m.values())
+            and m["no_switching"] > 0]
+
 
 def _label(cell: dict) -> str:
     return ", ".join(f"{k.removeprefix('parameters.')}={v}" for k, v in cell.items()) or "base"
 
 
 def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
-    from .study import FIGURES, _ratios
-
     cells = spec.cells()
     paths = []
     fig, ax = plt.subplots(figsize=(6.5, 4.2))
     for i, cell in enumerate(cells):
-        ratios = np.sort(_ratios(rows, i))
+        ratios = np.sort(draw_ratios(rows, i))
         if ratios.size:
             ax.step(ratios, np.arange(1, ratios.size + 1) / ratios.size, where="post",
                     label=_label(cell))
@@ -46,7 +59,7 @@ def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
                    if tuple((k, v) for k, v in c.items() if k != "p") == other]
         ps, med, lo, hi = [], [], [], []
         for i, c in members:
-            ratios = _ratios(rows, i)
+            ratios = draw_ratios(rows, i)
             if ratios:
                 ps.append(c.get("p", spec.base.p))
                 q25, q50, q75 = np.quantile(ratios, [0.25, 0.5, 0.75])

@@ -1,0 +1,173 @@
+"""Peers side by side on the same problem: the Kolmogorov system of the paper segment's optimal policy
+solved by occtoolbox's GMRES + multigrid, scipy's SuperLU (spsolve) and pyamg-preconditioned GMRES,
+and the HJB by occtoolbox's Gauss-Seidel VI against pymdptoolbox's sparse value iteration.
+
+    python benchmarks/peers.py [--n-r 100] [--step 5] [--json]
+
+Each peer is optional and skipped with a message when it is not installed. Errors are max-norm,
+relative to max U, against a reference solve of the same chain to a scaled residual of 1e-12.
+pymdptoolbox needs a discount factor < 1 per step; it is compared with occtoolbox's value iteration
+on the same transition matrices and the same discount, per sweep (hj_reachability, the third peer the
+issue names, needs JAX and is not run here).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from occtoolbox import SolveOptions, build_chain, get_solver, load_problem, problem_from_dict
+from occtoolbox.problem_file import read_toml
+from occtoolbox.problems import path as shipped
+from occtoolbox.solvers import kernels
+from occtoolbox.solvers.common import sweep_orders
+from occtoolbox.solvers.linear import PolicySystem, _as_csc
+
+from _machine import machine
+
+
+def paper_problem(n_r: int, step: float):
+    if n_r == 100 and step == 5:
+        return load_problem(shipped("multi_vehicle_intercept.toml"))
+    data = read_toml(shipped("multi_vehicle_intercept.toml"))
+    data["axis"][0]["n"] = n_r
+    for axis in data["axis"][1:]:
+        axis["step"] = step
+    data["target"]["phi"] = [-max(10, step), max(10, step)]
+    data["target"]["alpha"] = [-max(20, 2 * step), max(20, 2 * step)]
+    return problem_from_dict(data, f"paper-{n_r}-{step}")
+
+
+def kolmogorov_peers(problem, chain, policy) -> dict:
+    out = {}
+    free = chain.free_mask(hjb=False)
+    reference = get_solver("kolmogorov").solve(problem, policy, chain,
+                                               options=SolveOptions(tol=1e-12, max_iterations=5000))
+    U_ref = reference.value
+    scale = float(U_ref.max())
+
+    def error(U):
+        return float(np.abs(U - U_ref).max() / scale)
+
+    t0 = time.perf_counter()
+    ours = get_solver("kolmogorov").solve(problem, policy, chain,
+                                          options=SolveOptions(tol=problem.settings.bk_tol))
+    out["occtoolbox GMRES + multigrid"] = {"seconds": round(time.perf_counter() - t0, 3),
+                                           "error": error(ours.value), "iterations": ours.iterations}
+    target_error = max(error(ours.value), 1e-9)
+    system = PolicySystem(chain, policy, free, np.zeros(chain.n_states), chain.dt, 0.0, None)
+    A = _as_csc(*system.ops[0])
+    b = system.rhs
+    if chain.n_states <= 600_000:
+        from scipy.sparse.linalg import spsolve
+
+        t0 = time.perf_counter()
+        U = spsolve(A, b)
+        out["scipy spsolve (SuperLU)"] = {"seconds": round(time.perf_counter() - t0, 3),
+                                          "error": error(U)}
+    if importlib.util.find_spec("pyamg") is None:
+        out["pyamg"] = "skipped: pip install pyamg"
+    else:
+        import pyamg
+
+        t0 = time.perf_counter()
+        ml = pyamg.smoothed_aggregation_solver(sp.csr_matrix(A), symmetry="nonsymmetric",
+                                               max_coarse=2000)
+        setup = time.perf_counter() - t0
+        # tighten pyamg's residual tolerance until it matches our max-norm error
+        for tol in (1e-6, 1e-8, 1e-10, 1e-12):
+            residuals = []
+            t1 = time.perf_counter()
+            U = ml.solve(b, tol=tol, accel="gmres", maxiter=500, residuals=residuals)
+            solve = time.perf_counter() - t1
+            if error(U) <= target_error:
+                break
+        out["pyamg SA + GMRES"] = {"seconds": round(setup + solve, 3), "setup": round(setup, 3),
+                                   "error": error(U), "iterations": len(residuals) - 1,
+                                   "residual_tol": tol}
+    return out
+
+
+def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
+    """Per-sweep cost of value iteration on the same chain and the same per-step discount."""
+    out = {}
+    n, K, J = chain.prob.shape
+    V = chain.boundary_values(hjb=True)
+    forward, backward = sweep_orders(chain)
+    policy = np.zeros(n, dtype=np.int64)
+    # occtoolbox's sweep with a per-step discount gamma: beta dt = -ln(gamma) for every transition
+    beta_dt = -np.log(discount)
+    t0 = time.perf_counter()
+    for i in range(sweeps):
+        kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt, chain.cost_dt,
+                                 beta_dt / np.nanmin(chain.dt[np.isfinite(chain.dt)]),
+                                 forward if i % 2 == 0 else backward)
+    out["occtoolbox Gauss-Seidel VI"] = {"seconds_per_sweep":
+                                         round((time.perf_counter() - t0) / sweeps, 4)}
+    if importlib.util.find_spec("mdptoolbox") is None:
+        out["pymdptoolbox"] = "skipped: pip install pymdptoolbox"
+        return out
+    import mdptoolbox.mdp
+
+    free = chain.free_mask(hjb=True)
+    P, R = [], []
+    rows = np.repeat(np.arange(n), J)
+    for k in range(K):
+        nbr = chain.control_neighbours(k)
+        p = np.where(free[:, None], chain.prob[:, k], 0.0)
+        moving = np.isfinite(chain.dt[:, k]) & free
+        p[~moving] = 0.0
+        stay = 1.0 - p.sum(axis=1)  # absorbing states and frozen controls stay put
+        matrix = sp.csr_matrix((p.ravel(), (rows, nbr.ravel())), shape=(n, n)) + sp.diags(stay)
+        P.append(matrix.tocsr())
+        R.append(np.where(moving, -np.nan_to_num(chain.cost_dt[:, k], posinf=0.0), -1e3))
+    mdp = mdptoolbox.mdp.ValueIteration(P, np.stack(R, axis=1), discount, max_iter=sweeps,
+                                        epsilon=1e-300)
+    t0 = time.perf_counter()
+    mdp.run()
+    out["pymdptoolbox ValueIteration (Jacobi, sparse)"] = {
+        "seconds_per_sweep": round((time.perf_counter() - t0) / max(mdp.iter, 1), 4),
+        "sweeps": int(mdp.iter), "discount": discount}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n-r", type=int, default=100)
+    parser.add_argument("--step", type=float, default=5)
+    parser.add_argument("--sweeps", type=int, default=20)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args()
+    problem = paper_problem(args.n_r, args.step)
+    chain = build_chain(problem)
+    hjb = get_solver("mca-pi").solve(problem, chain, options=SolveOptions(tol=problem.settings.tol))
+    report = {"machine": machine(), "states": problem.grid.size,
+              "kolmogorov": kolmogorov_peers(problem, chain, hjb.policy),
+              "value_iteration": vi_peers(problem, chain, args.sweeps, 0.999)}
+    if args.json:
+        print(json.dumps(report))
+        return
+    print(f"machine  {report['machine']}; {report['states']:,} states")
+    ours = report["kolmogorov"]["occtoolbox GMRES + multigrid"]["seconds"]
+    for name, row in report["kolmogorov"].items():
+        if isinstance(row, str):
+            print(f"  {name:36s} {row}")
+        else:
+            print(f"  {name:36s} {row['seconds']:8.3f} s  ({row['seconds'] / ours:6.1f}x ours)  "
+                  f"error {row['error']:.1e}")
+    base = report["value_iteration"]["occtoolbox Gauss-Seidel VI"]["seconds_per_sweep"]
+    for name, row in report["value_iteration"].items():
+        if isinstance(row, str):
+            print(f"  {name:36s} {row}")
+        else:
+            print(f"  {name:36s} {row['seconds_per_sweep']:8.4f} s per sweep  "
+                  f"({row['seconds_per_sweep'] / base:6.1f}x ours)")
+
+
+if __name__ == "__main__":
+    main()
