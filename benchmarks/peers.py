@@ -2,12 +2,16 @@
 solved by occtoolbox's GMRES + multigrid, scipy's SuperLU (spsolve) and pyamg-preconditioned GMRES,
 and the HJB by occtoolbox's Gauss-Seidel VI against pymdptoolbox's sparse value iteration.
 
-    python benchmarks/peers.py [--n-r 100] [--step 5] [--json]
+    python benchmarks/peers.py [--n-r 50] [--step 10] [--json]
+
+The default grid is 50 x 36 x 36 (64,800 states): on the paper grid (--n-r 100 --step 5) the run
+did not finish within 15 minutes (pyamg's tolerance loop and pymdptoolbox's setup; not split further).
 
 Each peer is optional and skipped with a message when it is not installed. Errors are max-norm,
 relative to max U, against a reference solve of the same chain to a scaled residual of 1e-12.
-pymdptoolbox needs a discount factor < 1 per step; it is compared with occtoolbox's value iteration
-on the same transition matrices and the same discount, per sweep (hj_reachability, the third peer the
+pymdptoolbox needs a discount factor < 1 per step (0.999 here); it is compared with occtoolbox's
+Gauss-Seidel sweep on the same chain by the cost of one sweep, not by convergence (hj_reachability,
+the third peer the
 issue names, needs JAX and is not run here).
 """
 
@@ -29,6 +33,10 @@ from occtoolbox.solvers.common import sweep_orders
 from occtoolbox.solvers.linear import PolicySystem, _as_csc
 
 from _machine import machine
+
+#: SuperLU's fill-in on a 3-D stencil: on the paper grid (518,400 states) spsolve was killed for
+#: memory on the 24 GB machine, so it runs on smaller grids only.
+SPSOLVE_MAX_STATES = 120_000
 
 
 def paper_problem(n_r: int, step: float):
@@ -63,13 +71,16 @@ def kolmogorov_peers(problem, chain, policy) -> dict:
     system = PolicySystem(chain, policy, free, np.zeros(chain.n_states), chain.dt, 0.0, None)
     A = _as_csc(*system.ops[0])
     b = system.rhs
-    if chain.n_states <= 600_000:
+    if chain.n_states <= SPSOLVE_MAX_STATES:
         from scipy.sparse.linalg import spsolve
 
         t0 = time.perf_counter()
         U = spsolve(A, b)
         out["scipy spsolve (SuperLU)"] = {"seconds": round(time.perf_counter() - t0, 3),
                                           "error": error(U)}
+    else:
+        out["scipy spsolve (SuperLU)"] = (f"skipped: {chain.n_states:,} states, above "
+                                          f"{SPSOLVE_MAX_STATES:,} (fill-in exhausts memory)")
     if importlib.util.find_spec("pyamg") is None:
         out["pyamg"] = "skipped: pip install pyamg"
     else:
@@ -122,10 +133,15 @@ def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
         p = np.where(free[:, None], chain.prob[:, k], 0.0)
         moving = np.isfinite(chain.dt[:, k]) & free
         p[~moving] = 0.0
-        stay = 1.0 - p.sum(axis=1)  # absorbing states and frozen controls stay put
+        stay = np.clip(1.0 - p.sum(axis=1), 0.0, None)  # absorbing states, frozen controls stay put
         matrix = sp.csr_matrix((p.ravel(), (rows, nbr.ravel())), shape=(n, n)) + sp.diags(stay)
         P.append(matrix.tocsr())
         R.append(np.where(moving, -np.nan_to_num(chain.cost_dt[:, k], posinf=0.0), -1e3))
+    for matrix in P:  # what pymdptoolbox's own check tests, done sparsely
+        assert np.allclose(np.asarray(matrix.sum(axis=1)).ravel(), 1.0) and matrix.min() >= -1e-15
+    # pymdptoolbox 4.0b3's input check turns each sparse matrix's row sums into an n x n dense
+    # array under today's numpy (31 GiB for 64,800 states); it is bypassed after the check above
+    mdptoolbox.mdp._util.check = lambda transitions, reward: None
     mdp = mdptoolbox.mdp.ValueIteration(P, np.stack(R, axis=1), discount, max_iter=sweeps,
                                         epsilon=1e-300)
     t0 = time.perf_counter()
@@ -138,8 +154,8 @@ def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--n-r", type=int, default=100)
-    parser.add_argument("--step", type=float, default=5)
+    parser.add_argument("--n-r", type=int, default=50)
+    parser.add_argument("--step", type=float, default=10)
     parser.add_argument("--sweeps", type=int, default=20)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
