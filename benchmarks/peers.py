@@ -169,20 +169,19 @@ def main() -> None:
         print(json.dumps(report))
         return
     print(f"machine  {report['machine']}; {report['states']:,} states")
-    ours = report["kolmogorov"]["occtoolbox GMRES + multigrid"]["seconds"]
-    for name, row in report["kolmogorov"].items():
-        if isinstance(row, str):
-            print(f"  {name:36s} {row}")
-        else:
-            print(f"  {name:36s} {row['seconds']:8.3f} s  ({row['seconds'] / ours:6.1f}x ours)  "
-                  f"error {row['error']:.1e}")
-    base = report["value_iteration"]["occtoolbox Gauss-Seidel VI"]["seconds_per_sweep"]
-    for name, row in report["value_iteration"].items():
-        if isinstance(row, str):
-            print(f"  {name:36s} {row}")
-        else:
-            print(f"  {name:36s} {row['seconds_per_sweep']:8.4f} s per sweep  "
-                  f"({row['seconds_per_sweep'] / base:6.1f}x ours)")
+    show(report["kolmogorov"], "occtoolbox GMRES + multigrid", "seconds", "s")
+    show(report["value_iteration"], "occtoolbox Gauss-Seidel VI", "seconds_per_sweep", "s per sweep")
+
+
+def show(rows: dict, ours: str, key: str, unit: str) -> None:
+    """One line per peer: its time, as a multiple of ours, and its error where it has one."""
+    base = rows[ours][key]
+    for name, row in rows.items():
+        if isinstance(row, str):  # skipped, with the reason
+            print(f"  {name:44s} {row}")
+            continue
+        error = f"  error {row['error']:.1e}" if "error" in row else ""
+        print(f"  {name:44s} {row[key]:9.4f} {unit}  ({row[key] / base:6.1f}x ours){error}")
 
 
 if __name__ == "__main__":
