@@ -137,6 +137,22 @@ def test_a_worker_killed_mid_task_is_retried(study_dir, reference, monkeypatch):
     assert rows(result) == rows(reference)
 
 
+def test_a_folder_that_is_not_a_study_is_never_cleared(study_dir, tmp_path):
+    from occtoolbox.errors import OutputPathError
+
+    mine = tmp_path / "mine"
+    (mine / "cells").mkdir(parents=True)
+    (mine / "cells" / "notes.txt").write_text("a user's file")
+    spec = load_study(study_dir / "study.toml")
+    for kwargs in ({}, {"overwrite": True}, {"resume": True}):
+        with pytest.raises(OutputExistsError, match="holds no study"):
+            run_study(spec, out=mine, workers=1, **kwargs)
+    assert (mine / "cells" / "notes.txt").read_text() == "a user's file"
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(OutputPathError, match="is a file"):
+        run_study(spec, out=tmp_path / "file", workers=1)
+
+
 def test_sizes_from_the_command_line_override_the_file(study_dir):
     spec = load_study(study_dir / "study.toml").with_sizes(runs=20, draws=1)
     assert (spec.runs, spec.draws) == (20, 1)

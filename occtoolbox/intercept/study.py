@@ -29,7 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from occtoolbox._io import dumps, write_atomic
-from occtoolbox.errors import ArgumentError, MissingDependencyError, OutputExistsError, ProblemFileError
+from occtoolbox.errors import (
+    ArgumentError,
+    MissingDependencyError,
+    OutputExistsError,
+    OutputPathError,
+    ProblemFileError,
+)
 from occtoolbox.problem_file import check_keys, number, problem_from_dict, read_toml
 from occtoolbox.progress import Progress
 
@@ -425,8 +431,13 @@ def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool) -> s
     marker = out / "study.json"
     record = {"name": spec.name, "source": spec.source, "digest": spec.digest(),
               "cells": len(spec.cells())}
+    if out.exists() and not out.is_dir():
+        raise OutputPathError(f"{out} is a file; a study writes a folder: give another --out")
     if out.exists() and any(out.iterdir()):
-        if resume and marker.is_file():
+        if not marker.is_file():  # a folder of the user's, never cleared, even with --force
+            raise OutputExistsError(f"{out} is not empty and holds no study (no study.json); "
+                                    "choose another --out")
+        if resume:
             old = json.loads(marker.read_text())
             if old.get("digest") != record["digest"]:
                 raise OutputExistsError(f"{out} holds the results of another study (or of this one "
