@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 from occtoolbox.cache import cached_controller
-from occtoolbox.intercept.study import _problem_for, load_study, run_cell, run_study
+from occtoolbox.intercept.study import cell_problem, load_study, run_cell, run_study
 from occtoolbox.problems import path as shipped
 
 from _machine import machine, peak_rss_mb
@@ -49,7 +49,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         spec = forty_cells(tmp)
-        controller = cached_controller(_problem_for(spec, {}))[0]
+        controller = cached_controller(cell_problem(spec, {}))[0]
         start = time.perf_counter()
         reference = [run_cell(spec, i, cell, controller) for i, cell in enumerate(spec.cells()[:4])]
         per_cell = (time.perf_counter() - start) / len(reference)

@@ -261,6 +261,10 @@ def cmd_converge(args) -> int:
 
 
 # --------------------------------------------------------------------------- study
+#: Seconds ``occtoolbox study --scheduler`` waits to reach the scheduler.
+SCHEDULER_TIMEOUT = 30
+
+
 def cmd_study(args) -> int:
     from .intercept.study import load_study, run_study
 
@@ -270,7 +274,7 @@ def cmd_study(args) -> int:
         from distributed import Client
 
         try:
-            client = Client(args.scheduler, timeout=30)
+            client = Client(args.scheduler, timeout=SCHEDULER_TIMEOUT)
         except OSError as exc:
             raise OcctError(f"cannot reach the Dask scheduler at {args.scheduler} ({exc}); check the "
                             "address, or run without --scheduler for a local cluster") from None

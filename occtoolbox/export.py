@@ -14,7 +14,7 @@ import tempfile
 from pathlib import Path
 
 from ._io import check_output_file
-from .errors import MissingDependencyError, OutputExistsError, OutputPathError
+from .errors import ArgumentError, MissingDependencyError, OutputExistsError, OutputPathError
 from .segment import SegmentController
 
 #: netCDF engines in order of preference, with the modules each needs: netCDF-4 (HDF5) files
@@ -59,8 +59,6 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
         If xarray or the format's writer is not installed.
     """
     if format not in FORMATS:
-        from .errors import ArgumentError
-
         raise ArgumentError(f"format must be one of {FORMATS}, got {format!r}")
     _need("xarray", f"export to {format}")
     path = Path(path)

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytest.importorskip("distributed", reason="the study extra is not installed")
@@ -151,6 +152,48 @@ def test_a_folder_that_is_not_a_study_is_never_cleared(study_dir, tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(OutputPathError, match="is a file"):
         run_study(spec, out=tmp_path / "file", workers=1)
+
+
+def test_rows_are_the_simulators_own_numbers(study_dir, reference):
+    """An independent recomputation of two rows: the draw's scenario simulated directly, outside
+    Dask, gives the study's mean time, CI and switch counts."""
+    from dataclasses import replace
+
+    from occtoolbox.cache import cached_controller
+    from occtoolbox.intercept.simulate import simulate
+
+    spec = load_study(study_dir / "study.toml")
+    cell = spec.cells()[3]
+    controller = cached_controller(study_module.cell_problem(spec, cell))[0]
+    scenario, _ = study_module._draw_scenario(spec, cell, 2, controller)
+    table = {(r["cell"], r["draw"], r["mode"]): r for r in rows(reference)}
+    for mode, switching in (("switching", True), ("no_switching", False)):
+        result = simulate(controller, replace(scenario, switching=switching))
+        row = table[(3, 2, mode)]
+        mean, (lo, hi) = result.mean_time()
+        assert (row["mean_time"], row["ci_lo"], row["ci_hi"]) == (mean, lo, hi)
+        assert row["switch_counts"] == np.bincount(result.switches).tolist()
+        assert row["p"] == cell["p"] == scenario.p
+
+
+def test_impossible_conditions_and_an_unreachable_scheduler_give_one_line(study_dir, tmp_path,
+                                                                          capsys, monkeypatch):
+    from occtoolbox import cli
+
+    for name in ("coarse.toml", "scenario.toml"):
+        (tmp_path / name).write_text((study_dir / name).read_text())
+    # every vehicle beyond R_max, but exactly one must be inside
+    (tmp_path / "study.toml").write_text(STUDY.replace("r = { uniform = [30.0, 204.0] }",
+                                                       "r = { uniform = [300.0, 400.0] }"))
+    assert cli.main(["study", str(tmp_path / "study.toml"), "--out", str(tmp_path / "o"),
+                     "--workers", "1", "--quiet", "--draws", "1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "met the conditions" in err[0] and "widen" in err[0], err
+    monkeypatch.setattr(cli, "SCHEDULER_TIMEOUT", 2)
+    assert cli.main(["study", str(study_dir / "study.toml"), "--out", str(tmp_path / "o2"),
+                     "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "cannot reach the Dask scheduler" in err[-1], err
 
 
 def test_sizes_from_the_command_line_override_the_file(study_dir):

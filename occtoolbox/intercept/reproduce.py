@@ -133,11 +133,11 @@ def _ensemble(draws: int, runs: int | None, progress: bool) -> dict:
     from occtoolbox.cache import cached_controller
     from occtoolbox.problems import path as shipped
 
-    from .study import _problem_for, draw_ratios, load_study, run_cell
+    from .study import cell_problem, draw_ratios, load_study, run_cell
 
     start = time.perf_counter()
     spec = load_study(shipped("studies/paper_ensemble.toml")).with_sizes(runs=runs, draws=draws)
-    controller, _, _ = cached_controller(_problem_for(spec, {}), progress=progress)
+    controller, _, _ = cached_controller(cell_problem(spec, {}), progress=progress)
     rows = run_cell(spec, 0, {}, controller)
     ratio = draw_ratios(rows)
     switching = [r for r in rows if r["mode"] == "switching"]

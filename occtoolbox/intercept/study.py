@@ -251,7 +251,8 @@ def load_study(path: str | Path) -> StudySpec:
 
 
 # --------------------------------------------------------------------------- one cell
-def _problem_for(spec: StudySpec, cell: Mapping):
+def cell_problem(spec: StudySpec, cell: Mapping):
+    """The segment problem of a cell: the base scenario's, with the cell's ``parameters.*``."""
     data = json.loads(json.dumps(spec.problem_data))  # a deep copy of plain data
     for name, value in cell.items():
         if name.startswith("parameters."):
@@ -341,6 +342,7 @@ def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: in
         for mode, switching in (("switching", True), ("no_switching", False)):
             result = simulate(controller, replace(scenario, switching=switching))
             mean, (lo, hi) = result.mean_time()
+            first = int(result.log.initial_active[0])  # every run starts from the same state
             rows.append({
                 "cell": index, "draw": draw, "mode": mode,
                 **{f"in_{k}": v for k, v in cell.items()},
@@ -354,9 +356,9 @@ def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: in
                 "zero_switch_fraction": float(np.mean(result.switches == 0)),
                 "switch_counts": np.bincount(result.switches).tolist(),
                 "uncaptured": result.uncaptured,
-                "first_active": int(result.log.initial_active[0]),
-                "first_active_r": float(np.hypot(scenario.vehicles[result.log.initial_active[0]].x,
-                                                 scenario.vehicles[result.log.initial_active[0]].y)),
+                "first_active": first,
+                "first_active_r": float(np.hypot(scenario.vehicles[first].x,
+                                                 scenario.vehicles[first].y)),
             })
     return rows
 
@@ -494,15 +496,15 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
         stages["cluster"] = time.perf_counter() - start
         every = pieces(spec)
         todo = [piece for piece in every if _piece_file(out, piece) not in done]
-        controllers = _controllers(spec, [cells[i] for i in {piece[0] for piece in todo}], out,
-                                   client)
+        hashes, problems = _segments(spec, {i: cells[i] for i in {piece[0] for piece in todo}})
+        controllers = _controllers(spec, problems, out, client)
         stages["segments"] = time.perf_counter() - start - stages["cluster"]
         futures = {}
+        digest = spec.digest()
         for piece in todo:
             i, lo, hi = piece
-            problem_hash = _problem_for(spec, cells[i]).hash
-            future = client.submit(run_cell, spec, i, cells[i], controllers[problem_hash], threads,
-                                   (lo, hi), key=f"cell-{i}-{lo}-{spec.digest()}", pure=False)
+            future = client.submit(run_cell, spec, i, cells[i], controllers[hashes[i]], threads,
+                                   (lo, hi), key=f"cell-{i}-{lo}-{digest}", pure=False)
             futures[future] = piece
         bar = Progress(f"study {spec.name}", progress, quantity="tasks done")
         finished = len(every) - len(todo)
@@ -524,17 +526,27 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
     return _finish(spec, out, time.perf_counter() - start, stages)
 
 
-def _controllers(spec: StudySpec, cells: list[dict], out: Path, client) -> dict:
+def _segments(spec: StudySpec, cells: Mapping[int, dict]) -> tuple[dict[int, str], dict]:
+    """Each cell's segment hash, and each distinct segment problem by hash. A problem is built once
+    per distinct set of ``parameters.*`` values (0.3 s each on the paper grid), not once per cell."""
+    by_parameters: dict[tuple, object] = {}
+    hashes = {}
+    for i, cell in cells.items():
+        key = tuple(sorted((k, v) for k, v in cell.items() if k.startswith("parameters.")))
+        if key not in by_parameters:
+            by_parameters[key] = cell_problem(spec, cell)
+        hashes[i] = by_parameters[key].hash
+    return hashes, {problem.hash: problem for problem in by_parameters.values()}
+
+
+def _controllers(spec: StudySpec, problems: Mapping, out: Path, client) -> dict:
     """One future per distinct segment (by hash), solved once per study and kept in ``out``.
 
     Each is a task, not scattered data, so that Dask can compute it again if the worker holding it
     dies; the file in ``out/controllers`` makes that, and a resumed study, a read instead of a solve.
     """
     futures = {}
-    for cell in cells:
-        problem = _problem_for(spec, cell)
-        if problem.hash in futures:
-            continue
+    for problem in problems.values():
         path = out / "controllers" / f"{problem.hash[:16]}.npz"
         definition = json.loads(json.dumps(dict(problem.definition)))
         future = client.submit(segment_controller, definition, str(spec.base.problem),
