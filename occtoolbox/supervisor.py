@@ -55,10 +55,14 @@ class SwitchLog:
                 f"max {int(self.counts(runs).max()) if runs else 0} per run)")
 
     def record(self, t, runs, i, j, U_i, U_ref, U_j) -> None:
-        n = len(runs)
-        self.times.extend([t] * n)
-        for dst, src in ((self.runs, runs), (self.from_index, i), (self.to_index, j),
-                         (self.U_from, U_i), (self.U_reference, U_ref), (self.U_to, U_j)):
+        """Switches of several runs at one time ``t``."""
+        self.extend(np.full(len(runs), t), runs, i, j, U_i, U_ref, U_j)
+
+    def extend(self, t, runs, i, j, U_i, U_ref, U_j) -> None:
+        """Switches in the order they happened, one entry of each array per switch."""
+        for dst, src in ((self.times, t), (self.runs, runs), (self.from_index, i),
+                         (self.to_index, j), (self.U_from, U_i), (self.U_reference, U_ref),
+                         (self.U_to, U_j)):
             dst.extend(np.asarray(src).tolist())
 
     def events(self, run: int) -> list[dict]:

@@ -17,6 +17,20 @@ from numba import njit
 
 
 @njit(cache=True, error_model="numpy")
+def nearest_index(X, i, lo, step, n, periodic):
+    """Flat index of the grid node nearest to ``X[:, i]``; bounded axes clipped, periodic wrapped.
+
+    Tables on one grid share it: a caller reading several of them computes it once.
+    """
+    flat = 0
+    for d in range(X.shape[0]):
+        k = int(np.rint((X[d, i] - lo[d]) / step[d]))
+        k = k % n[d] if periodic[d] else min(max(k, 0), n[d] - 1)
+        flat = flat * n[d] + k
+    return flat
+
+
+@njit(cache=True, error_model="numpy")
 def grid_lookup(values, X, i, lo, step, n, periodic, linear):
     """Nearest or multilinear value of the flat table ``values`` at state ``X[:, i]``.
 
@@ -24,12 +38,7 @@ def grid_lookup(values, X, i, lo, step, n, periodic, linear):
     """
     ndim = X.shape[0]
     if not linear:
-        flat = 0
-        for d in range(ndim):
-            k = int(np.rint((X[d, i] - lo[d]) / step[d]))
-            k = k % n[d] if periodic[d] else min(max(k, 0), n[d] - 1)
-            flat = flat * n[d] + k
-        return values[flat]
+        return values[nearest_index(X, i, lo, step, n, periodic)]
     acc = 0.0
     for corner in range(2 ** ndim):
         weight = 1.0

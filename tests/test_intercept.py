@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import importlib
 import math
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from occtoolbox import Pose, ProblemFileError, SimulationOptions, load_scenario, simulate
+from occtoolbox import (ArgumentError, Pose, ProblemFileError, SimulationOptions,
+                        SwitchingSupervisor, load_scenario, simulate)
 from occtoolbox.intercept import Scenario, relative_state
 
 
@@ -86,6 +88,66 @@ def test_theorem_1_on_simulated_runs(small_intercept_controller, scenario, looku
     bounds = np.array([switch_bound(U, thr, scenario.p) for U in U0])
     assert (res.switches <= bounds).all()
     assert (res.switches > 0).any()
+
+
+class StepwiseSupervisor(SwitchingSupervisor):
+    """The library's supervisor as any other object: simulate() drives it from Python, a step a call."""
+
+
+def assert_same_simulation(a, b):
+    """Two simulations equal bit for bit: times, captures, switches, the whole log and the record."""
+    np.testing.assert_array_equal(a.capture_time, b.capture_time)
+    np.testing.assert_array_equal(a.captured_by, b.captured_by)
+    np.testing.assert_array_equal(a.switches, b.switches)
+    for name in ("initial_active", "U_initial", "times", "runs", "from_index", "to_index", "U_from",
+                 "U_reference", "U_to"):
+        np.testing.assert_array_equal(np.asarray(getattr(a.log, name)),
+                                      np.asarray(getattr(b.log, name)), err_msg=name)
+    assert (a.record is None) == (b.record is None)
+    for key in a.record or {}:
+        if key == "switches":
+            assert a.record[key] == b.record[key]
+        else:
+            np.testing.assert_array_equal(a.record[key], b.record[key], err_msg=key)
+            assert a.record[key].shape == b.record[key].shape
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "linear"])
+@pytest.mark.parametrize("switching, threshold", [(True, None), (True, 150.0), (False, None)])
+def test_compiled_loop_equals_the_python_loop(small_intercept_controller, scenario, lookup,
+                                              switching, threshold, monkeypatch):
+    """The compiled simulation (rule (8) inside the kernel) against the loop that calls the supervisor
+    object each step: same noise, same switches, same numbers, bit for bit; and it leaves the
+    supervisor in the same state. Small chunks are forced so that event and record buffers refill."""
+    opts = SimulationOptions(runs=150, seed=4, max_time=3000, lookup=lookup, dt=0.5, record_run=7)
+    case = replace(scenario, threshold=threshold, switching=switching)
+    fast = SwitchingSupervisor(case.p, threshold, switching)
+    slow = StepwiseSupervisor(case.p, threshold, switching)
+    a = simulate(small_intercept_controller, case, opts, supervisor=fast)
+    b = simulate(small_intercept_controller, case, opts, supervisor=slow)
+    assert_same_simulation(a, b)
+    np.testing.assert_array_equal(fast.active, slow.active)
+    np.testing.assert_array_equal(fast.reference, slow.reference)
+    assert fast.n_controllers == slow.n_controllers == len(case.vehicles)
+    assert a.uncaptured < opts.runs and (a.switches > 0).any() == switching
+    module = importlib.import_module("occtoolbox.intercept.simulate")
+    monkeypatch.setattr(module, "_CHUNK", 3)
+    monkeypatch.setattr(module, "_EVENT_ROWS", 1)  # a switch in a step ends the call
+    c = simulate(small_intercept_controller, case, replace(opts, record_run=None))
+    d = simulate(small_intercept_controller, case, replace(opts, record_run=None),
+                 supervisor=StepwiseSupervisor(case.p, threshold, switching))
+    assert_same_simulation(c, d)
+
+
+def test_compiled_loop_refuses_bad_expected_times_as_the_supervisor_does(small_intercept_controller,
+                                                                          scenario):
+    """A NaN in the table of expected times stops both loops with the supervisor's message."""
+    good = small_intercept_controller
+    broken = replace(good, time_grid=np.full(good.grid.size, np.nan))
+    opts = SimulationOptions(runs=5, max_time=10)
+    for supervisor in (SwitchingSupervisor(scenario.p), StepwiseSupervisor(scenario.p)):
+        with pytest.raises(ArgumentError, match="expected times U must be >= 0"):
+            simulate(broken, scenario, opts, supervisor=supervisor)
 
 
 def test_no_switching_keeps_initial_segment(small_intercept_controller, scenario):

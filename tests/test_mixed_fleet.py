@@ -254,3 +254,19 @@ def test_bad_vehicle_problem_is_refused_by_key(fleet_files, value, says):
         load_scenario(path)
     msg = str(info.value)
     assert "key 'vehicle[0].problem'" in msg and says in msg and str(path) in msg, msg
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "linear"])
+def test_mixed_fleet_compiled_loop_equals_python_loop(small_intercept_controller, other_controller,
+                                                      problems_dir, lookup):
+    """Two grids, two speeds, two noise levels in one fleet: the compiled loop and the step-by-step
+    loop (the supervisor as any object) agree bit for bit."""
+    from test_intercept import StepwiseSupervisor, assert_same_simulation
+
+    scenario = load_scenario(problems_dir / "five_vehicle_scenario.toml")
+    fleet = [small_intercept_controller, other_controller] * 2 + [small_intercept_controller]
+    options = SimulationOptions(runs=120, seed=8, max_time=2000, lookup=lookup, record_run=3)
+    a = simulate(fleet, scenario, options)
+    b = simulate(fleet, scenario, options, supervisor=StepwiseSupervisor(scenario.p))
+    assert_same_simulation(a, b)
+    assert (a.switches > 0).any() and a.captured.sum() > 60

@@ -1,4 +1,14 @@
-"""Numba kernels of the intercept simulator: relative state, lookups and capture test per step."""
+"""Numba kernels of the intercept simulator: relative state, lookups and capture test per step.
+
+Two forms share the same per-vehicle arithmetic (the inlined helpers below):
+
+- :func:`observe` and :func:`advance`, one step at a time, for a simulation driven from Python
+  (any supervisor object);
+- :func:`run_steps`, many steps in one call with rule (8) of Theorem 1 compiled in, for the
+  library's own :class:`~occtoolbox.supervisor.SwitchingSupervisor`. It draws the heading noise from
+  the same ``numpy.random.Generator`` in the same order, so both forms give the same numbers bit for
+  bit (tests/test_intercept.py holds them to that).
+"""
 
 from __future__ import annotations
 
@@ -7,14 +17,40 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from occtoolbox.table_kernels import grid_lookup, in_box
+from occtoolbox.table_kernels import grid_lookup, in_box, nearest_index
 
 TWO_PI = 2.0 * math.pi
+
+#: run_steps' status codes.
+RUNNING, DONE, BAD_TIMES = 0, 1, 2
 
 
 @njit(cache=True, inline="always")
 def _wrap(a):
     return (a + math.pi) % TWO_PI - math.pi
+
+
+@njit(cache=True, inline="always")
+def _relative(px, py, pth, gx, gy, gth, i, j, X):
+    """Eqs. (19)-(21) of run ``i``, vehicle ``j``, into column ``i`` of ``X``."""
+    dx = gx[i, j] - px[i]
+    dy = gy[i, j] - py[i]
+    X[0, i] = math.hypot(dx, dy)
+    X[1, i] = _wrap(math.atan2(dy, dx) - pth[i])
+    X[2, i] = _wrap(gth[i, j] - pth[i])
+
+
+@njit(cache=True, inline="always")
+def _move(px, py, pth, gx, gy, gth, i, turn, noise, v_a, v_g, sigma_sqrt_dt, dt):
+    """One explicit Euler step of run ``i``: the pursuer (1)-(3) and every vehicle (4)-(6)."""
+    c, s = math.cos(pth[i]), math.sin(pth[i])
+    px[i] += v_a * c * dt
+    py[i] += v_a * s * dt
+    pth[i] += turn * dt
+    for j in range(gx.shape[1]):
+        gx[i, j] += v_g[j] * math.cos(gth[i, j]) * dt
+        gy[i, j] += v_g[j] * math.sin(gth[i, j]) * dt
+        gth[i, j] += sigma_sqrt_dt[j] * noise[i, j]
 
 
 @njit(cache=True, parallel=True)
@@ -42,11 +78,7 @@ def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, tur
         for i in prange(runs):
             if not running[i]:
                 continue
-            dx = gx[i, j] - px[i]
-            dy = gy[i, j] - py[i]
-            X[0, i] = math.hypot(dx, dy)
-            X[1, i] = _wrap(math.atan2(dy, dx) - pth[i])
-            X[2, i] = _wrap(gth[i, j] - pth[i])
+            _relative(px, py, pth, gx, gy, gth, i, j, X)
             inside_out[i, j] = in_box(X, i, t_lo, t_hi, periodic_j, span_j, tol_j)
             U_out[i, j] = grid_lookup(U_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
             turn_out[i, j] = grid_lookup(turn_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
@@ -59,15 +91,128 @@ def advance(px, py, pth, gx, gy, gth, turn, noise, running, v_a, v_g, sigma_sqrt
     ``v_g`` and ``sigma_sqrt_dt`` hold one value per vehicle: each moves with its own problem's
     speed and heading noise.
     """
+    for i in prange(gx.shape[0]):
+        if running[i]:
+            _move(px, py, pth, gx, gy, gth, i, turn[i], noise, v_a, v_g, sigma_sqrt_dt, dt)
+
+
+@njit(cache=True)
+def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic,
+              U, turn, target_lo, target_hi, span, tol, linear, v_a, v_g, sigma_sqrt_dt, rng,
+              p, threshold, enabled, running, capture, captured_by, active, reference, times,
+              turns, noise, events, event_U, rec, record, record_U):
+    """Steps ``k0 .. k_stop - 1`` of the whole simulation, rule (8) of Theorem 1 included.
+
+    Each step observes every running run (capture test on the unclipped state, U and turn rate of
+    every vehicle), applies the supervisor (``k = 0``: ``argmin U``; after: rule (8), skipped when
+    ``enabled`` is false; ``threshold = -inf`` for none), and moves the runs still running with noise
+    drawn from ``rng`` for every (run, vehicle), as ``rng.standard_normal((runs, N))`` would.
+
+    Switches go to ``events`` (run, from, to) and ``event_U`` (t, U_i, U(tau^s), U_j). Run
+    ``rec`` (``-1``: none) is recorded while it runs: per step a row of ``record`` (t, x, y, heading,
+    active, then x, y of each vehicle) and of ``record_U``.
+
+    Returns
+    -------
+    k : int
+        The next step to take.
+    status : int
+        :data:`RUNNING`, :data:`DONE` (every run captured, or the last step taken) or
+        :data:`BAD_TIMES` (a looked-up U was NaN or negative; step ``k`` is not finished).
+    n_events, n_record : int
+        Rows written to the event and record buffers. The call returns early, between steps, when
+        the event buffer could not take one more step's switches.
+    """
     runs, N = gx.shape
-    for i in prange(runs):
-        if not running[i]:
-            continue
-        c, s = math.cos(pth[i]), math.sin(pth[i])
-        px[i] += v_a * c * dt
-        py[i] += v_a * s * dt
-        pth[i] += turn[i] * dt
-        for j in range(N):
-            gx[i, j] += v_g[j] * math.cos(gth[i, j]) * dt
-            gy[i, j] += v_g[j] * math.sin(gth[i, j]) * dt
-            gth[i, j] += sigma_sqrt_dt[j] * noise[i, j]
+    X = np.empty((3, runs))
+    n_events = 0
+    n_record = 0
+    factor = 1.0 - p
+    for k in range(k0, k_stop):
+        if n_events + runs > events.shape[0]:
+            return k, RUNNING, n_events, n_record
+        t = k * dt
+        recording = rec >= 0 and running[rec]
+        for i in range(runs):
+            if not running[i]:
+                continue
+            hit = -1
+            for j in range(N):
+                a, b = start[j], start[j] + size[j]
+                _relative(px, py, pth, gx, gy, gth, i, j, X)
+                if hit < 0 and in_box(X, i, target_lo[j], target_hi[j], periodic[j], span[j], tol[j]):
+                    hit = j
+                if linear:
+                    u = grid_lookup(U[a:b], X, i, lo[j], step[j], n[j], periodic[j], True)
+                    w = grid_lookup(turn[a:b], X, i, lo[j], step[j], n[j], periodic[j], True)
+                else:
+                    flat = a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])
+                    u = U[flat]
+                    w = turn[flat]
+                if not u >= 0.0:  # NaN or negative
+                    return k, BAD_TIMES, n_events, n_record
+                times[i, j] = u
+                turns[i, j] = w
+            if hit >= 0:
+                capture[i] = t
+                captured_by[i] = hit
+                running[i] = False
+        if k == 0:
+            for i in range(runs):
+                best = 0
+                for j in range(1, N):
+                    if times[i, j] < times[i, best]:
+                        best = j
+                active[i] = best
+                reference[i] = times[i, best]
+        elif enabled:
+            for i in range(runs):
+                if not running[i]:
+                    continue
+                a = active[i]
+                U_i = times[i, a]
+                m = min(U_i, reference[i])
+                # argmin over the others, the active one counted as +inf (ties: lowest index)
+                best = 0
+                U_j = math.inf if a == 0 else times[i, 0]
+                for j in range(1, N):
+                    other = math.inf if j == a else times[i, j]
+                    if other < U_j:
+                        best, U_j = j, other
+                if m > 0 and U_j <= factor * m and reference[i] > threshold:
+                    events[n_events, 0] = i
+                    events[n_events, 1] = a
+                    events[n_events, 2] = best
+                    event_U[n_events, 0] = t
+                    event_U[n_events, 1] = U_i
+                    event_U[n_events, 2] = reference[i]
+                    event_U[n_events, 3] = U_j
+                    n_events += 1
+                    active[i] = best
+                    reference[i] = U_j
+        if recording:
+            record[n_record, 0] = t
+            record[n_record, 1] = px[rec]
+            record[n_record, 2] = py[rec]
+            record[n_record, 3] = pth[rec]
+            record[n_record, 4] = active[rec]
+            for j in range(N):
+                record[n_record, 5 + 2 * j] = gx[rec, j]
+                record[n_record, 6 + 2 * j] = gy[rec, j]
+                record_U[n_record, j] = times[rec, j]
+            n_record += 1
+        left = False
+        for i in range(runs):
+            if running[i]:
+                left = True
+                break
+        if not left or k == steps:
+            return k + 1, DONE, n_events, n_record
+        for i in range(runs):
+            for j in range(N):
+                noise[i, j] = rng.standard_normal()
+        for i in range(runs):
+            if running[i]:
+                _move(px, py, pth, gx, gy, gth, i, turns[i, active[i]], noise, v_a, v_g,
+                      sigma_sqrt_dt, dt)
+    return k_stop, RUNNING, n_events, n_record

@@ -22,7 +22,7 @@ from occtoolbox.segment import SegmentController
 from occtoolbox.sets import BOUNDARY_TOLERANCE
 from occtoolbox.supervisor import SwitchingSupervisor, SwitchLog
 
-from .kernels import advance, observe
+from .kernels import BAD_TIMES, DONE, advance, observe, run_steps
 from .scenario import MAX_WORK, Scenario, SimulationOptions
 
 REQUIRED_PARAMETERS = ("v_A", "v_G", "sigma")
@@ -265,23 +265,118 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     require_memory(f"a Monte Carlo of {runs:,} runs x {n_vehicles} vehicles",
                    8.0 * runs * (8 * n_vehicles + 12), "use fewer runs and combine several seeds")
     rng = np.random.default_rng(options.seed)
-    px = np.full(runs, scenario.pursuer.x)
-    py = np.full(runs, scenario.pursuer.y)
-    pth = np.full(runs, scenario.pursuer.heading)
-    gx = np.tile([v.x for v in scenario.vehicles], (runs, 1)).astype(float)
-    gy = np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float)
-    gth = np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float)
-
-    capture = np.full(runs, np.nan)
-    captured_by = np.full(runs, -1)
-    running = np.ones(runs, dtype=bool)
-    record = None
     rec = options.record_run
     if rec is not None and not 0 <= rec < runs:
         raise ArgumentError(f"record_run must be in [0, {runs}), got {rec}")
-    if rec is not None:
-        record = {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
+    state = _State(
+        px=np.full(runs, scenario.pursuer.x), py=np.full(runs, scenario.pursuer.y),
+        pth=np.full(runs, scenario.pursuer.heading),
+        gx=np.tile([v.x for v in scenario.vehicles], (runs, 1)).astype(float),
+        gy=np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float),
+        gth=np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float),
+        capture=np.full(runs, np.nan), captured_by=np.full(runs, -1),
+        running=np.ones(runs, dtype=bool))
     bar = Progress("simulate", progress, quantity="runs left")
+    # the library's own supervisor runs compiled; any other object is driven step by step
+    drive = _run_compiled if type(supervisor) is SwitchingSupervisor else _run_python
+    record = drive(state, fleet, supervisor, options, rng, rec, bar)
+    switches = supervisor.log.counts(runs)
+    capture, captured_by = state.capture, state.captured_by
+    return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record)
+
+
+@dataclass
+class _State:
+    """Positions and headings of every run, and which runs are still running."""
+
+    px: np.ndarray
+    py: np.ndarray
+    pth: np.ndarray
+    gx: np.ndarray
+    gy: np.ndarray
+    gth: np.ndarray
+    capture: np.ndarray
+    captured_by: np.ndarray
+    running: np.ndarray
+
+    @property
+    def poses(self) -> tuple:
+        return self.px, self.py, self.pth, self.gx, self.gy, self.gth
+
+
+_BAD_TIMES = "expected times U must be >= 0 (and not NaN)"
+#: Steps per compiled call: the progress bar and Ctrl-C are served between calls.
+_CHUNK = 256
+#: Rows of the switch buffer per run: a chunk rarely holds more switches than this.
+_EVENT_ROWS = 4
+
+
+def _run_compiled(state: _State, fleet: Fleet, supervisor: SwitchingSupervisor,
+                  options: SimulationOptions, rng, rec: int | None, bar: Progress) -> dict | None:
+    """The whole loop in :func:`~occtoolbox.intercept.kernels.run_steps`, a chunk of steps a call.
+
+    Gives the numbers of :func:`_run_python` bit for bit (same noise, same order of operations),
+    leaves ``supervisor`` as that loop would, and is several times faster: no Python per step.
+    """
+    runs, n_vehicles = state.gx.shape
+    steps, dt = options.steps, options.dt
+    active = np.zeros(runs, dtype=np.int64)
+    reference = np.zeros(runs)
+    times = np.zeros((runs, n_vehicles))
+    turns = np.zeros((runs, n_vehicles))
+    noise = np.empty((runs, n_vehicles))
+    capacity = _EVENT_ROWS * runs  # a call returns early rather than overflow it
+    events = np.empty((capacity, 3), dtype=np.int64)
+    event_U = np.empty((capacity, 4))
+    record_rows = np.empty((_CHUNK, 5 + 2 * n_vehicles))
+    record_U = np.empty((_CHUNK, n_vehicles))
+    threshold = -math.inf if supervisor.threshold is None else supervisor.threshold
+    kept, kept_U = [], []
+    k = 0
+    started = False
+    while True:
+        # step 0 alone: the log starts from the supervisor's first choice
+        stop = 1 if k == 0 else min(k + _CHUNK, steps + 1)
+        k, status, n_events, n_record = run_steps(
+            k, stop, steps, dt, *state.poses, *fleet.tables, options.lookup == "linear",
+            fleet.v_a, fleet.v_g, fleet.sigma * math.sqrt(dt), rng, supervisor.p, threshold,
+            supervisor.enabled, state.running, state.capture, state.captured_by, active, reference,
+            times, turns, noise, events, event_U, -1 if rec is None else rec, record_rows, record_U)
+        if status == BAD_TIMES:
+            raise ArgumentError(_BAD_TIMES)
+        if not started:
+            started = True
+            supervisor.n_controllers = n_vehicles
+            supervisor.active, supervisor.reference = active, reference
+            supervisor.log = SwitchLog(supervisor.p, active.copy(), reference.copy())
+        if n_events:
+            e, eU = events[:n_events], event_U[:n_events]
+            supervisor.log.extend(eU[:, 0], e[:, 0], e[:, 1], e[:, 2], eU[:, 1], eU[:, 2], eU[:, 3])
+        if n_record:
+            kept.append(record_rows[:n_record].copy())
+            kept_U.append(record_U[:n_record].copy())
+        left = float(state.running.sum())
+        if status == DONE:
+            bar.close(k - 1, left)
+            break
+        bar.update(k - 1, left)
+    if rec is None:
+        return None
+    rows = np.concatenate(kept)
+    return {"t": rows[:, 0], "pursuer": rows[:, 1:4], "vehicles": rows[:, 5:].reshape(-1, n_vehicles, 2),
+            "active": rows[:, 4].astype(np.int64), "U": np.concatenate(kept_U),
+            "switches": supervisor.log.events(rec)}
+
+
+def _run_python(state: _State, fleet: Fleet, supervisor, options: SimulationOptions, rng,
+                rec: int | None, bar: Progress) -> dict | None:
+    """The loop in Python, one compiled observation and move a step: any supervisor object with
+    ``start``, ``update``, ``active`` and ``log`` (the reference form of :func:`_run_compiled`)."""
+    runs, n_vehicles = state.gx.shape
+    steps, dt = options.steps, options.dt
+    px, py, pth, gx, gy, gth = state.poses
+    running, capture, captured_by = state.running, state.capture, state.captured_by
+    record = None if rec is None else {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
     rows = np.arange(runs)
     times_all = np.zeros((runs, n_vehicles))
     ctrl_all = np.zeros((runs, n_vehicles))
@@ -312,8 +407,8 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
                 fleet.v_g, fleet.sigma * math.sqrt(dt), dt)
         bar.update(k, float(running.sum()))
     bar.close(k, float(running.sum()))
-    if record is not None:
-        record = {key: np.asarray(val) for key, val in record.items()}
-        record["switches"] = supervisor.log.events(rec)
-    switches = supervisor.log.counts(runs)
-    return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record)
+    if record is None:
+        return None
+    record = {key: np.asarray(val) for key, val in record.items()}
+    record["switches"] = supervisor.log.events(rec)
+    return record

@@ -326,12 +326,25 @@ def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: in
              draws: tuple[int, int] | None = None) -> list[dict]:
     """Rows of one cell (or of its draws ``[lo, hi)``): per draw and mode, the mean capture time,
     its CI, switches and misses."""
-    from .simulate import simulate
-
     fault = os.environ.get(FAULT_ONCE_ENV)
     if fault and not os.path.exists(fault):
         Path(fault).write_text(str(os.getpid()))
         os._exit(137)  # a worker dying mid-task, as kill -9 would leave it
+    return _cell_rows(spec, index, cell, controller, threads, draws)
+
+
+def _timed_cell(*args) -> tuple[list[dict], float]:
+    """:func:`run_cell` and its seconds inside the worker: the driver sums them into the study's
+    ``compute`` stage, so that Dask's own cost is ``tasks`` against ``compute`` in the same run."""
+    start = time.perf_counter()
+    rows = run_cell(*args)
+    return rows, time.perf_counter() - start
+
+
+def _cell_rows(spec: StudySpec, index: int, cell: Mapping, controller, threads: int,
+               draws: tuple[int, int] | None) -> list[dict]:
+    from .simulate import simulate
+
     if threads:
         import numba
 
@@ -499,24 +512,32 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
         hashes, problems = _segments(spec, {i: cells[i] for i in {piece[0] for piece in todo}})
         controllers = _controllers(spec, problems, out, client)
         stages["segments"] = time.perf_counter() - start - stages["cluster"]
+        if todo:
+            _warm_up(client, spec, cells[todo[0][0]], controllers[hashes[todo[0][0]]], threads)
+        stages["warm_up"] = (time.perf_counter() - start - stages["cluster"]
+                             - stages["segments"])
         futures = {}
         digest = spec.digest()
         for piece in todo:
             i, lo, hi = piece
-            future = client.submit(run_cell, spec, i, cells[i], controllers[hashes[i]], threads,
+            future = client.submit(_timed_cell, spec, i, cells[i], controllers[hashes[i]], threads,
                                    (lo, hi), key=f"cell-{i}-{lo}-{digest}", pure=False)
             futures[future] = piece
         bar = Progress(f"study {spec.name}", progress, quantity="tasks done")
         finished = len(every) - len(todo)
+        compute = 0.0
         for future in as_completed(futures):
-            _write_rows(_piece_file(out, futures[future]), future.result())
+            rows, seconds = future.result()
+            _write_rows(_piece_file(out, futures[future]), rows)
+            compute += seconds
             finished += 1
             elapsed = time.perf_counter() - start
             rate = (finished - len(every) + len(todo)) / max(elapsed, 1e-9)
             eta = (len(every) - finished) / rate if rate > 0 else math.inf
             bar.update(finished, float(finished), f"of {len(every)}, ETA {eta:.0f} s")
         bar.close(finished, float(finished), f"of {len(every)}")
-        stages["tasks"] = time.perf_counter() - start - stages["cluster"] - stages["segments"]
+        stages["tasks"] = time.perf_counter() - start - sum(stages.values())
+        stages["compute"] = compute  # summed over workers, inside the tasks
     finally:
         if own:
             if client is not None:
@@ -524,6 +545,18 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
             if cluster is not None:
                 cluster.close()
     return _finish(spec, out, time.perf_counter() - start, stages)
+
+
+def _warm_up(client, spec: StudySpec, cell: Mapping, controller, threads: int) -> None:
+    """A tiny cell on every worker first (8 runs, one draw): each loads the compiled kernels from
+    numba's cache and receives the segment controller once, at start-up rather than in its first
+    task. The time is the study's ``warm_up`` stage."""
+    tiny = spec.with_sizes(runs=8, draws=1)
+    futures = [client.submit(_cell_rows, tiny, 0, cell, controller, threads, (0, 1),
+                             workers=[worker], allow_other_workers=True, pure=False,
+                             key=f"warm-up-{worker}")
+               for worker in client.scheduler_info()["workers"]]
+    client.gather(futures)
 
 
 def _segments(spec: StudySpec, cells: Mapping[int, dict]) -> tuple[dict[int, str], dict]:
