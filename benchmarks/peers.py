@@ -152,11 +152,142 @@ def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
     return out
 
 
+def deterministic_problem(n_r: int, step: float):
+    """The paper segment with a stationary vehicle (v_G = 0, sigma = 0): its minimum time T* is a
+    Dubins shortest path, which OMPL computes exactly (occtoolbox.validation)."""
+    data = read_toml(shipped("multi_vehicle_intercept.toml"))
+    data["axis"][0]["n"] = n_r
+    for axis in data["axis"][1:]:
+        axis["step"] = step
+    data["target"]["phi"] = [-max(10, step), max(10, step)]
+    data["target"]["alpha"] = [-max(20, 2 * step), max(20, 2 * step)]
+    data["parameters"].update({"v_G": 0.0, "sigma": 0.0})
+    return problem_from_dict(data, f"paper-deterministic-{n_r}-{step}")
+
+
+def _reference_times(problem, count: int) -> tuple[list, np.ndarray]:
+    """Seeded random starts whose OMPL shortest path stays clear of the avoid set, and their T*."""
+    from occtoolbox.validation import dubins_intercept_states, ompl_intercept_time
+
+    target = [(lo, hi) for _, lo, hi in problem.target.bounds]
+    v_a, u_max = float(problem.sde.params["v_A"]), float(problem.controls.upper[0])
+    states, times = [], []
+    for x0 in dubins_intercept_states(4 * count):
+        T, clear = ompl_intercept_time(x0, v_a, u_max, target, problem.avoid[0].value)
+        if clear >= problem.avoid[0].value:
+            states.append(x0)
+            times.append(T)
+        if len(states) == count:
+            break
+    return states, np.array(times)
+
+
+def min_time_peers(n_r: int, step: float, count: int, horizon: float) -> dict:
+    """Minimum time of the deterministic intercept: occtoolbox's sigma = 0 chain (mca-pi) against
+    hj_reachability's level-set solve (WENO5, TVD-RK3), both on the same grid, each against OMPL's
+    exact T* at the same random starts."""
+    out = {}
+    if importlib.util.find_spec("ompl") is None:
+        return {"skipped": "pip install ompl (the reference T*)"}
+    problem = deterministic_problem(n_r, step)
+    states, T_ref = _reference_times(problem, count)
+    x0 = np.array(states).T
+
+    def errors(T):
+        rel = (np.asarray(T) - T_ref) / T_ref
+        return {"max_error": float(np.abs(rel).max()), "mean_error": float(rel.mean())}
+
+    from occtoolbox import solve_segment
+
+    t0 = time.perf_counter()
+    controller, _, _ = solve_segment(problem, options=SolveOptions(tol=problem.settings.tol))
+    seconds = time.perf_counter() - t0
+    out["occtoolbox sigma=0 chain (mca-pi, HJB + Kolmogorov)"] = {
+        "seconds": round(seconds, 3), **errors(controller.expected_time(x0, lookup="linear"))}
+    if importlib.util.find_spec("hj_reachability") is None:
+        out["hj_reachability"] = "skipped: pip install hj-reachability (JAX, CPU)"
+    else:
+        row = _hj_reachability(problem, x0, horizon)
+        out["hj_reachability (WENO5, TVD-RK3)"] = row | errors(row.pop("T"))
+    return {"states": len(states), "T_ref_range": [float(T_ref.min()), float(T_ref.max())],
+            "grid": list(problem.grid.shape), "solvers": out}
+
+
+def _hj_reachability(problem, x0: np.ndarray, horizon: float) -> dict:
+    """T(x0) as the first time x0 enters the backward reachable tube of the target box: the tube is
+    solved on the problem's grid at 1-unit time slices and its zero crossing interpolated."""
+    import hj_reachability as hj
+    import jax.numpy as jnp
+
+    v_a = float(problem.sde.params["v_A"])
+    u_max = float(problem.controls.upper[0])
+
+    class Intercept(hj.ControlAndDisturbanceAffineDynamics):
+        """Relative Dubins dynamics of the intercept with v_G = 0: r' = -v_A cos phi,
+        phi' = v_A sin phi / r - u, alpha' = -u."""
+
+        def __init__(self):
+            super().__init__("min", "max", hj.sets.Box(jnp.array([-u_max]), jnp.array([u_max])),
+                             hj.sets.Box(jnp.zeros(1), jnp.zeros(1)))
+
+        def open_loop_dynamics(self, state, time):
+            r, phi, _ = state
+            return jnp.array([-v_a * jnp.cos(phi), v_a * jnp.sin(phi) / r, 0.0])
+
+        def control_directions(self, state, time):
+            return jnp.array([[0.0], [-1.0], [-1.0]])
+
+        def disturbance_directions(self, state, time):
+            return jnp.zeros((3, 1))
+
+    axes = problem.grid.axes
+    lo = np.array([a.lo for a in axes])
+    hi = np.array([a.hi if not a.periodic else a.lo + a.n * a.step for a in axes])
+    grid = hj.Grid.from_lattice_parameters_and_boundary_conditions(
+        hj.sets.Box(jnp.array(lo), jnp.array(hi)), tuple(a.n for a in axes), periodic_dims=(1, 2))
+    # a signed box function of the target: negative inside, zero on its faces
+    states = np.asarray(grid.states)
+    box = [(problem.grid.index(name), a, b) for name, a, b in problem.target.bounds]
+    parts = []
+    for d, a, b in box:
+        centre, half = (a + b) / 2, (b - a) / 2
+        offset = states[..., d] - centre
+        if axes[d].periodic:
+            offset = (offset + np.pi) % (2 * np.pi) - np.pi
+        parts.append((np.abs(offset) - half) / half)
+    initial = jnp.array(np.max(parts, axis=0))
+    settings = hj.SolverSettings.with_accuracy(
+        "very_high", hamiltonian_postprocessor=hj.solver.backwards_reachable_tube)
+    times = np.linspace(0.0, -horizon, int(horizon) + 1)
+    t0 = time.perf_counter()
+    values = np.asarray(hj.solve(settings, Intercept(), grid, jnp.array(times), initial,
+                                 progress_bar=False))
+    seconds = time.perf_counter() - t0
+    # the two grids have the same nodes in the same (C) order, so occtoolbox's interpolation reads
+    # each time slice: at[k, i] is the tube's value at start i after |times[k]|
+    at = np.stack([problem.grid.interpolate(v.ravel(), x0) for v in values])
+    inside = at <= 0.0
+    k = np.argmax(inside, axis=0)
+    T = []
+    for i in range(x0.shape[1]):
+        if not inside[:, i].any():
+            T.append(np.inf)
+        elif k[i] == 0:
+            T.append(0.0)
+        else:  # the zero crossing between slices k - 1 and k, linearly
+            a, b = at[k[i] - 1, i], at[k[i], i]
+            T.append(float(-times[k[i] - 1] + (times[k[i] - 1] - times[k[i]]) * a / (a - b)))
+    return {"seconds": round(seconds, 3), "T": T, "time_slices": len(times),
+            "note": "first call, JAX compilation included"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n-r", type=int, default=50)
     parser.add_argument("--step", type=float, default=10)
     parser.add_argument("--sweeps", type=int, default=20)
+    parser.add_argument("--starts", type=int, default=10, help="random starts for the T* check")
+    parser.add_argument("--horizon", type=float, default=400.0, help="hj_reachability's horizon")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     problem = paper_problem(args.n_r, args.step)
@@ -164,13 +295,26 @@ def main() -> None:
     hjb = get_solver("mca-pi").solve(problem, chain, options=SolveOptions(tol=problem.settings.tol))
     report = {"machine": machine(), "states": problem.grid.size,
               "kolmogorov": kolmogorov_peers(problem, chain, hjb.policy),
-              "value_iteration": vi_peers(problem, chain, args.sweeps, 0.999)}
+              "value_iteration": vi_peers(problem, chain, args.sweeps, 0.999),
+              "min_time": min_time_peers(args.n_r, args.step, args.starts, args.horizon)}
     if args.json:
         print(json.dumps(report))
         return
     print(f"machine  {report['machine']}; {report['states']:,} states")
     show(report["kolmogorov"], "occtoolbox GMRES + multigrid", "seconds", "s")
     show(report["value_iteration"], "occtoolbox Gauss-Seidel VI", "seconds_per_sweep", "s per sweep")
+    m = report["min_time"]
+    if "skipped" in m:
+        print(f"  minimum time: skipped, {m['skipped']}")
+        return
+    print(f"  minimum time, v_G = sigma = 0, {m['states']} random starts (T* {m['T_ref_range'][0]:.0f}"
+          f"-{m['T_ref_range'][1]:.0f}, OMPL):")
+    for name, row in m["solvers"].items():
+        if isinstance(row, str):
+            print(f"  {name:44s} {row}")
+        else:
+            print(f"  {name:44s} {row['seconds']:9.3f} s  max error {row['max_error']:.1%}, mean "
+                  f"{row['mean_error']:+.1%}")
 
 
 def show(rows: dict, ours: str, key: str, unit: str) -> None:

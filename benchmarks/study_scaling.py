@@ -5,7 +5,8 @@ and the 1000-draw paper-conditioned ensemble at 1000 runs per draw and mode.
 
 Prints seconds, speed-up and overhead; the reference for the overhead is the same 40 cells run in
 this process without Dask. The overhead is that of the tasks; starting the cluster, solving the
-segment and warming each worker up (loading the compiled kernels) are fixed costs, reported apart. The segment controller comes from the user cache (solved on the first run).
+segment and warming each worker up (loading the compiled kernels) are fixed costs, reported apart.
+The segment controller comes from the user cache (solved on the first run).
 """
 
 from __future__ import annotations

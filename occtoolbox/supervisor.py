@@ -19,6 +19,9 @@ from .errors import ArgumentError, DimensionError
 __all__ = ["SwitchLog", "SwitchingSupervisor", "conservative_switch_bound", "switch_bound"]
 
 
+#: What a supervisor says of a NaN or negative expected time (the compiled simulator says the same).
+BAD_TIMES_MESSAGE = "expected times U must be >= 0 (and not NaN)"
+
 #: Old names of SwitchLog's expected-time fields, kept as deprecated read-only aliases.
 _OLD_LOG_NAMES = {"initial_u": "U_initial", "u_from": "U_from", "u_reference": "U_reference",
                   "u_to": "U_to"}
@@ -137,7 +140,7 @@ class SwitchingSupervisor:
         if shape is not None and times.shape != shape:
             raise DimensionError(f"U has shape {times.shape}, expected {shape} as at start()")
         if np.isnan(times).any() or (times < 0).any():
-            raise ArgumentError("expected times U must be >= 0 (and not NaN)")
+            raise ArgumentError(BAD_TIMES_MESSAGE)
         return times
 
     @renamed_keywords(u0="times")

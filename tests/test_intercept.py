@@ -9,8 +9,15 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from occtoolbox import (ArgumentError, Pose, ProblemFileError, SimulationOptions,
-                        SwitchingSupervisor, load_scenario, simulate)
+from occtoolbox import (
+    ArgumentError,
+    Pose,
+    ProblemFileError,
+    SimulationOptions,
+    SwitchingSupervisor,
+    load_scenario,
+    simulate,
+)
 from occtoolbox.intercept import Scenario, relative_state
 
 

@@ -96,7 +96,7 @@ def advance(px, py, pth, gx, gy, gth, turn, noise, running, v_a, v_g, sigma_sqrt
             _move(px, py, pth, gx, gy, gth, i, turn[i], noise, v_a, v_g, sigma_sqrt_dt, dt)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic,
               U, turn, target_lo, target_hi, span, tol, linear, v_a, v_g, sigma_sqrt_dt, rng,
               p, threshold, enabled, running, capture, captured_by, active, reference, times,

@@ -20,7 +20,7 @@ from occtoolbox.problem import SegmentProblem
 from occtoolbox.progress import Progress
 from occtoolbox.segment import SegmentController
 from occtoolbox.sets import BOUNDARY_TOLERANCE
-from occtoolbox.supervisor import SwitchingSupervisor, SwitchLog
+from occtoolbox.supervisor import BAD_TIMES_MESSAGE, SwitchingSupervisor, SwitchLog
 
 from .kernels import BAD_TIMES, DONE, advance, observe, run_steps
 from .scenario import MAX_WORK, Scenario, SimulationOptions
@@ -253,8 +253,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     fleet = Fleet.from_controllers(controllers)
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
-    runs, dt = options.runs, options.dt
-    steps = options.steps
+    runs, steps = options.runs, options.steps
     work = float(runs) * n_vehicles * (steps + 1)
     if work > MAX_WORK:
         raise ResourceError(
@@ -304,7 +303,6 @@ class _State:
         return self.px, self.py, self.pth, self.gx, self.gy, self.gth
 
 
-_BAD_TIMES = "expected times U must be >= 0 (and not NaN)"
 #: Steps per compiled call: the progress bar and Ctrl-C are served between calls.
 _CHUNK = 256
 #: Rows of the switch buffer per run: a chunk rarely holds more switches than this.
@@ -343,7 +341,7 @@ def _run_compiled(state: _State, fleet: Fleet, supervisor: SwitchingSupervisor,
             supervisor.enabled, state.running, state.capture, state.captured_by, active, reference,
             times, turns, noise, events, event_U, -1 if rec is None else rec, record_rows, record_U)
         if status == BAD_TIMES:
-            raise ArgumentError(_BAD_TIMES)
+            raise ArgumentError(BAD_TIMES_MESSAGE)
         if not started:
             started = True
             supervisor.n_controllers = n_vehicles

@@ -488,6 +488,7 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
         Start again in a non-empty ``out``.
     """
     _need_study_extra()
+    import dask
     from distributed import Client, LocalCluster, as_completed
 
     out = Path(out)
@@ -500,8 +501,11 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
     try:
         if own:
             n = workers or os.cpu_count() or 1
-            cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
-                                   dashboard_address=None)
+            # no dashboard, so the workers' statistical profiler serves nobody; it samples the
+            # compute thread every 10 ms and cost 5-17% of the cells' time on 2 cores
+            with dask.config.set({"distributed.worker.profile.enabled": False}):
+                cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True,
+                                       dashboard_address=None)
             client = Client(cluster)
             threads = max(1, (os.cpu_count() or 1) // n)
         else:
