@@ -1,18 +1,22 @@
 """Peers side by side on the same problem: the Kolmogorov system of the paper segment's optimal policy
-solved by occtoolbox's GMRES + multigrid, scipy's SuperLU (spsolve) and pyamg-preconditioned GMRES,
-and the HJB by occtoolbox's Gauss-Seidel VI against pymdptoolbox's sparse value iteration.
+solved by occtoolbox's GMRES + multigrid, scipy's SuperLU (spsolve) and pyamg-preconditioned GMRES;
+the HJB by occtoolbox's Gauss-Seidel VI against pymdptoolbox's sparse value iteration; and the
+minimum time of the deterministic intercept (v_G = sigma = 0) by occtoolbox's sigma = 0 chain
+against hj_reachability's level sets, both against OMPL's exact Dubins T*.
 
-    python benchmarks/peers.py [--n-r 50] [--step 10] [--json]
+    python benchmarks/peers.py [--n-r 50] [--step 10] [--parts kolmogorov vi min-time]
+                               [--starts 10] [--horizon 400] [--json]
 
-The default grid is 50 x 36 x 36 (64,800 states): on the paper grid (--n-r 100 --step 5) the run
-did not finish within 15 minutes (pyamg's tolerance loop and pymdptoolbox's setup; not split further).
+The default grid is 50 x 36 x 36 (64,800 states). On the paper grid (--n-r 100 --step 5) the
+Kolmogorov and VI parts did not finish within 15 minutes (pyamg's tolerance loop and
+pymdptoolbox's setup; not split further); --parts min-time runs there.
 
-Each peer is optional and skipped with a message when it is not installed. Errors are max-norm,
-relative to max U, against a reference solve of the same chain to a scaled residual of 1e-12.
-pymdptoolbox needs a discount factor < 1 per step (0.999 here); it is compared with occtoolbox's
-Gauss-Seidel sweep on the same chain by the cost of one sweep, not by convergence (hj_reachability,
-the third peer the
-issue names, needs JAX and is not run here).
+Each peer is optional (pip install 'occtoolbox[bench]') and skipped with a message when it is not
+installed. Kolmogorov errors are max-norm, relative to max U, against a reference solve of the same
+chain to a scaled residual of 1e-12. pymdptoolbox needs a discount factor < 1 per step (0.999 here);
+it is compared with occtoolbox's Gauss-Seidel sweep on the same chain by the cost of one sweep, not
+by convergence. Minimum-time errors are relative to T* at seeded random starts whose shortest path
+clears the avoid set.
 """
 
 from __future__ import annotations
@@ -152,17 +156,19 @@ def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
     return out
 
 
-def deterministic_problem(n_r: int, step: float):
+def deterministic_problem(n_r: int, step: float, scheme: str = "upwind"):
     """The paper segment with a stationary vehicle (v_G = 0, sigma = 0): its minimum time T* is a
-    Dubins shortest path, which OMPL computes exactly (occtoolbox.validation)."""
-    data = read_toml(shipped("multi_vehicle_intercept.toml"))
+    Dubins shortest path, which OMPL computes exactly (occtoolbox.validation). ``scheme`` is the
+    chain: the paper's upwind one, or the semi-Lagrangian one of the accurate file."""
+    data = read_toml(shipped("multi_vehicle_intercept.toml" if scheme == "upwind" else
+                             "multi_vehicle_intercept_accurate.toml"))
     data["axis"][0]["n"] = n_r
     for axis in data["axis"][1:]:
         axis["step"] = step
     data["target"]["phi"] = [-max(10, step), max(10, step)]
     data["target"]["alpha"] = [-max(20, 2 * step), max(20, 2 * step)]
     data["parameters"].update({"v_G": 0.0, "sigma": 0.0})
-    return problem_from_dict(data, f"paper-deterministic-{n_r}-{step}")
+    return problem_from_dict(data, f"paper-deterministic-{scheme}-{n_r}-{step}")
 
 
 def _reference_times(problem, count: int) -> tuple[list, np.ndarray]:
@@ -183,7 +189,7 @@ def _reference_times(problem, count: int) -> tuple[list, np.ndarray]:
 
 
 def min_time_peers(n_r: int, step: float, count: int, horizon: float) -> dict:
-    """Minimum time of the deterministic intercept: occtoolbox's sigma = 0 chain (mca-pi) against
+    """Minimum time of the deterministic intercept: occtoolbox's sigma = 0 chain (mca-vi) against
     hj_reachability's level-set solve (WENO5, TVD-RK3), both on the same grid, each against OMPL's
     exact T* at the same random starts."""
     out = {}
@@ -195,20 +201,27 @@ def min_time_peers(n_r: int, step: float, count: int, horizon: float) -> dict:
 
     def errors(T):
         rel = (np.asarray(T) - T_ref) / T_ref
-        return {"max_error": float(np.abs(rel).max()), "mean_error": float(rel.mean())}
+        return {"max_error": float(np.abs(rel).max()), "mean_error": float(rel.mean()),
+                "median_abs_error": float(np.median(np.abs(rel))),
+                "T": [round(float(t), 2) for t in T]}
 
-    from occtoolbox import solve_segment
-
-    t0 = time.perf_counter()
-    controller, _, _ = solve_segment(problem, options=SolveOptions(tol=problem.settings.tol))
-    seconds = time.perf_counter() - t0
-    out["occtoolbox sigma=0 chain (mca-pi, HJB + Kolmogorov)"] = {
-        "seconds": round(seconds, 3), **errors(controller.expected_time(x0, lookup="linear"))}
+    # value iteration: with no noise and a still vehicle some greedy policies never reach the
+    # target, which leaves policy iteration's evaluation singular (it says so and names mca-vi)
+    for scheme in ("upwind", "semi-lagrangian"):
+        chain_problem = deterministic_problem(n_r, step, scheme)
+        t0 = time.perf_counter()
+        hjb = get_solver("mca-vi").solve(chain_problem, options=SolveOptions(tol=1e-4))
+        seconds = time.perf_counter() - t0
+        out[f"occtoolbox sigma=0 {scheme} chain (mca-vi, tol 1e-4)"] = {
+            "seconds": round(seconds, 3), "iterations": hjb.iterations,
+            **errors(chain_problem.grid.interpolate(hjb.value, x0))}
     if importlib.util.find_spec("hj_reachability") is None:
         out["hj_reachability"] = "skipped: pip install hj-reachability (JAX, CPU)"
     else:
         row = _hj_reachability(problem, x0, horizon)
         out["hj_reachability (WENO5, TVD-RK3)"] = row | errors(row.pop("T"))
+    out["reference T* (OMPL)"] = {"T": [round(float(t), 2) for t in T_ref],
+                                  "states": [[round(v, 3) for v in x] for x in states]}
     return {"states": len(states), "T_ref_range": [float(T_ref.min()), float(T_ref.max())],
             "grid": list(problem.grid.shape), "solvers": out}
 
@@ -234,10 +247,10 @@ def _hj_reachability(problem, x0: np.ndarray, horizon: float) -> dict:
             r, phi, _ = state
             return jnp.array([-v_a * jnp.cos(phi), v_a * jnp.sin(phi) / r, 0.0])
 
-        def control_directions(self, state, time):
+        def control_jacobian(self, state, time):
             return jnp.array([[0.0], [-1.0], [-1.0]])
 
-        def disturbance_directions(self, state, time):
+        def disturbance_jacobian(self, state, time):
             return jnp.zeros((3, 1))
 
     axes = problem.grid.axes
@@ -281,28 +294,43 @@ def _hj_reachability(problem, x0: np.ndarray, horizon: float) -> dict:
             "note": "first call, JAX compilation included"}
 
 
+PARTS = ("kolmogorov", "vi", "min-time")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n-r", type=int, default=50)
     parser.add_argument("--step", type=float, default=10)
     parser.add_argument("--sweeps", type=int, default=20)
+    parser.add_argument("--parts", nargs="+", default=list(PARTS), choices=PARTS,
+                        help="which comparisons to run (default: all)")
     parser.add_argument("--starts", type=int, default=10, help="random starts for the T* check")
     parser.add_argument("--horizon", type=float, default=400.0, help="hj_reachability's horizon")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     problem = paper_problem(args.n_r, args.step)
-    chain = build_chain(problem)
-    hjb = get_solver("mca-pi").solve(problem, chain, options=SolveOptions(tol=problem.settings.tol))
-    report = {"machine": machine(), "states": problem.grid.size,
-              "kolmogorov": kolmogorov_peers(problem, chain, hjb.policy),
-              "value_iteration": vi_peers(problem, chain, args.sweeps, 0.999),
-              "min_time": min_time_peers(args.n_r, args.step, args.starts, args.horizon)}
+    report = {"machine": machine(), "states": problem.grid.size}
+    if {"kolmogorov", "vi"} & set(args.parts):
+        chain = build_chain(problem)
+        hjb = get_solver("mca-pi").solve(problem, chain,
+                                         options=SolveOptions(tol=problem.settings.tol))
+    if "kolmogorov" in args.parts:
+        report["kolmogorov"] = kolmogorov_peers(problem, chain, hjb.policy)
+    if "vi" in args.parts:
+        report["value_iteration"] = vi_peers(problem, chain, args.sweeps, 0.999)
+    if "min-time" in args.parts:
+        report["min_time"] = min_time_peers(args.n_r, args.step, args.starts, args.horizon)
     if args.json:
         print(json.dumps(report))
         return
     print(f"machine  {report['machine']}; {report['states']:,} states")
-    show(report["kolmogorov"], "occtoolbox GMRES + multigrid", "seconds", "s")
-    show(report["value_iteration"], "occtoolbox Gauss-Seidel VI", "seconds_per_sweep", "s per sweep")
+    if "kolmogorov" in report:
+        show(report["kolmogorov"], "occtoolbox GMRES + multigrid", "seconds", "s")
+    if "value_iteration" in report:
+        show(report["value_iteration"], "occtoolbox Gauss-Seidel VI", "seconds_per_sweep",
+             "s per sweep")
+    if "min_time" not in report:
+        return
     m = report["min_time"]
     if "skipped" in m:
         print(f"  minimum time: skipped, {m['skipped']}")
@@ -312,9 +340,12 @@ def main() -> None:
     for name, row in m["solvers"].items():
         if isinstance(row, str):
             print(f"  {name:44s} {row}")
+        elif "seconds" not in row:
+            print(f"  {name:44s} T* = {row['T']}")
         else:
-            print(f"  {name:44s} {row['seconds']:9.3f} s  max error {row['max_error']:.1%}, mean "
-                  f"{row['mean_error']:+.1%}")
+            print(f"  {name:44s} {row['seconds']:9.3f} s  |error| median "
+                  f"{row['median_abs_error']:.1%}, max {row['max_error']:.1%}; mean "
+                  f"{row['mean_error']:+.1%}; T = {row['T']}")
 
 
 def show(rows: dict, ours: str, key: str, unit: str) -> None:
