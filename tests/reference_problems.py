@@ -45,6 +45,28 @@ def brownian_exit(n: int = 41, mu: float = 0.5, u_max: float = 0.5, sigma: float
     )
 
 
+def brownian_exit_nd(ndim: int, n: int, mu: float = 0.5, u_max: float = 0.5, sigma: float = 1.0,
+                     length: float = 2.0) -> SegmentProblem:
+    """:func:`brownian_exit` on ``x0`` with ``ndim - 1`` more axes, each a reflected Brownian motion
+    of the same sigma on [0, L] that the target (x0 = L) ignores: U depends on x0 alone, so the 1-D
+    closed form holds on every grid of any dimension."""
+    axes = tuple(Axis(f"x{d}", 0.0, length, n) for d in range(ndim))
+
+    def drift(x, u, p):
+        out = np.zeros_like(x)
+        out[0] = p["mu"] + u[0]
+        return out
+
+    def diffusion(x, u, p):
+        return np.full_like(x, p["sigma"])
+
+    return SegmentProblem(
+        Grid(axes), SDE(drift, diffusion, {"mu": mu, "sigma": sigma}),
+        ControlSet.from_bounds({"u": (-u_max, u_max, 3)}),
+        Box.of(x0=(length, length)), costs=Costs(1.0, 0.0), name=f"brownian-{ndim}d",
+    )
+
+
 def brownian_exact(x, mu=0.5, u_max=0.5, sigma=1.0, length=2.0):
     m = mu + u_max
     k = 2 * m / sigma**2
