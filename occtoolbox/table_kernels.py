@@ -41,28 +41,39 @@ def grid_lookup(values, X, i, lo, step, n, periodic, linear):
         return values[nearest_index(X, i, lo, step, n, periodic)]
     acc = 0.0
     for corner in range(2 ** ndim):
-        weight = 1.0
-        flat = 0
-        for d in range(ndim):
-            t = (X[d, i] - lo[d]) / step[d]
-            if periodic[d]:
-                t = t % n[d]
-                k = int(math.floor(t))
-            else:
-                t = min(max(t, 0.0), n[d] - 1.0)
-                k = min(int(math.floor(t)), n[d] - 2)
-            w = t - k
-            if (corner >> d) & 1:
-                k += 1
-                if periodic[d]:
-                    k = k % n[d]
-            else:
-                w = 1.0 - w
-            flat = flat * n[d] + k
-            weight *= w
+        flat, weight = corner_weight(X, i, lo, step, n, periodic, corner)
         if weight != 0.0:
             acc += weight * values[flat]
     return acc
+
+
+@njit(cache=True, error_model="numpy")
+def corner_weight(X, i, lo, step, n, periodic, corner):
+    """Flat index and multilinear weight of one of the ``2 ** ndim`` cell corners around ``X[:, i]``
+    (bit ``d`` of ``corner`` picks the upper node on axis ``d``).
+
+    Tables on one grid share them: a caller interpolating several tables computes them once.
+    """
+    weight = 1.0
+    flat = 0
+    for d in range(X.shape[0]):
+        t = (X[d, i] - lo[d]) / step[d]
+        if periodic[d]:
+            t = t % n[d]
+            k = int(math.floor(t))
+        else:
+            t = min(max(t, 0.0), n[d] - 1.0)
+            k = min(int(math.floor(t)), n[d] - 2)
+        w = t - k
+        if (corner >> d) & 1:
+            k += 1
+            if periodic[d]:
+                k = k % n[d]
+        else:
+            w = 1.0 - w
+        flat = flat * n[d] + k
+        weight *= w
+    return flat, weight
 
 
 @njit(cache=True, error_model="numpy")

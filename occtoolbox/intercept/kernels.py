@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from occtoolbox.table_kernels import grid_lookup, in_box, nearest_index
+from occtoolbox.table_kernels import corner_weight, grid_lookup, in_box, nearest_index
 
 TWO_PI = 2.0 * math.pi
 
@@ -138,13 +138,18 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, 
                 continue
             hit = -1
             for j in range(N):
-                a, b = start[j], start[j] + size[j]
+                a = start[j]
                 _relative(px, py, pth, gx, gy, gth, i, j, X)
                 if hit < 0 and in_box(X, i, target_lo[j], target_hi[j], periodic[j], span[j], tol[j]):
                     hit = j
-                if linear:
-                    u = grid_lookup(U[a:b], X, i, lo[j], step[j], n[j], periodic[j], True)
-                    w = grid_lookup(turn[a:b], X, i, lo[j], step[j], n[j], periodic[j], True)
+                if linear:  # both tables from one set of corner weights, summed as grid_lookup does
+                    u = 0.0
+                    w = 0.0
+                    for corner in range(2 ** X.shape[0]):
+                        flat, weight = corner_weight(X, i, lo[j], step[j], n[j], periodic[j], corner)
+                        if weight != 0.0:
+                            u += weight * U[a + flat]
+                            w += weight * turn[a + flat]
                 else:
                     flat = a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])
                     u = U[flat]
