@@ -43,16 +43,22 @@ from _machine import machine
 SPSOLVE_MAX_STATES = 120_000
 
 
-def paper_problem(n_r: int, step: float):
-    if n_r == 100 and step == 5:
-        return load_problem(shipped("multi_vehicle_intercept.toml"))
-    data = read_toml(shipped("multi_vehicle_intercept.toml"))
+def paper_data(n_r: int, step: float, file: str = "multi_vehicle_intercept.toml") -> dict:
+    """A shipped paper file's data on an ``n_r`` x ``360/step`` x ``360/step`` grid, the target box
+    widened to at least one angular cell each side."""
+    data = read_toml(shipped(file))
     data["axis"][0]["n"] = n_r
     for axis in data["axis"][1:]:
         axis["step"] = step
     data["target"]["phi"] = [-max(10, step), max(10, step)]
     data["target"]["alpha"] = [-max(20, 2 * step), max(20, 2 * step)]
-    return problem_from_dict(data, f"paper-{n_r}-{step}")
+    return data
+
+
+def paper_problem(n_r: int, step: float):
+    if n_r == 100 and step == 5:
+        return load_problem(shipped("multi_vehicle_intercept.toml"))
+    return problem_from_dict(paper_data(n_r, step), f"paper-{n_r}-{step}")
 
 
 def kolmogorov_peers(problem, chain, policy) -> dict:
@@ -160,13 +166,8 @@ def deterministic_problem(n_r: int, step: float, scheme: str = "upwind"):
     """The paper segment with a stationary vehicle (v_G = 0, sigma = 0): its minimum time T* is a
     Dubins shortest path, which OMPL computes exactly (occtoolbox.validation). ``scheme`` is the
     chain: the paper's upwind one, or the semi-Lagrangian one of the accurate file."""
-    data = read_toml(shipped("multi_vehicle_intercept.toml" if scheme == "upwind" else
-                             "multi_vehicle_intercept_accurate.toml"))
-    data["axis"][0]["n"] = n_r
-    for axis in data["axis"][1:]:
-        axis["step"] = step
-    data["target"]["phi"] = [-max(10, step), max(10, step)]
-    data["target"]["alpha"] = [-max(20, 2 * step), max(20, 2 * step)]
+    data = paper_data(n_r, step, "multi_vehicle_intercept.toml" if scheme == "upwind" else
+                      "multi_vehicle_intercept_accurate.toml")
     data["parameters"].update({"v_G": 0.0, "sigma": 0.0})
     return problem_from_dict(data, f"paper-deterministic-{scheme}-{n_r}-{step}")
 
