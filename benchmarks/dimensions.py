@@ -55,7 +55,10 @@ def main() -> None:
     args = parser.parse_args()
     rows = []
     for grid in args.grids:
-        d, n = (int(v) for v in grid.lower().split("x"))
+        try:
+            d, n = (int(v) for v in grid.lower().split("x"))
+        except ValueError:
+            parser.error(f"--grids: {grid!r} is not DxN, such as 4x24 (4 axes of 24 nodes)")
         out = subprocess.run([sys.executable, "-c", CHILD, str(d), str(n), str(args.controls)],
                              capture_output=True, text=True, check=True)
         rows.append({"ndim": d, "n": n, "controls": args.controls,

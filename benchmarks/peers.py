@@ -309,6 +309,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=float, default=400.0, help="hj_reachability's horizon")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
+    if args.starts < 1 or args.horizon <= 0:
+        parser.error("--starts must be at least 1 and --horizon positive")
     problem = paper_problem(args.n_r, args.step)
     report = {"machine": machine(), "states": problem.grid.size}
     if {"kolmogorov", "vi"} & set(args.parts):
