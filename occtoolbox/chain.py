@@ -100,7 +100,8 @@ class MarkovChain:
 
     @property
     def nbytes(self) -> int:
-        return sum(a.nbytes for a in (self.prob, self.neighbours, self.dt, self.cost_dt, self.status))
+        arrays = {id(a): a for a in (self.prob, self.neighbours, self.dt, self.cost_dt, self.status)}
+        return sum(a.nbytes for a in arrays.values())  # cost_dt may be dt itself (minimum time)
 
 
 def _describe_state(problem: SegmentProblem, s: int) -> str:
@@ -147,36 +148,58 @@ def neighbour_table(problem: SegmentProblem, kernels: bool | None = None) -> np.
     return table
 
 
-def evaluate_fields(problem: SegmentProblem) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """Drift, diffusion and running cost on the grid for every control, checked.
+class ControlFields:
+    """Drift, diffusion and running cost on the grid, one control at a time, each checked.
 
-    Raises
-    ------
+    A sequence of ``(b, sigma, c)`` per control, evaluated when iterated, so that a chain build holds
+    one control's fields at a time (all of them at once were 648 bytes per state on the 4-D speed
+    intercept's 9 controls). Iterating again evaluates again; the control-free parts of expression
+    dynamics are computed once (:meth:`occtoolbox.dynamics.SDE.evaluate_controls`).
+
+    Iteration raises
+    ----------------
     DynamicsError
         If one is NaN or infinite at a state (the message names it), or diffusion or cost is negative.
     """
+
+    def __init__(self, problem: SegmentProblem):
+        self.problem = problem
+
+    def __len__(self) -> int:
+        return self.problem.controls.size
+
+    def __iter__(self):
+        problem = self.problem
+        grid, x = problem.grid, problem.coordinates
+        fields = problem.sde.evaluate_controls(x, problem.controls)
+        for u, (b, sigma) in zip(problem.controls.values, fields, strict=True):
+            c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
+            _check_fields(problem, u, b, sigma, c)
+            yield b, sigma, c
+
+
+def _check_fields(problem: SegmentProblem, u, b, sigma, c) -> None:
     grid = problem.grid
-    x = problem.coordinates
-    fields = []
-    for u in problem.controls.values:
-        b, sigma = problem.sde.evaluate(x, u)
-        c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
-        for name, arr in (("drift", b), ("diffusion", sigma), ("running cost", c[None, :])):
-            bad = ~np.isfinite(arr)
-            if bad.any():
-                d, s = np.argwhere(bad)[0]
-                raise DynamicsError(
-                    f"{name} is {arr[d, s]} at state {_describe_state(problem, s)} with control "
-                    f"{dict(zip(problem.controls.names, u.tolist(), strict=True))}"
-                    f"{' (axis ' + grid.names[d] + ')' if arr.shape[0] > 1 else ''}; "
-                    "fix the dynamics there or shrink the grid to exclude it"
-                )
-        if (sigma < 0).any() or (c < 0).any():
-            what = "diffusion" if (sigma < 0).any() else "running cost"
-            s = int(np.argwhere((sigma < 0).any(axis=0) | (c < 0))[0, 0])
-            raise DynamicsError(f"{what} is negative at state {_describe_state(problem, s)}")
-        fields.append((b, sigma, c))
-    return fields
+    for name, arr in (("drift", b), ("diffusion", sigma), ("running cost", c[None, :])):
+        bad = ~np.isfinite(arr)
+        if bad.any():
+            d, s = np.argwhere(bad)[0]
+            raise DynamicsError(
+                f"{name} is {arr[d, s]} at state {_describe_state(problem, s)} with control "
+                f"{dict(zip(problem.controls.names, u.tolist(), strict=True))}"
+                f"{' (axis ' + grid.names[d] + ')' if arr.shape[0] > 1 else ''}; "
+                "fix the dynamics there or shrink the grid to exclude it"
+            )
+    if (sigma < 0).any() or (c < 0).any():
+        what = "diffusion" if (sigma < 0).any() else "running cost"
+        s = int(np.argwhere((sigma < 0).any(axis=0) | (c < 0))[0, 0])
+        raise DynamicsError(f"{what} is negative at state {_describe_state(problem, s)}")
+
+
+def evaluate_fields(problem: SegmentProblem) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Drift, diffusion and running cost on the grid for every control, checked, all at once (see
+    :class:`ControlFields` for one at a time)."""
+    return list(ControlFields(problem))
 
 
 def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64, kernels: bool | None = None):
@@ -228,8 +251,10 @@ def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64, kernel
 TRANSITIONS = {"upwind": upwind_transitions, "semi-lagrangian": semi_lagrangian.transitions}
 
 
-def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
+def build_chain(problem: SegmentProblem, dtype=None) -> MarkovChain:
     """Construct and check the locally consistent chain of ``problem``, by its scheme.
+
+    ``dtype`` of the probabilities defaults to the scheme's ``precision``.
 
     Raises
     ------
@@ -237,13 +262,21 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
         If drift, diffusion or cost is NaN/inf at a state (the message names it), or if a free state
         cannot move under any control.
     """
-    fields = evaluate_fields(problem)
+    fields = ControlFields(problem)
+    dtype = problem.scheme.dtype if dtype is None else dtype
     prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, fields, dtype)
     moving = np.isfinite(dt)
-    cost_dt = np.empty_like(dt)
-    for k, (_, _, c) in enumerate(fields):
-        cost_dt[:, k] = np.where(moving[:, k], c * np.where(moving[:, k], dt[:, k], 0.0), np.inf)
-    if chain_cost_is_zero(cost_dt) and problem.costs.discount <= 0:
+    if _is_one(problem.costs.running):
+        # minimum time: c dt is dt itself (inf where nothing moves), so the two share one array
+        cost_dt = dt
+    else:
+        cost_dt = np.empty_like(dt)
+        grid, x = problem.grid, problem.coordinates
+        for k, u in enumerate(problem.controls.values):
+            c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
+            cost_dt[:, k] = np.where(moving[:, k], c * np.where(moving[:, k], dt[:, k], 0.0),
+                                     np.inf)
+    if cost_dt is not dt and chain_cost_is_zero(cost_dt) and problem.costs.discount <= 0:
         raise DynamicsError("the running cost is 0 at every state and control and there is no "
                             "discount, so every policy costs 0; use running = 1 for minimum time")
     grid = problem.grid
@@ -259,12 +292,18 @@ def build_chain(problem: SegmentProblem, dtype=np.float64) -> MarkovChain:
     return chain
 
 
+def _is_one(running) -> bool:
+    return isinstance(running, (int, float)) and float(running) == 1.0
+
+
 def chain_cost_is_zero(cost_dt: np.ndarray) -> bool:
     finite = np.isfinite(cost_dt)
     return bool(finite.any() and not np.any(cost_dt[finite] > 0))
 
 
 def _min_running_cost(problem: SegmentProblem, cost_dt: np.ndarray, dt: np.ndarray) -> float:
+    if cost_dt is dt:  # minimum time: the rate is 1 wherever something moves
+        return 1.0 if np.isfinite(dt).any() else 0.0
     finite = np.isfinite(dt)
     with np.errstate(invalid="ignore"):
         rate = np.where(finite, cost_dt / np.where(finite, dt, 1.0), np.inf)

@@ -93,14 +93,21 @@ class ExpressionField:
     control_names: tuple[str, ...]
     expressions: tuple[Expression, ...]
 
-    def __call__(self, x, u, p):
+    def __call__(self, x, u, p, memo: dict | None = None):
+        """The field at states ``x`` for control ``u``. Pass one ``memo`` dict to the calls for
+        every control of one ``x`` and ``p`` to compute the control-free parts once (same values)."""
         env = dict(p)
         env.update(zip(self.state_names, x, strict=True))
         env.update(zip(self.control_names, np.atleast_1d(u), strict=True))
         n = np.shape(x)[1] if np.ndim(x) == 2 else 1
         # NaN/inf are reported once, by name and state, by the chain builder.
         with np.errstate(all="ignore"):
-            return np.stack([np.broadcast_to(e.evaluate(env), (n,)) for e in self.expressions])
+            if memo is None:
+                values = [e.evaluate(env) for e in self.expressions]
+            else:
+                varying = frozenset(self.control_names)
+                values = [e.evaluate_reusing(env, varying, memo) for e in self.expressions]
+            return np.stack([np.broadcast_to(v, (n,)) for v in values])
 
 
 @dataclass(frozen=True, repr=False)
@@ -155,6 +162,23 @@ class SDE:
         b = np.broadcast_to(np.asarray(self.drift(x, u, self.params), dtype=float), shape)
         s = np.broadcast_to(np.asarray(self.diffusion(x, u, self.params), dtype=float), shape)
         return b, s
+
+    def evaluate_controls(self, x: np.ndarray, controls: ControlSet):
+        """Drift and diffusion at ``x`` for each control in turn (a generator of ``(b, s)``).
+
+        Expression dynamics compute their control-free parts once for all controls: on the 4-D speed
+        intercept (9 controls) that is most of the work. The values are those of :meth:`evaluate`.
+        """
+        compiled = isinstance(self.drift, ExpressionField) and isinstance(self.diffusion,
+                                                                          ExpressionField)
+        memo: dict | None = {} if compiled else None
+        for u in controls.values:
+            if memo is None:
+                yield self.evaluate(x, u)
+                continue
+            shape = x.shape
+            yield (np.broadcast_to(self.drift(x, u, self.params, memo), shape),
+                   np.broadcast_to(self.diffusion(x, u, self.params, memo), shape))
 
     def describe(self, x: np.ndarray, controls: ControlSet) -> dict:
         """A JSON-able description used in the problem hash."""

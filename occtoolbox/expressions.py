@@ -88,6 +88,19 @@ class Expression:
         """Evaluate on CasADi symbols (requires casadi)."""
         return self.evaluate(env, _casadi_library())
 
+    def evaluate_reusing(self, env: Mapping[str, object], varying: frozenset[str], memo: dict):
+        """Numeric :meth:`evaluate`, reusing from ``memo`` the parts that do not involve ``varying``.
+
+        Call it once per control with ``varying`` the control names and one ``memo`` for all: a part
+        such as ``v*cos(phi)`` in ``-u + v*cos(phi)`` is then computed for the first control only.
+        The reused arrays are the ones a fresh evaluation would compute, operation for operation, so
+        the results are identical to :meth:`evaluate`'s.
+        """
+        skip = _invariant_subtrees(self.program, varying)
+        with np.errstate(all="ignore"):
+            return _run(self.program, env, _numpy_library(), numeric=True, skip=skip, memo=memo,
+                        key=self.source)
+
 
 def parse(source: str, allowed: Iterable[str]) -> Expression:
     """Parse ``source`` and check every name against ``allowed`` (plus ``pi``).
@@ -205,10 +218,43 @@ def _compile(root: ast.AST) -> tuple:
     return tuple(program)
 
 
-def _run(program: tuple, env: Mapping[str, object], lib: Mapping[str, Callable], numeric: bool):
+def _invariant_subtrees(program: tuple, varying: frozenset[str]) -> dict[int, int]:
+    """Largest subtrees of a postfix program that use no name in ``varying``, as ``{start: end}``
+    instruction ranges (a subtree's instructions are contiguous and end with its root)."""
+    start: list[int] = []   # per instruction: the first instruction of its subtree
+    fixed: list[bool] = []  # per instruction: its subtree uses no varying name
+    stack: list[int] = []
+    parent_fixed: dict[int, bool] = {}
+    for i, instruction in enumerate(program):
+        code = instruction[0]
+        arity = 0 if code in (CONST, NAME) else 1 if code == UNARY else 2 if code == BINARY \
+            else instruction[2]
+        operands = stack[len(stack) - arity:] if arity else []
+        del stack[len(stack) - arity:]
+        start.append(start[operands[0]] if operands else i)
+        fixed.append(all(fixed[j] for j in operands) and
+                     not (code == NAME and instruction[1] in varying))
+        for j in operands:
+            parent_fixed[j] = fixed[i]
+        stack.append(i)
+    # a lone constant or name costs nothing to redo; only computed parts are worth keeping
+    return {start[i]: i for i in range(len(program))
+            if fixed[i] and not parent_fixed.get(i, False) and start[i] < i}
+
+
+def _run(program: tuple, env: Mapping[str, object], lib: Mapping[str, Callable], numeric: bool,
+         skip: Mapping[int, int] | None = None, memo: dict | None = None, key: str = ""):
     stack: list = []
     push = stack.append
-    for instruction in program:
+    pc = 0
+    ends = {end: begin for begin, end in skip.items()} if skip else {}
+    while pc < len(program):
+        if skip and pc in skip and (key, pc) in memo:
+            push(memo[key, pc])
+            pc = skip[pc] + 1
+            continue
+        instruction = program[pc]
+        pc += 1
         code = instruction[0]
         if code == CONST:
             push(np.float64(instruction[1]) if numeric else instruction[1])
@@ -228,4 +274,6 @@ def _run(program: tuple, env: Mapping[str, object], lib: Mapping[str, Callable],
             args = stack[-arity:]
             del stack[-arity:]
             push(lib[instruction[1]](*args))
+        if pc - 1 in ends:
+            memo[key, ends[pc - 1]] = stack[-1]
     return stack[0]

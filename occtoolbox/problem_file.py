@@ -17,7 +17,7 @@ from .errors import ArgumentError, OcctError, ProblemFileError
 from .expressions import RESERVED, ExpressionError, parse
 from .grid import Axis, Grid, check_name, check_units
 from .problem import GENERATORS, Costs, SegmentProblem, SolverSettings, check_resources
-from .scheme import SCHEME_NAMES, Scheme
+from .scheme import PRECISIONS, SCHEME_NAMES, Scheme
 from .sets import Box, HalfSpace
 
 #: Largest problem or scenario file read, in bytes: real files are a few KB.
@@ -31,7 +31,7 @@ AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
 CONTROL_KEYS = {"name", "lo", "hi", "n"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations"}
-SCHEME_KEYS = {"name", "courant", "max_step", "substeps"}
+SCHEME_KEYS = {"name", "courant", "max_step", "substeps", "precision"}
 
 
 def read_toml(path: Path) -> dict:
@@ -377,6 +377,12 @@ def _scheme(path, table: Mapping) -> Scheme:
     if "substeps" in table:
         kwargs["substeps"] = int(number(path, "scheme.substeps", table["substeps"], positive=True,
                                         integer=True))
+    if "precision" in table:
+        precision = table["precision"]
+        if not isinstance(precision, str) or precision not in PRECISIONS:
+            raise ProblemFileError(path, "scheme.precision",
+                                   f"must be one of {list(PRECISIONS)}, got {precision!r}")
+        kwargs["precision"] = precision
     try:
         return Scheme(**kwargs)
     except ArgumentError as exc:
@@ -386,8 +392,9 @@ def _scheme(path, table: Mapping) -> Scheme:
 def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> None:
     """Diffusion coefficients must be >= 0 everywhere; find the first offending state."""
     x = problem.coordinates
+    memo: dict = {}  # the diffusion alone, its control-free parts once for all controls
     for u in problem.controls.values:
-        _, sigma = problem.sde.evaluate(x, u)
+        sigma = np.broadcast_to(problem.sde.diffusion(x, u, problem.sde.params, memo), x.shape)
         bad = ~(np.isfinite(sigma) & (sigma >= 0))
         if bad.any():
             d, s = np.argwhere(bad)[0]

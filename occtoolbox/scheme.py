@@ -19,10 +19,14 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from .checks import choice, integer, real
 from .errors import ArgumentError
 
 SCHEME_NAMES = ("upwind", "semi-lagrangian")
+#: Storage of the jump probabilities: float64, or float32 for grids that would not fit otherwise.
+PRECISIONS = {"double": np.float64, "single": np.float32}
 #: courant, max_step and substeps of a default Scheme (the upwind scheme takes no options).
 _DEFAULT_OPTIONS = (3.0, None, 4)
 
@@ -43,12 +47,18 @@ class Scheme:
     substeps : int
         Semi-Lagrangian only: midpoint-rule steps that follow the drift within one ``tau``; the target
         and avoid sets are tested after each.
+    precision : {'double', 'single'}
+        Storage of the jump probabilities, either scheme. ``'single'`` (float32) halves the chain's
+        largest array. The solvers then solve the chain as stored, in float64 arithmetic, and their
+        error bounds hold for it; rounding each probability to float32 moves V by about
+        ``1e-7`` times the expected number of jumps, relative (docs/performance.md measures it).
     """
 
     name: str = "upwind"
     courant: float = 3.0
     max_step: float | None = None
     substeps: int = 4
+    precision: str = "double"
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str):
@@ -62,6 +72,7 @@ class Scheme:
                                real("scheme max_step", self.max_step, positive=True))
         object.__setattr__(self, "substeps",
                            integer("scheme substeps", self.substeps, minimum=1, maximum=64))
+        choice("scheme precision", self.precision, tuple(PRECISIONS))
         if self.name == "upwind" and self._options() != _DEFAULT_OPTIONS:
             raise ArgumentError("courant, max_step and substeps apply to the semi-lagrangian "
                                 "scheme only; remove them or set name = \"semi-lagrangian\"")
@@ -71,13 +82,22 @@ class Scheme:
 
     @property
     def is_default(self) -> bool:
-        return self.name == "upwind"
+        return self.name == "upwind" and self.precision == "double"
+
+    @property
+    def dtype(self) -> type:
+        """numpy type of the stored jump probabilities."""
+        return PRECISIONS[self.precision]
 
     def describe(self) -> dict:
-        """Plain data for the problem hash."""
-        return {"name": self.name, "courant": self.courant,
-                "max_step": None if self.max_step is None else self.max_step,
-                "substeps": self.substeps}
+        """Plain data for the problem hash (precision only where it is not the default, so that
+        existing problems keep their hashes)."""
+        described = {"name": self.name, "courant": self.courant,
+                     "max_step": None if self.max_step is None else self.max_step,
+                     "substeps": self.substeps}
+        if self.precision != "double":
+            described["precision"] = self.precision
+        return described
 
     def step_cap(self) -> float:
         return math.inf if self.max_step is None else self.max_step

@@ -255,6 +255,7 @@ def transitions(problem, fields, dtype=np.float64):
     ``i 2^ndim ... (i + 1) 2^ndim - 1`` are the corners of branch ``i``; the last jump goes to the
     target and carries what the branches took there. Each control is held for the whole step.
     """
+    fields = list(fields)  # every control's noise decides the branches, so all are needed at once
     grid = problem.grid
     n, K = grid.size, len(fields)
     axes = noisy_axes(fields)

@@ -18,6 +18,7 @@ from occtoolbox.threads import adaptive_threads
 from . import kernels
 from .common import chain_for, error_bound, finish, greedy_residual, initial_value, sweep_orders
 from .linear import PolicySystem, hierarchy_for
+from .mca_vi import ValueIteration
 
 
 def make_proper(chain, policy: np.ndarray, free: np.ndarray) -> int:
@@ -95,19 +96,29 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         levels.append(coarse)
     quiet = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000, on_failure="ignore",
                          check_every=50, rel_tol=CASCADE_REL_TOL)
-    result = PolicyIteration().iterate(levels[-1], build_chain(levels[-1]), quiet)
-    if not result.success:  # no warm start rather than a wrong one
-        return None
-    V = result.value
-    if len(levels) == 1:
+    V = _cascade_level(levels[-1], quiet, None)
+    if V is None or len(levels) == 1:
         return V
     for i in range(len(levels) - 2, 0, -1):
-        V0 = levels[i + 1].grid.interpolate(V, levels[i].coordinates)
-        result = PolicyIteration().iterate(levels[i], build_chain(levels[i]), quiet, value0=V0)
-        if not result.success:
+        V = _cascade_level(levels[i], quiet, levels[i + 1].grid.interpolate(V, levels[i].coordinates))
+        if V is None:  # no warm start rather than a wrong one
             return None
-        V = result.value
     return levels[1].grid.interpolate(V, levels[0].coordinates)
+
+
+def _cascade_level(problem, options: SolveOptions, value0) -> np.ndarray | None:
+    """One cascade level: policy iteration, and value iteration where PI fails.
+
+    Without a good first policy, PI can cycle among nearly improper policies whose evaluations are
+    singular; value iteration has no such failure. The coarsest level of the 4-D speed intercept
+    (34 x 18 x 18 x 3) needs it: PI stalls there with an infinite bound, while VI reaches the
+    cascade's tolerance in 550 sweeps (1.2 s).
+    """
+    chain = build_chain(problem)
+    result = PolicyIteration().iterate(problem, chain, options, value0=value0)
+    if not result.success:
+        result = ValueIteration().solve(problem, chain, options=options, value0=value0)
+    return result.value if result.success else None
 
 
 @register

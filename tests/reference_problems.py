@@ -122,3 +122,24 @@ def coarse_intercept(n_r: int, name: str, step: float = 15, **parameters) -> Seg
     data["target"]["alpha"] = [-2 * step, 2 * step]
     data["parameters"].update(parameters)
     return problem_from_dict(data, name)
+
+
+def coarse_speed_intercept(n_r: int = 12, step: float = 30, n_v: int = 3,
+                           precision: str | None = None) -> SegmentProblem:
+    """The shipped 4-D speed intercept (problems/intercept_speed_4d.toml) on a coarse grid: ``n_r``
+    ranges, ``step`` degrees in both angles, ``n_v`` speeds in [0.6, 1.4], target widened to keep
+    grid points as in :func:`coarse_intercept`; ``precision`` replaces the file's."""
+    from occtoolbox import problem_from_dict
+    from occtoolbox.problem_file import read_toml
+    from occtoolbox.problems import path
+
+    data = read_toml(path("intercept_speed_4d.toml"))
+    data["axis"][0]["n"] = n_r
+    data["axis"][1]["step"] = step
+    data["axis"][2]["step"] = step
+    data["axis"][3]["n"] = n_v
+    data["target"]["phi"] = [-step, step]
+    data["target"]["alpha"] = [-2 * step, 2 * step]
+    if precision is not None:
+        data["scheme"]["precision"] = precision
+    return problem_from_dict(data, f"coarse speed intercept {n_r}x{step}x{n_v}")

@@ -137,3 +137,45 @@ def test_nan_in_user_dynamics_names_the_state(tmp_path):
 
 def test_read_toml_roundtrip(problems_dir):
     assert read_toml(problems_dir / "brownian_exit_1d.toml")["name"] == "brownian_exit_1d"
+
+
+_LEAVES = ["x", "y", "u", "w", "2.5", "pi", "0.5"]
+
+
+def _expression(draw, depth: int = 0) -> str:
+    from hypothesis import strategies as st
+
+    if depth > 3 or draw(st.booleans()):
+        return draw(st.sampled_from(_LEAVES))
+    kind = draw(st.sampled_from(["+", "-", "*", "/", "**", "neg", "sin", "atan2", "max", "sqrt"]))
+    a = _expression(draw, depth + 1)
+    if kind == "neg":
+        return f"-({a})"
+    if kind in ("sin", "sqrt"):
+        return f"{kind}({a})"
+    b = _expression(draw, depth + 1)
+    return f"{kind}({a}, {b})" if kind in ("atan2", "max") else f"({a}) {kind} ({b})"
+
+
+def test_evaluation_reusing_control_free_parts_is_exact():
+    """Expression.evaluate_reusing over several controls with one memo gives, for every generated
+    expression, the arrays a fresh evaluate gives per control, bit for bit (NaN where they are)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    rng = np.random.default_rng(0)
+    env = {"x": rng.uniform(-3, 3, 64), "y": rng.uniform(-3, 3, 64)}
+    controls = [{"u": u, "w": w} for u in (-0.5, 0.0, 1.5) for w in (0.0, 2.0)]
+
+    @settings(max_examples=150, deadline=None)
+    @given(st.composite(lambda draw: _expression(draw))())
+    def check(source):
+        expr = parse(source, ["x", "y", "u", "w"])
+        memo: dict = {}
+        for control in controls:
+            full = {**env, **control}
+            want = np.broadcast_to(expr.evaluate(full), (64,))
+            got = np.broadcast_to(expr.evaluate_reusing(full, frozenset(control), memo), (64,))
+            np.testing.assert_array_equal(got, want)
+
+    check()
