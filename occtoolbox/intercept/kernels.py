@@ -31,22 +31,29 @@ def _wrap(a):
 
 
 @njit(cache=True, inline="always")
-def _relative(px, py, pth, gx, gy, gth, i, j, X):
-    """Eqs. (19)-(21) of run ``i``, vehicle ``j``, into column ``i`` of ``X``."""
+def _relative(px, py, pth, pv, gx, gy, gth, i, j, X):
+    """Eqs. (19)-(21) of run ``i``, vehicle ``j``, into column ``i`` of ``X``; a fourth row, where
+    ``X`` has one, is the pursuer's speed (the 4-D speed segment)."""
     dx = gx[i, j] - px[i]
     dy = gy[i, j] - py[i]
     X[0, i] = math.hypot(dx, dy)
     X[1, i] = _wrap(math.atan2(dy, dx) - pth[i])
     X[2, i] = _wrap(gth[i, j] - pth[i])
+    if X.shape[0] > 3:
+        X[3, i] = pv[i]
 
 
 @njit(cache=True, inline="always")
-def _move(px, py, pth, gx, gy, gth, i, turn, noise, v_a, v_g, sigma_sqrt_dt, dt):
-    """One explicit Euler step of run ``i``: the pursuer (1)-(3) and every vehicle (4)-(6)."""
+def _move(px, py, pth, pv, gx, gy, gth, i, turn, accel, noise, speed_lo, speed_hi, v_g,
+          sigma_sqrt_dt, dt):
+    """One explicit Euler step of run ``i``: the pursuer (1)-(3) at its speed ``pv[i]``, which the
+    acceleration then changes within ``[speed_lo, speed_hi]``, and every vehicle (4)-(6)."""
     c, s = math.cos(pth[i]), math.sin(pth[i])
-    px[i] += v_a * c * dt
-    py[i] += v_a * s * dt
+    px[i] += pv[i] * c * dt
+    py[i] += pv[i] * s * dt
     pth[i] += turn * dt
+    if accel != 0.0:
+        pv[i] = min(max(pv[i] + accel * dt, speed_lo), speed_hi)
     for j in range(gx.shape[1]):
         gx[i, j] += v_g[j] * math.cos(gth[i, j]) * dt
         gy[i, j] += v_g[j] * math.sin(gth[i, j]) * dt
@@ -54,11 +61,14 @@ def _move(px, py, pth, gx, gy, gth, i, turn, noise, v_a, v_g, sigma_sqrt_dt, dt)
 
 
 @njit(cache=True, parallel=True)
-def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, turn, target_lo,
-            target_hi, span, tol, linear, running, U_out, turn_out, inside_out):
-    """Relative state (19)-(21) of every (run, vehicle), its U and turn rate, and whether it is in the target.
+def observe(px, py, pth, pv, gx, gy, gth, start, size, lo, step, n, periodic, U, turn, accel,
+            target_lo, target_hi, span, tol, linear, running, U_out, turn_out, accel_out,
+            inside_out):
+    """Relative state (19)-(21) of every (run, vehicle), its U, turn rate and acceleration, and
+    whether it is in the target.
 
-    Vehicle ``j`` reads its own controller: the tables ``U`` and ``turn`` hold every controller's flat
+    Vehicle ``j`` reads its own controller: the tables ``U``, ``turn`` and ``accel`` (zero for a 3-D
+    segment, whose pursuer keeps its speed) hold every controller's flat
     table end to end, vehicle ``j``'s at ``[start[j], start[j] + size[j])``, and row ``j`` of the
     grid and target arrays (``lo``, ``step``, ``n``, ``periodic``, ``target_lo``, ``target_hi``,
     ``span``, ``tol``) describes it. Vehicles sharing a controller share its table.
@@ -68,39 +78,43 @@ def observe(px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic, U, tur
     controller's lookups; tests/test_intercept.py checks that they agree.
     """
     runs, N = gx.shape
-    X = np.empty((3, runs))
+    X = np.empty((lo.shape[1], runs))
     for j in range(N):
         # this vehicle's table and grid, taken once: views inside the parallel loop cost more
         # (atomic reference counts) than the lookups
         U_j, turn_j = U[start[j]:start[j] + size[j]], turn[start[j]:start[j] + size[j]]
+        accel_j = accel[start[j]:start[j] + size[j]]
         lo_j, step_j, n_j, periodic_j = lo[j], step[j], n[j], periodic[j]
         t_lo, t_hi, span_j, tol_j = target_lo[j], target_hi[j], span[j], tol[j]
         for i in prange(runs):
             if not running[i]:
                 continue
-            _relative(px, py, pth, gx, gy, gth, i, j, X)
+            _relative(px, py, pth, pv, gx, gy, gth, i, j, X)
             inside_out[i, j] = in_box(X, i, t_lo, t_hi, periodic_j, span_j, tol_j)
             U_out[i, j] = grid_lookup(U_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
             turn_out[i, j] = grid_lookup(turn_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
+            accel_out[i, j] = grid_lookup(accel_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
 
 
 @njit(cache=True, parallel=True)
-def advance(px, py, pth, gx, gy, gth, turn, noise, running, v_a, v_g, sigma_sqrt_dt, dt):
+def advance(px, py, pth, pv, gx, gy, gth, turn, accel, noise, running, speed_lo, speed_hi, v_g,
+            sigma_sqrt_dt, dt):
     """One explicit Euler step of the pursuer (1)-(3) and the ground vehicles (4)-(6).
 
     ``v_g`` and ``sigma_sqrt_dt`` hold one value per vehicle: each moves with its own problem's
-    speed and heading noise.
+    speed and heading noise. ``turn`` and ``accel`` hold the active controller's controls per run.
     """
     for i in prange(gx.shape[0]):
         if running[i]:
-            _move(px, py, pth, gx, gy, gth, i, turn[i], noise, v_a, v_g, sigma_sqrt_dt, dt)
+            _move(px, py, pth, pv, gx, gy, gth, i, turn[i], accel[i], noise, speed_lo, speed_hi,
+                  v_g, sigma_sqrt_dt, dt)
 
 
 @njit(cache=True, nogil=True)
-def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, step, n, periodic,
-              U, turn, target_lo, target_hi, span, tol, linear, v_a, v_g, sigma_sqrt_dt, rng,
-              p, threshold, enabled, running, capture, captured_by, active, reference, times,
-              turns, noise, events, event_U, rec, record, record_U):
+def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, start, size, lo, step, n,
+              periodic, U, turn, accel, target_lo, target_hi, span, tol, linear, speed_lo, speed_hi,
+              v_g, sigma_sqrt_dt, rng, p, threshold, enabled, running, capture, captured_by, active,
+              reference, times, turns, accels, noise, events, event_U, rec, record, record_U):
     """Steps ``k0 .. k_stop - 1`` of the whole simulation, rule (8) of Theorem 1 included.
 
     Each step observes every running run (capture test on the unclipped state, U and turn rate of
@@ -124,7 +138,7 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, 
         the event buffer could not take one more step's switches.
     """
     runs, N = gx.shape
-    X = np.empty((3, runs))
+    X = np.empty((lo.shape[1], runs))
     n_events = 0
     n_record = 0
     factor = 1.0 - p
@@ -139,25 +153,29 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, 
             hit = -1
             for j in range(N):
                 a = start[j]
-                _relative(px, py, pth, gx, gy, gth, i, j, X)
+                _relative(px, py, pth, pv, gx, gy, gth, i, j, X)
                 if hit < 0 and in_box(X, i, target_lo[j], target_hi[j], periodic[j], span[j], tol[j]):
                     hit = j
-                if linear:  # both tables from one set of corner weights, summed as grid_lookup does
+                if linear:  # the tables from one set of corner weights, summed as grid_lookup does
                     u = 0.0
                     w = 0.0
+                    acc = 0.0
                     for corner in range(2 ** X.shape[0]):
                         flat, weight = corner_weight(X, i, lo[j], step[j], n[j], periodic[j], corner)
                         if weight != 0.0:
                             u += weight * U[a + flat]
                             w += weight * turn[a + flat]
+                            acc += weight * accel[a + flat]
                 else:
                     flat = a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])
                     u = U[flat]
                     w = turn[flat]
+                    acc = accel[flat]
                 if not u >= 0.0:  # NaN or negative
                     return k, BAD_TIMES, n_events, n_record
                 times[i, j] = u
                 turns[i, j] = w
+                accels[i, j] = acc
             if hit >= 0:
                 capture[i] = t
                 captured_by[i] = hit
@@ -218,6 +236,6 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, gx, gy, gth, start, size, lo, 
                 noise[i, j] = rng.standard_normal()
         for i in range(runs):
             if running[i]:
-                _move(px, py, pth, gx, gy, gth, i, turns[i, active[i]], noise, v_a, v_g,
-                      sigma_sqrt_dt, dt)
+                _move(px, py, pth, pv, gx, gy, gth, i, turns[i, active[i]], accels[i, active[i]],
+                      noise, speed_lo, speed_hi, v_g, sigma_sqrt_dt, dt)
     return k_stop, RUNNING, n_events, n_record

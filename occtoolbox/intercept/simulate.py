@@ -111,13 +111,19 @@ class Fleet:
     """Per-vehicle physics and lookup tables for the numba kernels, one row per vehicle.
 
     Vehicles sharing a controller share its tables; each distinct controller's expected times and
-    control values are stored once, end to end, in ``U`` and ``control``.
+    control values are stored once, end to end, in ``U``, ``turn`` and ``accel``.
+
+    With 4-D speed segments (axes r, phi, alpha, v) the pursuer's speed is a state: it starts at
+    ``v_a`` and follows the acceleration ``a`` within the v axis, ``[speed_lo, speed_hi]``. With 3-D
+    segments it stays ``v_a`` (``accel`` is zero, the bounds infinite).
     """
 
     v_a: float
     v_g: np.ndarray
     sigma: np.ndarray
     tables: tuple
+    speed_lo: float = -math.inf
+    speed_hi: float = math.inf
 
     @classmethod
     def from_controllers(cls, controllers: Sequence[SegmentController]) -> Fleet:
@@ -129,21 +135,35 @@ class Fleet:
         which = np.array([index[id(c)] for c in controllers])
         rows = [_grid_rows(c) for c in controllers]
         per_vehicle = [np.ascontiguousarray(np.stack(col)) for col in zip(*rows, strict=True)]
-        U = np.concatenate([np.asarray(c.time_grid, dtype=float) for c in unique])
-        control = np.concatenate([np.asarray(c.u_values, dtype=float) for c in unique])
+        U = np.concatenate([np.asarray(c.time_grid, dtype=float).ravel() for c in unique])
+        turn = np.concatenate([_control_table(c, 0) for c in unique])
+        accel = np.concatenate([_control_table(c, 1) for c in unique])
         params = [c.problem.sde.params for c in controllers]
+        speed = controllers[0].grid.axes[3] if controllers[0].grid.ndim == 4 else None
         return cls(v_a=float(params[0]["v_A"]),
                    v_g=np.array([float(p["v_G"]) for p in params]),
                    sigma=np.array([float(p["sigma"]) for p in params]),
-                   tables=(starts[which], sizes[which], *per_vehicle[:4], U, control, *per_vehicle[4:]))
+                   tables=(starts[which], sizes[which], *per_vehicle[:4], U, turn, accel,
+                           *per_vehicle[4:]),
+                   speed_lo=-math.inf if speed is None else speed.lo,
+                   speed_hi=math.inf if speed is None else speed.hi)
+
+
+def _control_table(controller: SegmentController, column: int) -> np.ndarray:
+    """The policy's value of one control component per grid state, flat: 0 is the turn rate, 1 the
+    acceleration of a 4-D speed segment (zeros for a 3-D segment: its pursuer keeps its speed)."""
+    if column == 1 and controller.grid.ndim == 3:
+        return np.zeros(controller.grid.size)
+    values = controller.controls.values[:, column]
+    return np.ascontiguousarray(values[np.asarray(controller.policy_grid).ravel()], dtype=float)
 
 
 def _grid_rows(controller: SegmentController) -> tuple:
     """One vehicle's rows of the kernel arrays: its grid and its target box."""
     grid = controller.grid
     axes = grid.axes
-    t_lo = np.full(3, -np.inf)
-    t_hi = np.full(3, np.inf)
+    t_lo = np.full(grid.ndim, -np.inf)
+    t_hi = np.full(grid.ndim, np.inf)
     for name, a, b in controller.problem.target.bounds:
         d = grid.index(name)
         t_lo[d], t_hi[d] = a, b
@@ -173,13 +193,31 @@ def check_fleet(problems: Sequence) -> None:
             raise ArgumentError(f"{_label(problem)}: the intercept simulator needs parameters "
                                 f"{list(REQUIRED_PARAMETERS)} in the problem's [parameters]; "
                                 f"missing {missing}")
-        if problem.grid.names != ("r", "phi", "alpha"):
+        if problem.grid.names not in (("r", "phi", "alpha"), ("r", "phi", "alpha", "v")):
             raise ArgumentError(f"{_label(problem)}: the intercept simulator needs axes (r, phi, "
-                                f"alpha) in that order, got {problem.grid.names}")
+                                f"alpha), or (r, phi, alpha, v) with the pursuer's speed v, in that "
+                                f"order; got {problem.grid.names}")
+        if problem.grid.ndim == 4 and problem.controls.values.shape[1] != 2:
+            raise ArgumentError(f"{_label(problem)}: a speed segment (axis v) needs two controls, "
+                                f"the turn rate and then the acceleration; got "
+                                f"{list(problem.controls.names)}")
         if problem.target is None:
             raise ArgumentError(f"{_label(problem)}: the intercept needs a [target]")
     first = problems[0]
+    if first.grid.ndim == 4:
+        speed = first.grid.axes[3]
+        if not speed.lo <= float(first.sde.params["v_A"]) <= speed.hi:
+            raise ArgumentError(f"{_label(first)}: the pursuer's initial speed v_A = "
+                                f"{first.sde.params['v_A']:g} lies outside its speed axis v "
+                                f"[{speed.lo:g}, {speed.hi:g}]; set [parameters] v_A inside it")
     for other in problems[1:]:
+        if other.grid.ndim != first.grid.ndim or (
+                first.grid.ndim == 4 and (other.grid.axes[3].lo, other.grid.axes[3].hi) !=
+                (first.grid.axes[3].lo, first.grid.axes[3].hi)):
+            raise ArgumentError(
+                f"{_label(first)} and {_label(other)} differ in the pursuer's speed: one has a speed "
+                "axis v and the other not, or their speed ranges differ; one pursuer pursues every "
+                "vehicle, so give all problems the same axes")
         if float(other.sde.params["v_A"]) != float(first.sde.params["v_A"]):
             raise ArgumentError(
                 f"the pursuer's speed differs between {_label(first)} (v_A = "
@@ -273,6 +311,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         gx=np.tile([v.x for v in scenario.vehicles], (runs, 1)).astype(float),
         gy=np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float),
         gth=np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float),
+        pv=np.full(runs, fleet.v_a),
         capture=np.full(runs, np.nan), captured_by=np.full(runs, -1),
         running=np.ones(runs, dtype=bool))
     bar = Progress("simulate", progress, quantity="runs left")
@@ -294,13 +333,15 @@ class _State:
     gx: np.ndarray
     gy: np.ndarray
     gth: np.ndarray
+    pv: np.ndarray
     capture: np.ndarray
     captured_by: np.ndarray
     running: np.ndarray
 
     @property
     def poses(self) -> tuple:
-        return self.px, self.py, self.pth, self.gx, self.gy, self.gth
+        """Pursuer position, heading and speed, then the vehicles' positions and headings."""
+        return self.px, self.py, self.pth, self.pv, self.gx, self.gy, self.gth
 
 
 #: Steps per compiled call: the progress bar and Ctrl-C are served between calls.
@@ -322,6 +363,7 @@ def _run_compiled(state: _State, fleet: Fleet, supervisor: SwitchingSupervisor,
     reference = np.zeros(runs)
     times = np.zeros((runs, n_vehicles))
     turns = np.zeros((runs, n_vehicles))
+    accels = np.zeros((runs, n_vehicles))
     noise = np.empty((runs, n_vehicles))
     capacity = _EVENT_ROWS * runs  # a call returns early rather than overflow it
     events = np.empty((capacity, 3), dtype=np.int64)
@@ -337,9 +379,10 @@ def _run_compiled(state: _State, fleet: Fleet, supervisor: SwitchingSupervisor,
         stop = 1 if k == 0 else min(k + _CHUNK, steps + 1)
         k, status, n_events, n_record = run_steps(
             k, stop, steps, dt, *state.poses, *fleet.tables, options.lookup == "linear",
-            fleet.v_a, fleet.v_g, fleet.sigma * math.sqrt(dt), rng, supervisor.p, threshold,
-            supervisor.enabled, state.running, state.capture, state.captured_by, active, reference,
-            times, turns, noise, events, event_U, -1 if rec is None else rec, record_rows, record_U)
+            fleet.speed_lo, fleet.speed_hi, fleet.v_g, fleet.sigma * math.sqrt(dt), rng,
+            supervisor.p, threshold, supervisor.enabled, state.running, state.capture,
+            state.captured_by, active, reference, times, turns, accels, noise, events, event_U,
+            -1 if rec is None else rec, record_rows, record_U)
         if status == BAD_TIMES:
             raise ArgumentError(BAD_TIMES_MESSAGE)
         if not started:
@@ -372,17 +415,19 @@ def _run_python(state: _State, fleet: Fleet, supervisor, options: SimulationOpti
     ``start``, ``update``, ``active`` and ``log`` (the reference form of :func:`_run_compiled`)."""
     runs, n_vehicles = state.gx.shape
     steps, dt = options.steps, options.dt
-    px, py, pth, gx, gy, gth = state.poses
+    px, py, pth, pv, gx, gy, gth = state.poses
     running, capture, captured_by = state.running, state.capture, state.captured_by
     record = None if rec is None else {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
     rows = np.arange(runs)
     times_all = np.zeros((runs, n_vehicles))
     ctrl_all = np.zeros((runs, n_vehicles))
+    accel_all = np.zeros((runs, n_vehicles))
     inside = np.zeros((runs, n_vehicles), dtype=bool)
     linear = options.lookup == "linear"
     for k in range(steps + 1):
         t = k * dt
-        observe(px, py, pth, gx, gy, gth, *fleet.tables, linear, running, times_all, ctrl_all, inside)
+        observe(px, py, pth, pv, gx, gy, gth, *fleet.tables, linear, running, times_all, ctrl_all,
+                accel_all, inside)
         new = running & inside.any(axis=1)
         capture[new] = t
         captured_by[new] = np.argmax(inside[new], axis=1)
@@ -401,8 +446,9 @@ def _run_python(state: _State, fleet: Fleet, supervisor, options: SimulationOpti
         if not running.any() or k == steps:
             break
         noise = rng.standard_normal((runs, n_vehicles))
-        advance(px, py, pth, gx, gy, gth, ctrl_all[rows, active], noise, running, fleet.v_a,
-                fleet.v_g, fleet.sigma * math.sqrt(dt), dt)
+        advance(px, py, pth, pv, gx, gy, gth, ctrl_all[rows, active], accel_all[rows, active],
+                noise, running, fleet.speed_lo, fleet.speed_hi, fleet.v_g,
+                fleet.sigma * math.sqrt(dt), dt)
         bar.update(k, float(running.sum()))
     bar.close(k, float(running.sum()))
     if record is None:
