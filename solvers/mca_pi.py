@@ -79,7 +79,7 @@ def coarser_problem(problem):
     return coarse
 
 
-def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
+def cascade_start(problem, options: SolveOptions, chain=None) -> np.ndarray | None:
     """Initial value from the coarsest-to-next levels, each solved by PI to a loose relative bound.
 
     A poor first policy (one that lets the pursuer fly away, say) makes its evaluation nearly
@@ -96,7 +96,8 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
         levels.append(coarse)
     quiet = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000, on_failure="ignore",
                          check_every=50, rel_tol=CASCADE_REL_TOL)
-    V = _cascade_level(levels[-1], quiet, None)
+    # a grid that cannot be coarsened is its own coarsest level: reuse its chain, not a second copy
+    V = _cascade_level(levels[-1], quiet, None, chain if len(levels) == 1 else None)
     if V is None or len(levels) == 1:
         return V
     for i in range(len(levels) - 2, 0, -1):
@@ -106,7 +107,7 @@ def cascade_start(problem, options: SolveOptions) -> np.ndarray | None:
     return levels[1].grid.interpolate(V, levels[0].coordinates)
 
 
-def _cascade_level(problem, options: SolveOptions, value0) -> np.ndarray | None:
+def _cascade_level(problem, options: SolveOptions, value0, chain=None) -> np.ndarray | None:
     """One cascade level: policy iteration, and value iteration where PI fails.
 
     Without a good first policy, PI can cycle among nearly improper policies whose evaluations are
@@ -114,7 +115,7 @@ def _cascade_level(problem, options: SolveOptions, value0) -> np.ndarray | None:
     (34 x 18 x 18 x 3) needs it: PI stalls there with an infinite bound, while VI reaches the
     cascade's tolerance in 550 sweeps (1.2 s).
     """
-    chain = build_chain(problem)
+    chain = build_chain(problem) if chain is None else chain
     result = PolicyIteration().iterate(problem, chain, options, value0=value0)
     if not result.success:
         result = ValueIteration().solve(problem, chain, options=options, value0=value0)
@@ -149,7 +150,7 @@ class PolicyIteration(HJBSolver):
         free = chain.free_mask(hjb=True)
         boundary = chain.boundary_values(hjb=True)
         if value0 is None and cascade:
-            value0 = cascade_start(problem, options)
+            value0 = cascade_start(problem, options, chain)
         V = initial_value(chain) if value0 is None else np.where(free, value0, boundary)
         policy = np.zeros(chain.n_states, dtype=np.int64)
         forward, backward = sweep_orders(chain)
