@@ -7,8 +7,8 @@ grid, so that each peak RSS is that grid's alone.
 
 Each grid is ``DxN`` (D axes of N nodes). Prints states, seconds, peak RSS, the chain's own bytes,
 and the error of U against the 1-D closed form (it holds on every grid; see
-tests/test_high_dimensions.py). Marginal bytes per state come from consecutive grids of the same D. ``--precision single`` stores
-the jump probabilities as float32 (``[scheme] precision``).
+tests/test_high_dimensions.py). Marginal bytes per state come from consecutive grids of the same D.
+``--precision single`` stores the jump probabilities as float32 (``[scheme] precision``).
 """
 
 from __future__ import annotations

@@ -12,13 +12,14 @@ import argparse
 import math
 import sys
 import time
+import warnings
 from dataclasses import replace
 from pathlib import Path
 
 from ._io import check_output_file, dumps
 from ._version import __version__
 from .checks import MAX_SEED
-from .errors import OcctError, UnusableResultError
+from .errors import ConvergenceWarning, OcctError, UnusableResultError
 
 
 def _emit(args, payload: dict, text: str) -> None:
@@ -40,8 +41,11 @@ def cmd_solve(args) -> int:
     loaded = time.perf_counter()
     chain = build_chain(problem)  # built here so that its time is reported apart from the solvers'
     built = time.perf_counter()
-    controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet,
-                                        chain=chain)
+    with warnings.catch_warnings():
+        # a solve that did not converge is reported once, below, as the error or in the JSON
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet,
+                                            chain=chain)
     solved = time.perf_counter()
     reasons = unusable_reasons(controller, hjb, bk)
     if reasons and not args.allow_unconverged:
@@ -506,13 +510,24 @@ def reference_markdown() -> str:
             os.environ["COLUMNS"] = saved
 
 
+def _one_line_warning(command: str):
+    """Warnings on stderr as one line naming the command, as errors are (no source line)."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"occtoolbox {command}: warning: {message}", file=sys.stderr)
+    return show
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        with warnings.catch_warnings():
+            warnings.showwarning = _one_line_warning(args.command)
+            return args.func(args)
     except OcctError as exc:
         print(f"occtoolbox {args.command}: error: {exc}", file=sys.stderr)
+        if getattr(args, "json", False):  # a script reading stdout gets the failure as JSON too
+            print(dumps({"error": str(exc), "type": type(exc).__name__, "command": args.command}))
         return 2
     except KeyboardInterrupt:  # every write is atomic, so nothing is left half-written
         print(f"\nocctoolbox {args.command}: interrupted; no output was written or changed "

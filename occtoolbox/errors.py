@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import sys
+import warnings
+
 
 class OcctError(Exception):
     """Base class of every error occtoolbox raises on purpose."""
@@ -68,3 +71,12 @@ class ResourceError(OcctError, MemoryError):
 
 class UnusableResultError(OcctError, RuntimeError):
     """A solve finished but its result must not be used (not converged, target unreachable)."""
+
+
+def warn_caller(message: str, category: type[Warning] = ConvergenceWarning) -> None:
+    """``warnings.warn`` attributed to the first frame outside occtoolbox (its solvers included), so
+    that the warning names the user's line, not the library's internals."""
+    frame, level = sys._getframe(1), 2
+    while frame is not None and frame.f_globals.get("__name__", "").partition(".")[0] == "occtoolbox":
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, category, stacklevel=level)

@@ -6,12 +6,11 @@ Every helper that more than one backend uses lives here, so that no backend impo
 from __future__ import annotations
 
 import math
-import warnings
 
 import numpy as np
 
 from occtoolbox.chain import TARGET, MarkovChain, build_chain
-from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning
+from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning, warn_caller
 from occtoolbox.options import SolveOptions
 from occtoolbox.result import CONVERGED, SolveResult
 
@@ -117,5 +116,5 @@ def finish(method: str, value, policy, iterations: int, residual: float, seconds
         if options.on_failure == "raise":
             raise ConvergenceError(f"{method}: {message}", result)
         if options.on_failure == "warn":
-            warnings.warn(f"{method}: {message}", ConvergenceWarning, stacklevel=3)
+            warn_caller(f"{method}: {message}", ConvergenceWarning)
     return result

@@ -104,7 +104,18 @@ def test_non_finite_states_are_refused(capsys, brownian, value, lookup):
     err = one_line_error(capsys, ["query", str(controller_file), "--state", f"x={value}",
                                   "--lookup", lookup, "--json"])
     assert "'x'" in err and "finite" in err
-    assert capsys.readouterr().out == ""  # no V = 0 / U = 0 printed as if captured
+
+
+def test_json_errors_are_one_json_object_on_stdout(capsys, brownian):
+    """With --json a failure prints one JSON object naming the error (no V or U as if computed),
+    and the one-line message on stderr."""
+    _, controller_file, _ = brownian
+    assert main(["query", str(controller_file), "--state", "x=nan", "--json"]) == 2
+    captured = capsys.readouterr()
+    payload = strict_loads(captured.out)
+    assert set(payload) == {"error", "type", "command"}
+    assert payload["command"] == "query" and payload["type"] == "ArgumentError"
+    assert payload["error"] in captured.err and len(captured.err.strip().splitlines()) == 1
 
 
 @pytest.mark.parametrize("bad", [[math.nan], [math.inf], [[0.5, math.nan]]])

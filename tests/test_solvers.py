@@ -147,9 +147,10 @@ def test_kolmogorov_agrees_with_monte_carlo(case, small_intercept_controller):
 
 def test_nonconvergence_warns_or_raises():
     problem = brownian_exit(41)
-    with pytest.warns(ConvergenceWarning, match="error bound"):
+    with pytest.warns(ConvergenceWarning, match="error bound") as caught:
         res = get_solver("mca-vi").solve(problem, options=SolveOptions(tol=1e-12, max_iterations=10,
                                                                        check_every=5))
+    assert caught[0].filename == __file__  # the caller's line, not the library's
     assert res.status == "max_iterations" and not res.success
     assert "max_iterations" in res.message
     with pytest.raises(ConvergenceError):
