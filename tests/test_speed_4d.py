@@ -165,3 +165,23 @@ def test_compiled_loop_equals_the_python_loop_with_speed(speed_controller, looku
     assert_same_simulation(a, b)
     np.testing.assert_array_equal(fast.active, slow.active)
     assert a.uncaptured < opts.runs
+
+
+def test_fleets_that_cannot_share_one_pursuer_are_refused(speed_problem, small_intercept):
+    """check_fleet: 3-D with 4-D, a start speed off the v axis, a speed segment without an
+    acceleration control; each one ArgumentError that says what to change."""
+    from dataclasses import replace
+
+    from occtoolbox import ArgumentError, ControlSet
+    from occtoolbox.intercept import check_fleet
+
+    check_fleet([speed_problem, speed_problem])  # the shipped shape is accepted
+    with pytest.raises(ArgumentError, match="one has a speed axis v and the other not"):
+        check_fleet([speed_problem, small_intercept])
+    fast_start = replace(speed_problem, sde=replace(speed_problem.sde,
+                                                    params={**speed_problem.sde.params, "v_A": 2.0}))
+    with pytest.raises(ArgumentError, match=r"initial speed v_A = 2 lies outside .* set \[parameters\]"):
+        check_fleet([fast_start])
+    turn_only = replace(speed_problem, controls=ControlSet.from_bounds({"u": (-0.05, 0.05, 3)}))
+    with pytest.raises(ArgumentError, match="needs two controls, the turn rate and then the acceleration"):
+        check_fleet([turn_only])
