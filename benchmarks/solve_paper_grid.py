@@ -74,8 +74,8 @@ def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
     chain = build_chain(problem)
     t_chain = time.perf_counter() - t0
     hjb = get_solver(method).solve(problem, chain, options=SolveOptions(tol=problem.settings.tol))
-    bk = get_solver("kolmogorov").solve(problem, hjb.policy, chain,
-                                        options=SolveOptions(tol=problem.settings.bk_tol))
+    bk = get_solver(problem.settings.bk_method).solve(problem, hjb.policy, chain,
+                                                     options=SolveOptions(tol=problem.settings.bk_tol))
     peak = peak_rss_mb()
     yardstick = chain if chain.structured else build_chain(load_problem(shipped(PAPER)))
     per_sweep = reference_sweeps(yardstick, reference) if reference else None

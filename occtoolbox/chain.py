@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import chain_kernels, semi_lagrangian
-from .errors import DynamicsError
+from .errors import DimensionError, DynamicsError
 from .problem import SegmentProblem
 
 INTERIOR, TARGET, AVOID = 0, 1, 2
@@ -174,19 +174,19 @@ class ControlFields:
         fields = problem.sde.evaluate_controls(x, problem.controls)
         for u, (b, sigma) in zip(problem.controls.values, fields, strict=True):
             c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
-            _check_fields(problem, u, b, sigma, c)
+            _check_fields(problem, "with control " + str(dict(zip(problem.controls.names, u.tolist(),
+                                                                  strict=True))), b, sigma, c)
             yield b, sigma, c
 
 
-def _check_fields(problem: SegmentProblem, u, b, sigma, c) -> None:
+def _check_fields(problem: SegmentProblem, control: str, b, sigma, c) -> None:
     grid = problem.grid
     for name, arr in (("drift", b), ("diffusion", sigma), ("running cost", c[None, :])):
         bad = ~np.isfinite(arr)
         if bad.any():
             d, s = np.argwhere(bad)[0]
             raise DynamicsError(
-                f"{name} is {arr[d, s]} at state {_describe_state(problem, s)} with control "
-                f"{dict(zip(problem.controls.names, u.tolist(), strict=True))}"
+                f"{name} is {arr[d, s]} at state {_describe_state(problem, s)} {control}"
                 f"{' (axis ' + grid.names[d] + ')' if arr.shape[0] > 1 else ''}; "
                 "fix the dynamics there or shrink the grid to exclude it"
             )
@@ -202,12 +202,14 @@ def evaluate_fields(problem: SegmentProblem) -> list[tuple[np.ndarray, np.ndarra
     return list(ControlFields(problem))
 
 
-def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64, kernels: bool | None = None):
+def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64, kernels: bool | None = None,
+                       controls=None):
     """Probabilities ``(n, K, 2 ndim)``, the shared neighbour table ``(n, 2 ndim)`` and holding times.
 
     Large grids use one numba kernel per control (:func:`chain_kernels.upwind_step`, see
     :data:`KERNEL_BUILD_MIN`; ``kernels`` forces either path). The kernel does numpy's arithmetic in
-    numpy's order, so both paths give identical results (tests/test_chain.py).
+    numpy's order, so both paths give identical results (tests/test_chain.py). ``controls`` is
+    unused: the rates need only the fields.
     """
     grid = problem.grid
     n, ndim, K = grid.size, grid.ndim, len(fields)
@@ -265,17 +267,50 @@ def build_chain(problem: SegmentProblem, dtype=None) -> MarkovChain:
     fields = ControlFields(problem)
     dtype = problem.scheme.dtype if dtype is None else dtype
     prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, fields, dtype)
+    grid, x = problem.grid, problem.coordinates
+    return _assemble(problem, prob, neighbours, dt, lambda k: problem.costs.running_values(
+        problem.sde, grid.names, problem.controls.names, x, problem.controls.values[k]))
+
+
+def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None) -> MarkovChain:
+    """The chain of one feedback law: a single "control" per state, ``controls[:, s]`` at state ``s``.
+
+    For the Kolmogorov equation of a policy on a grid other than the one it was solved on (see
+    :mod:`solvers.kolmogorov`, ``kolmogorov-richardson``): it holds one control's transitions, not
+    K. Needs dynamics and running cost written as expressions, which evaluate with one control
+    value per state.
+
+    Parameters
+    ----------
+    controls : ndarray, shape (m, n)
+        The control vector at every grid state.
+    """
+    x = problem.coordinates
+    controls = np.asarray(controls, dtype=float)
+    if controls.shape != (problem.controls.values.shape[1], problem.grid.size):
+        raise DimensionError(f"controls must have shape ({problem.controls.values.shape[1]}, "
+                             f"{problem.grid.size}), got {controls.shape}")
+    b, sigma = problem.sde.evaluate(x, controls)
+    c = problem.costs.running_values(problem.sde, problem.grid.names, problem.controls.names, x,
+                                     controls)
+    _check_fields(problem, "under the policy", b, sigma, c)
+    dtype = problem.scheme.dtype if dtype is None else dtype
+    prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, [(b, sigma, c)], dtype,
+                                                            controls=[controls])
+    return _assemble(problem, prob, neighbours, dt, lambda k: c)
+
+
+def _assemble(problem: SegmentProblem, prob, neighbours, dt, running_cost) -> MarkovChain:
+    """The chain from its transitions: costs (``running_cost(k)`` per control), status, checks."""
     moving = np.isfinite(dt)
     if _is_one(problem.costs.running):
         # minimum time: c dt is dt itself (inf where nothing moves), so the two share one array
         cost_dt = dt
     else:
         cost_dt = np.empty_like(dt)
-        grid, x = problem.grid, problem.coordinates
-        for k, u in enumerate(problem.controls.values):
-            c = problem.costs.running_values(problem.sde, grid.names, problem.controls.names, x, u)
-            cost_dt[:, k] = np.where(moving[:, k], c * np.where(moving[:, k], dt[:, k], 0.0),
-                                     np.inf)
+        for k in range(dt.shape[1]):
+            cost_dt[:, k] = np.where(moving[:, k], running_cost(k) * np.where(moving[:, k],
+                                                                             dt[:, k], 0.0), np.inf)
     if cost_dt is not dt and chain_cost_is_zero(cost_dt) and problem.costs.discount <= 0:
         raise DynamicsError("the running cost is 0 at every state and control and there is no "
                             "discount, so every policy costs 0; use running = 1 for minimum time")

@@ -204,7 +204,8 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
     Notes
     -----
     Levels that do not fit in memory are skipped and named in ``skipped``: the study then ends at
-    the finest level that fits.
+    the finest level that fits. Every level's U is its own chain's (the plain ``kolmogorov``
+    backend), whatever the problem's ``bk``.
     """
     levels = integer("levels", levels, minimum=1, maximum=8)
     coarsest = real("coarsest", coarsest, positive=True)
@@ -216,7 +217,10 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
         factor = coarsest / 2**i
         try:
             level_problem = scaled_problem(problem, factor)
-            controller, hjb, bk = solve_segment(level_problem, method=method, progress=progress)
+            # each level's own chain: the extrapolating backend would solve every level on a grid
+            # twice as fine, a two-grid estimate inside the study of grids
+            controller, hjb, bk = solve_segment(level_problem, method=method, bk_method="kolmogorov",
+                                                progress=progress)
         except ResourceError as exc:
             skipped.append(f"{factor:g} x step: {exc}")
             break

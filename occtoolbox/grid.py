@@ -202,6 +202,12 @@ class Grid:
     def periodic(self) -> np.ndarray:
         return np.array([a.periodic for a in self.axes], dtype=bool)
 
+    def refined(self) -> Grid:
+        """The grid with every step halved; it contains every node of this one (a bounded axis of
+        ``n`` nodes gets ``2n - 1``, a periodic one ``2n``)."""
+        return Grid(tuple(Axis(a.name, a.lo, a.hi, 2 * a.n if a.periodic else 2 * a.n - 1,
+                               a.periodic, a.units) for a in self.axes))
+
     def index(self, name: str) -> int:
         try:
             return self._names.index(name)

@@ -232,6 +232,9 @@ class SegmentProblem:
             "generator": self.generator,
             # only a non-default scheme enters, so upwind problems keep the hashes they had
             **({} if self.scheme.is_default else {"scheme": self.scheme.describe()}),
+            # the Kolmogorov backend changes U beyond the solvers' tolerance only when it is the
+            # extrapolating one; it enters then, so that a cached controller of the other is not served
+            **({} if self.settings.bk_method == "kolmogorov" else {"bk": self.settings.bk_method}),
         }
 
     @cached_property

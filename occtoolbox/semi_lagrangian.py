@@ -248,12 +248,14 @@ def _step(problem, setup: _Setup, drift, b, sigma, what: str):
     return prob, nbr, np.where(moving, taken, np.inf)
 
 
-def transitions(problem, fields, dtype=np.float64):
+def transitions(problem, fields, dtype=np.float64, controls=None):
     """Probabilities ``(n, K, J)``, neighbours ``(n, K, J)`` (int32) and holding times ``(n, K)``.
 
     ``fields`` holds ``(b, sigma, cost)`` per control, already checked to be finite. Jumps
     ``i 2^ndim ... (i + 1) 2^ndim - 1`` are the corners of branch ``i``; the last jump goes to the
     target and carries what the branches took there. Each control is held for the whole step.
+    ``controls`` (default: the problem's control values) gives the control of each field: a vector,
+    or one value per state (shape ``(m, n)``, for the chain of one feedback law).
     """
     fields = list(fields)  # every control's noise decides the branches, so all are needed at once
     grid = problem.grid
@@ -275,10 +277,11 @@ def transitions(problem, fields, dtype=np.float64):
     prob = np.empty((n, K, J), dtype=dtype)
     nbr = np.empty((n, K, J), dtype=np.int32)
     dt = np.empty((n, K))
-    for k, (u, (b, sigma, _)) in enumerate(zip(problem.controls.values, fields, strict=True)):
+    controls = problem.controls.values if controls is None else controls
+    for k, (u, (b, sigma, _)) in enumerate(zip(controls, fields, strict=True)):
         def drift(y, u=u):
             return problem.sde.evaluate(y, u)[0]
 
-        prob[:, k], nbr[:, k], dt[:, k] = _step(problem, setup, drift, b, sigma,
-                                                f"with control {u.tolist()}")
+        what = f"with control {u.tolist()}" if np.ndim(u) == 1 else "under the policy"
+        prob[:, k], nbr[:, k], dt[:, k] = _step(problem, setup, drift, b, sigma, what)
     return prob, nbr, dt

@@ -81,6 +81,8 @@ def test_every_mca_backend_through_the_contract(ref):
         assert np.abs(result.value - exact).max() <= ref.tol, name
         policies.append(result.policy)
     for name in available_solvers("policy"):
+        if not get_solver(name, kind="policy").can_solve(problem)[0]:
+            continue  # kolmogorov-richardson needs expression dynamics (tested in test_linear.py)
         solver = get_solver(name, kind="policy", problem=problem)
         for policy in policies:
             result = solver.solve(problem, policy, chain, options=SolveOptions(tol=1e-11))

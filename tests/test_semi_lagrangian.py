@@ -151,8 +151,9 @@ def test_semi_lagrangian_solvers_agree_on_coarse_intercept():
 
 @pytest.mark.slow
 def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
-    """On the paper grid the semi-Lagrangian U is much nearer the closed-loop Monte Carlo mean than
-    the upwind U (measured at 20 random states: 0.8-11.5% above it against 7.7-42%)."""
+    """On the paper grid the accurate file's U (semi-Lagrangian, extrapolated over the policy's
+    grids) is much nearer the closed-loop Monte Carlo mean than the upwind U (measured at 20 random
+    states: median -0.7% against +19%)."""
     from occtoolbox.closed_loop import closed_loop
 
     states = np.array([[100, 0, np.pi], [60, 0.5, 2.0], [30, -1.0, 0.3], [150, 2.5, -2.0],
@@ -165,5 +166,18 @@ def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
         biases[name] = np.array([s.bias for s in result.states])
     upwind, sl = biases.values()
     assert (upwind > 0.05).all()
-    assert np.median(np.abs(sl)) < 0.5 * np.median(upwind), biases
-    assert np.abs(sl).max() < 0.12, biases
+    assert np.median(np.abs(sl)) < 0.3 * np.median(upwind), biases
+    assert np.abs(sl).max() < 0.06, biases  # 2000 runs: the Monte Carlo CI alone is about 2%
+
+
+@pytest.mark.slow
+def test_accurate_file_meets_the_accuracy_target_against_its_own_edge_model():
+    """The trust issue's measure at 20 random grid states, 4000 runs each, dt = 0.05, the chain's
+    reflecting edge at R_max: |U - MC| <= max(2% of MC, CI95) at >= 18 of 20 (20 measured)."""
+    from occtoolbox.closed_loop import closed_loop, sample_states
+
+    controller, hjb, bk = solve_segment(load_problem(path("multi_vehicle_intercept_accurate.toml")))
+    assert hjb.success and bk.success and bk.method == "kolmogorov-richardson"
+    result = closed_loop(controller, sample_states(controller, 20, 1), runs=4000, dt=0.05, seed=1,
+                         edges="reflect")
+    assert sum(s.within for s in result.states) >= 18, result

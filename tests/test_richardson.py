@@ -1,0 +1,83 @@
+"""``kolmogorov-richardson``: U of a fixed policy from the problem's grid and the refined grid.
+
+References: the chain of every control built by build_chain (for the one-policy chain on the refined
+grid), the closed form of the Brownian exit time (for the extrapolation's order).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from occtoolbox import ArgumentError, SolveOptions, build_chain, get_solver, problem_from_dict
+from occtoolbox.chain import policy_chain
+from occtoolbox.problem_file import read_toml
+from occtoolbox.problems import path
+
+from reference_problems import SEMI_LAGRANGIAN, brownian_exit, coarse_intercept
+
+
+@pytest.mark.parametrize("scheme", ["upwind", "semi-lagrangian"])
+def test_policy_chain_equals_the_rows_of_the_full_chain(scheme):
+    """The chain of the constant law u = u_k equals control k's part of build_chain, bit for bit."""
+    problem = coarse_intercept(12, "policy chain", 30)
+    if scheme != "upwind":
+        problem = problem.with_(scheme=SEMI_LAGRANGIAN)
+    full = build_chain(problem)
+    for k in range(problem.controls.size):
+        controls = np.repeat(problem.controls.values[k][:, None], problem.grid.size, axis=1)
+        one = policy_chain(problem, controls)
+        np.testing.assert_array_equal(one.prob[:, 0], full.prob[:, k])
+        np.testing.assert_array_equal(one.dt[:, 0], full.dt[:, k])
+        np.testing.assert_array_equal(one.control_neighbours(0), full.control_neighbours(k))
+        np.testing.assert_array_equal(one.status, full.status)
+
+
+def _one_control_brownian(n: int):
+    data = read_toml(path("brownian_exit_1d.toml"))
+    data["axis"][0]["n"] = n
+    data["control"][0].update(lo=0.5, hi=0.5, n=1)  # u = u_max: U is the closed form
+    return problem_from_dict(data)
+
+
+def test_extrapolation_is_second_order_on_the_brownian_exit():
+    """Upwind chain, the closed-form exit time: U(h) converges at order 1, 2 U(h/2) - U(h) at 2."""
+    exact = lambda x: (2 - x) - (np.exp(-2 * x) - np.exp(-4)) / 2  # noqa: E731
+    errors = {}
+    for n in (21, 41, 81):
+        problem = _one_control_brownian(n)
+        chain = build_chain(problem)
+        policy = np.zeros(n, dtype=np.int64)
+        tight = SolveOptions(tol=1e-11)
+        plain = get_solver("kolmogorov").solve(problem, policy, chain, options=tight)
+        extrapolated = get_solver("kolmogorov-richardson").solve(problem, policy, chain,
+                                                                 options=tight)
+        assert plain.success and extrapolated.success, extrapolated.message
+        x = problem.coordinates[0]
+        errors[n] = (np.abs(plain.value - exact(x)).max(), np.abs(extrapolated.value - exact(x)).max())
+        assert extrapolated.info["refined_states"] == 2 * n - 1
+    plain_order = math.log2(errors[41][0] / errors[81][0])
+    extrapolated_order = math.log2(errors[41][1] / errors[81][1])
+    assert 0.8 <= plain_order <= 1.2 and extrapolated_order >= 1.8, errors
+    assert errors[41][1] <= errors[41][0] / 10
+
+
+def test_needs_expression_dynamics():
+    problem = brownian_exit(21)  # Python callables
+    solver = get_solver("kolmogorov-richardson")
+    ok, why = solver.can_solve(problem)
+    assert not ok and "expressions" in why
+    with pytest.raises(ArgumentError, match=r"expressions.*bk = 'kolmogorov'"):
+        solver.solve(problem, np.zeros(21, dtype=np.int64))
+
+
+def test_the_kolmogorov_backend_enters_the_hash_only_when_it_is_not_the_default():
+    """A cached controller solved with one Kolmogorov backend is not served for the other."""
+    data = read_toml(path("brownian_exit_1d.toml"))
+    default = problem_from_dict(data)
+    data.setdefault("solver", {})["bk"] = "kolmogorov"
+    assert problem_from_dict(data).hash == default.hash
+    data["solver"]["bk"] = "kolmogorov-richardson"
+    assert problem_from_dict(data).hash != default.hash
