@@ -239,31 +239,21 @@ class Grid:
     def corner_weights(self, x) -> tuple[np.ndarray, np.ndarray]:
         """Flat indices and multilinear weights of the ``2^ndim`` grid points around each state of
         ``x``, both of shape ``(n, 2^ndim)``; periodic axes wrap, bounded ones are clipped. Corner
-        ``c`` takes the upper point on axis ``d`` where bit ``d`` of ``c`` is set."""
-        x = self.as_points(x)
-        lower, weights = [], []
-        for d, axis in enumerate(self.axes):
-            t = (axis.wrap(x[d]) - axis.lo) / axis.step
-            if not axis.periodic:
-                t = np.clip(t, 0.0, axis.n - 1)
-            k = np.floor(t).astype(np.int64)
-            if not axis.periodic:
-                k = np.minimum(k, axis.n - 2)
-            lower.append(k)
-            weights.append(t - k)
+        ``c`` takes the upper point on axis ``d`` where bit ``d`` of ``c`` is set.
+
+        Computed by :func:`occtoolbox.table_kernels.corner_table` (numba, in parallel): the
+        semi-Lagrangian chain calls it for every branch point of every state.
+        """
+        from .table_kernels import corner_table  # the kernels import nothing from here
+
+        x = np.ascontiguousarray(self.as_points(x), dtype=float)
         n, corners = x.shape[1], 2 ** self.ndim
         index = np.empty((n, corners), dtype=np.int64)
         weight = np.empty((n, corners))
-        for corner in range(corners):
-            w = np.ones(n)
-            idx = []
-            for d, axis in enumerate(self.axes):
-                bit = (corner >> d) & 1
-                k = lower[d] + bit
-                idx.append(np.mod(k, axis.n) if axis.periodic else k)
-                w = w * (weights[d] if bit else 1.0 - weights[d])
-            index[:, corner] = np.ravel_multi_index(tuple(idx), self.shape)
-            weight[:, corner] = w
+        axes = self.axes
+        corner_table(x, np.array([a.lo for a in axes]), self.steps,
+                     np.array([a.n for a in axes], dtype=np.int64), self.periodic,
+                     np.array([a.hi - a.lo for a in axes]), index, weight)
         return index, weight
 
     def interpolate(self, values: np.ndarray, x) -> np.ndarray:

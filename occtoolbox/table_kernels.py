@@ -13,7 +13,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, prange
 
 
 @njit(cache=True, error_model="numpy")
@@ -90,3 +90,39 @@ def in_box(X, i, lo, hi, periodic, span, tol):
         elif not (lo[d] - tol[d] <= X[d, i] <= hi[d] + tol[d]):
             return False
     return True
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def corner_table(x, lo, step, n, periodic, span, index_out, weight_out):
+    """:meth:`occtoolbox.grid.Grid.corner_weights` for every column of ``x``, in parallel.
+
+    The arithmetic is that method's numpy arithmetic, operation for operation (the periodic wrap
+    ``lo + (x - lo) mod span`` before the division by the step, the clip, the product of the axes'
+    factors in axis order), so the results are identical; tests/test_chain.py holds them to it.
+    """
+    ndim, count = x.shape
+    corners = index_out.shape[1]
+    for i in prange(count):
+        lower = np.empty(ndim, dtype=np.int64)
+        frac = np.empty(ndim)
+        for d in range(ndim):
+            if periodic[d]:
+                t = (lo[d] + (x[d, i] - lo[d]) % span[d] - lo[d]) / step[d]
+                k = int(math.floor(t))
+            else:
+                t = min(max((x[d, i] - lo[d]) / step[d], 0.0), n[d] - 1.0)
+                k = min(int(math.floor(t)), n[d] - 2)
+            lower[d] = k
+            frac[d] = t - k
+        for corner in range(corners):
+            w = 1.0
+            flat = 0
+            for d in range(ndim):
+                bit = (corner >> d) & 1
+                k = lower[d] + bit
+                if periodic[d]:
+                    k = k % n[d]
+                flat = flat * n[d] + k
+                w = w * (frac[d] if bit else 1.0 - frac[d])
+            index_out[i, corner] = flat
+            weight_out[i, corner] = w

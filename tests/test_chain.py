@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -123,3 +125,46 @@ def test_consistency_check_catches_bad_probabilities(threshold, monkeypatch):
     prob[7, 0, :] = 0.3  # a row that does not sum to 1 is ignored where the control cannot move
     dt[7, 0] = np.inf
     check_consistency(replace(chain, prob=prob, dt=dt), problem)
+
+
+def _corner_weights_numpy(grid, x):
+    """The numpy form of Grid.corner_weights (the reference of its numba kernel)."""
+    lower, weights = [], []
+    for d, axis in enumerate(grid.axes):
+        t = (axis.wrap(x[d]) - axis.lo) / axis.step
+        if not axis.periodic:
+            t = np.clip(t, 0.0, axis.n - 1)
+        k = np.floor(t).astype(np.int64)
+        if not axis.periodic:
+            k = np.minimum(k, axis.n - 2)
+        lower.append(k)
+        weights.append(t - k)
+    n, corners = x.shape[1], 2 ** grid.ndim
+    index = np.empty((n, corners), dtype=np.int64)
+    weight = np.empty((n, corners))
+    for corner in range(corners):
+        w = np.ones(n)
+        idx = []
+        for d, axis in enumerate(grid.axes):
+            bit = (corner >> d) & 1
+            k = lower[d] + bit
+            idx.append(np.mod(k, axis.n) if axis.periodic else k)
+            w = w * (weights[d] if bit else 1.0 - weights[d])
+        index[:, corner] = np.ravel_multi_index(tuple(idx), grid.shape)
+        weight[:, corner] = w
+    return index, weight
+
+
+def test_corner_weights_kernel_equals_numpy():
+    """The numba corner weights equal the numpy arithmetic bit for bit: inside, on nodes, beyond
+    bounded edges and several turns around periodic axes."""
+    grid = Grid((Axis("r", 5.0, 204.0, 100), Axis("phi", -math.pi, math.pi, 72, True),
+                 Axis("alpha", -math.pi, math.pi, 72, True)))
+    rng = np.random.default_rng(0)
+    x = np.vstack([rng.uniform(-20, 230, 5000), rng.uniform(-12, 12, 5000),
+                   rng.uniform(-12, 12, 5000)])
+    x[:, :200] = grid.coordinates()[:, rng.choice(grid.size, 200)]  # exactly on nodes
+    want = _corner_weights_numpy(grid, x)
+    got = grid.corner_weights(x)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
