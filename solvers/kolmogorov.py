@@ -135,9 +135,12 @@ class RichardsonKolmogorov(PolicySolver):
         if converged:
             message = (f"U = 2 U(h/2) - U(h) on {problem.grid.size:,} and {fine_problem.grid.size:,} "
                        f"states; the largest correction is {correction:.3g} of max U")
+        elif not coarse.success:
+            message = f"the solve on the problem's grid failed: {coarse.message}"
+        elif not fine.success:
+            message = f"the solve on the refined grid failed: {fine.message}"
         else:
-            failed = coarse if not coarse.success else fine
-            message = f"the {'coarse' if failed is coarse else 'refined'} solve failed: {failed.message}"
+            message = "the extrapolated U is not finite; use bk = 'kolmogorov'"
         info = {"correction": correction, "refined_states": fine_problem.grid.size,
                 "coarse_iterations": coarse.iterations, "refined_iterations": fine.iterations,
                 "unextrapolated_states": int(kept.sum())}
