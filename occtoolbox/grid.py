@@ -11,6 +11,7 @@ import numpy as np
 from .checks import finite_points, integer, real
 from .errors import ArgumentError
 from .expressions import RESERVED
+from .table_kernels import corner_table
 
 #: The closed list of axis units and their factor to internal units. Angles are radians inside the
 #: library; ``""`` is a plain number (a length, a speed), stored as given.
@@ -244,8 +245,6 @@ class Grid:
         Computed by :func:`occtoolbox.table_kernels.corner_table` (numba, in parallel): the
         semi-Lagrangian chain calls it for every branch point of every state.
         """
-        from .table_kernels import corner_table  # the kernels import nothing from here
-
         x = np.ascontiguousarray(self.as_points(x), dtype=float)
         n, corners = x.shape[1], 2 ** self.ndim
         index = np.empty((n, corners), dtype=np.int64)

@@ -98,6 +98,9 @@ def test_base_file_parses(tmp_path):
         (("b = \"2*a\"", "b = \"2*zz\""), "parameters.b", "unknown name 'zz'"),
         (("[target]\nx = [0.9, 1.0]", "[target]\ny = [0.9, 1.0]"), "target.y", "not an axis"),
         (("[target]\nx = [0.9, 1.0]", "[target]"), "target", "empty box"),
+        (("[target]", "[scheme]\nprecision = \"half\"\n[target]"), "scheme.precision",
+         "must be one of ['double', 'single']"),
+        (("[target]", "[scheme]\nprecision = 32\n[target]"), "scheme.precision", "got 32"),
     ],
 )
 def test_every_file_error_names_file_key_and_fix(tmp_path, change, key, fix):

@@ -11,7 +11,7 @@ import math
 import numpy as np
 import pytest
 
-from occtoolbox import ArgumentError, SolveOptions, build_chain, get_solver, problem_from_dict
+from occtoolbox import ArgumentError, DimensionError, SolveOptions, build_chain, get_solver, problem_from_dict
 from occtoolbox.chain import policy_chain
 from occtoolbox.problem_file import read_toml
 from occtoolbox.problems import path
@@ -62,6 +62,12 @@ def test_extrapolation_is_second_order_on_the_brownian_exit():
     extrapolated_order = math.log2(errors[41][1] / errors[81][1])
     assert 0.8 <= plain_order <= 1.2 and extrapolated_order >= 1.8, errors
     assert errors[41][1] <= errors[41][0] / 10
+
+
+def test_policy_chain_refuses_controls_of_the_wrong_shape():
+    problem = _one_control_brownian(21)
+    with pytest.raises(DimensionError, match=r"controls must have shape \(1, 21\), got \(1, 20\)"):
+        policy_chain(problem, np.zeros((1, 20)))
 
 
 def test_needs_expression_dynamics():
