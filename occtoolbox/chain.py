@@ -91,6 +91,8 @@ class MarkovChain:
         """The neighbour table ``(n, J)`` of the jumps a fixed policy makes."""
         if self.structured:
             return self.neighbours
+        if self.neighbours.shape[1] == 1:  # the chain of one feedback law: a view, not a copy
+            return self.neighbours[:, 0]
         return np.ascontiguousarray(
             np.take_along_axis(self.neighbours, policy.astype(np.int64)[:, None, None], axis=1)[:, 0])
 

@@ -209,6 +209,23 @@ class Grid:
         return Grid(tuple(Axis(a.name, a.lo, a.hi, 2 * a.n if a.periodic else 2 * a.n - 1,
                                a.periodic, a.units) for a in self.axes))
 
+    def extended(self, margins) -> Grid:
+        """The grid with whole cells added beyond bounded edges: ``margins`` holds ``(axis, below,
+        above)`` triples in internal units, each rounded up to a whole number of steps. The steps
+        are unchanged, so the grid contains every node of this one."""
+        extra = {name: (below, above) for name, below, above in margins}
+        axes = []
+        for a in self.axes:
+            if a.name not in extra:
+                axes.append(a)
+                continue
+            if a.periodic:
+                raise ArgumentError(f"axis {a.name!r} is periodic; it has no edge to extend")
+            below, above = (math.ceil(m / a.step - 1e-9) for m in extra[a.name])
+            axes.append(Axis(a.name, a.lo - below * a.step, a.hi + above * a.step,
+                             a.n + below + above, False, a.units))
+        return Grid(tuple(axes))
+
     def index(self, name: str) -> int:
         try:
             return self._names.index(name)

@@ -101,6 +101,12 @@ class SolverSettings:
 
     ``tol`` bounds the error of V for the HJB (see docs/method.md), ``bk_tol`` the relative
     residual of the Kolmogorov system.
+
+    ``bk_margin`` holds ``(axis, below, above)`` triples, in internal units: U is computed on the
+    grid extended by that much beyond the bounded axis' edges, where the controller flies on with
+    its edge entries (nearest lookup clips), as it does in closed loop. Without a margin the chain
+    reflects there, which makes U too short near an edge that the flown paths cross (docs/method.md,
+    "Open edges").
     """
 
     hjb_method: str = "mca-pi"
@@ -108,11 +114,23 @@ class SolverSettings:
     tol: float = 1e-6
     bk_tol: float = 1e-10
     max_iterations: int = 100_000
+    bk_margin: tuple[tuple[str, float, float], ...] = ()
 
     def __post_init__(self) -> None:
         real("tol", self.tol, positive=True)
         real("bk_tol", self.bk_tol, positive=True)
         integer("max_iterations", self.max_iterations, minimum=1)
+        margins = []
+        for entry in self.bk_margin:
+            if not (isinstance(entry, tuple | list) and len(entry) == 3
+                    and isinstance(entry[0], str)):
+                raise ArgumentError(f"bk_margin entries must be (axis, below, above), got {entry!r}")
+            name = entry[0]
+            margins.append((name, *(real(f"bk_margin of axis {name!r}", v, nonnegative=True)
+                                    for v in entry[1:])))
+        if len({m[0] for m in margins}) != len(margins):
+            raise ArgumentError("bk_margin names an axis twice; give one (axis, below, above) each")
+        object.__setattr__(self, "bk_margin", tuple(margins))
         for name in ("hjb_method", "bk_method"):
             if not isinstance(getattr(self, name), str):
                 raise ArgumentError(f"{name} must be a solver name (a string)")
@@ -179,6 +197,10 @@ class SegmentProblem:
             names = [b[0] for b in region.bounds] if isinstance(region, Box) else [region.axis]
             for n in names:
                 self.grid.index(n)
+        for name, _, _ in self.settings.bk_margin:
+            if self.grid.axes[self.grid.index(name)].periodic:
+                raise ArgumentError(f"bk_margin: axis {name!r} is periodic and has no edge; "
+                                    "give margins for bounded axes only")
 
     def __repr__(self) -> str:
         grid = self.grid
@@ -235,6 +257,8 @@ class SegmentProblem:
             # the Kolmogorov backend changes U beyond the solvers' tolerance only when it is the
             # extrapolating one; it enters then, so that a cached controller of the other is not served
             **({} if self.settings.bk_method == "kolmogorov" else {"bk": self.settings.bk_method}),
+            **({"bk_margin": [list(m) for m in self.settings.bk_margin]}
+               if self.settings.bk_margin else {}),
         }
 
     @cached_property

@@ -30,7 +30,7 @@ TOP_KEYS = {
 AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
 CONTROL_KEYS = {"name", "lo", "hi", "n"}
 COST_KEYS = {"running", "penalty", "discount"}
-SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations"}
+SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin"}
 SCHEME_KEYS = {"name", "courant", "max_step", "substeps", "precision"}
 
 
@@ -69,7 +69,7 @@ def check_keys(path, section: str, table: Mapping, allowed: set[str]) -> None:
         raise ProblemFileError(path, key, f"unknown key; allowed keys are {sorted(allowed)}")
 
 
-def number(path, key: str, value, *, positive=False, integer=False) -> float:
+def number(path, key: str, value, *, positive=False, integer=False, nonnegative=False) -> float:
     """A finite number from a file, or an error naming the key."""
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
         raise ProblemFileError(path, key, f"expected a finite number, got {value!r}")
@@ -77,6 +77,8 @@ def number(path, key: str, value, *, positive=False, integer=False) -> float:
         raise ProblemFileError(path, key, f"expected an integer, got {value!r}")
     if positive and value <= 0:
         raise ProblemFileError(path, key, f"must be positive, got {value!r}")
+    if nonnegative and value < 0:
+        raise ProblemFileError(path, key, f"must be >= 0, got {value!r}")
     return float(value)
 
 
@@ -131,7 +133,7 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     if not isinstance(avoid_entries, list):
         raise ProblemFileError(path, "avoid", "expected [[avoid]] tables")
     avoid = tuple(_avoid(path, f"avoid[{i}]", e, grid) for i, e in enumerate(avoid_entries))
-    settings = _settings(path, _section(path, data, "solver", dict, required=False))
+    settings = _settings(path, _section(path, data, "solver", dict, required=False), grid)
     scheme = _scheme(path, _section(path, data, "scheme", dict, required=False))
 
     try:
@@ -348,9 +350,11 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
         raise ProblemFileError(path, "costs", str(exc)) from None
 
 
-def _settings(path, table: Mapping) -> SolverSettings:
+def _settings(path, table: Mapping, grid: Grid) -> SolverSettings:
     check_keys(path, "solver", table, SOLVER_KEYS)
     kwargs = {}
+    if "bk_margin" in table:
+        kwargs["bk_margin"] = _margins(path, table["bk_margin"], grid)
     for key, field_ in (("hjb", "hjb_method"), ("bk", "bk_method")):
         if key in table:
             if not isinstance(table[key], str):
@@ -363,6 +367,28 @@ def _settings(path, table: Mapping) -> SolverSettings:
         kwargs["max_iterations"] = int(number(path, "solver.max_iterations", table["max_iterations"],
                                                positive=True, integer=True))
     return SolverSettings(**kwargs)
+
+
+def _margins(path, table, grid: Grid) -> tuple[tuple[str, float, float], ...]:
+    """``bk_margin = { r = [below, above] }``, in the axes' file units, to internal units."""
+    key = "solver.bk_margin"
+    if not isinstance(table, Mapping):
+        raise ProblemFileError(path, key, "must be a table of axis = [below, above], e.g. "
+                               "{ r = [0, 20] }")
+    margins = []
+    for name, pair in table.items():
+        if name not in grid.names:
+            raise ProblemFileError(path, f"{key}.{name}", f"no axis named {name!r}; axes are "
+                                   f"{list(grid.names)}")
+        axis = grid.axes[grid.index(name)]
+        if axis.periodic:
+            raise ProblemFileError(path, f"{key}.{name}", "the axis is periodic and has no edge; "
+                                   "give margins for bounded axes only")
+        if not isinstance(pair, list) or len(pair) != 2:
+            raise ProblemFileError(path, f"{key}.{name}", f"must be [below, above], got {pair!r}")
+        below, above = (number(path, f"{key}.{name}", v, nonnegative=True) for v in pair)
+        margins.append((name, below * axis.scale, above * axis.scale))
+    return tuple(margins)
 
 
 def _scheme(path, table: Mapping) -> Scheme:

@@ -25,8 +25,10 @@ state and control, so every solver runs on it unchanged.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from scipy.special import log_ndtr, ndtr
 
@@ -189,6 +191,11 @@ def _restricted(target: Box, drop: list[str]) -> Box | None:
     return Box(rest) if rest else None
 
 
+#: States per block of the build: each block's work arrays (about 60 ndim doubles a state) stay
+#: small, and the blocks run in threads.
+BLOCK = 1 << 17
+
+
 class _Setup(NamedTuple):
     """What every control's step shares: computed once per chain."""
 
@@ -199,12 +206,13 @@ class _Setup(NamedTuple):
     watch: Box | None  # the target on the axes without noise, watched along the drift
 
 
-def _step(problem, setup: _Setup, drift, b, sigma, what: str):
-    """One step's jumps from every grid state under ``drift``: probabilities ``(n, J)``, neighbours
-    ``(n, J)`` and holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at the nodes."""
+def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
+    """One step's jumps from the grid states ``x`` under ``drift``: probabilities ``(n, J)``,
+    neighbours ``(n, J)`` and holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at
+    those states, ``in_avoid`` whether each lies in the avoid set. Every state's jumps depend on
+    that state alone, so any block of states gives the rows of the whole grid's step."""
     grid = problem.grid
-    x = problem.coordinates
-    n = grid.size
+    n = x.shape[1]
     axes, watch = setup.axes, setup.watch
     m = len(axes)
     branches = max(2 * m, 1)
@@ -216,7 +224,7 @@ def _step(problem, setup: _Setup, drift, b, sigma, what: str):
     tau = step_length(problem, b, sigma, m)
     moving = np.isfinite(tau) & ((np.abs(b) > 0).any(axis=0) | (sigma > 0).any(axis=0))
     foot, taken, since = follow_drift(problem, x, drift, np.where(moving, tau, np.inf),
-                                      setup.in_avoid, watch, what)
+                                      in_avoid, watch, what)
     moving &= taken > 0
     branch_points = [(None, foot)] if m == 0 else []
     for d in axes:
@@ -265,7 +273,8 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
     # the chain (probabilities and int32 neighbours), the fixed-policy system (weights and
     # neighbours) and the build's work arrays
     require_memory(f"the semi-Lagrangian chain of {n:,} states x {K} controls x {J} jumps",
-                   n * (K * J * (np.dtype(dtype).itemsize + 4) + J * 12 + 60 * grid.ndim * 8),
+                   n * (K * J * (np.dtype(dtype).itemsize + 4) + J * 12)
+                   + numba.get_num_threads() * min(n, BLOCK) * 60 * grid.ndim * 8,
                    "use fewer grid points or controls, or the upwind scheme")
     has_target = problem.target is not None and bool(problem.target_mask.any())
     setup = _Setup(
@@ -278,10 +287,23 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
     nbr = np.empty((n, K, J), dtype=np.int32)
     dt = np.empty((n, K))
     controls = problem.controls.values if controls is None else controls
+    x = problem.coordinates
+    blocks = [slice(lo, min(lo + BLOCK, n)) for lo in range(0, n, BLOCK)]
     for k, (u, (b, sigma, _)) in enumerate(zip(controls, fields, strict=True)):
-        def drift(y, u=u):
-            return problem.sde.evaluate(y, u)[0]
+        per_state = np.ndim(u) > 1
+        what = "under the policy" if per_state else f"with control {u.tolist()}"
 
-        what = f"with control {u.tolist()}" if np.ndim(u) == 1 else "under the policy"
-        prob[:, k], nbr[:, k], dt[:, k] = _step(problem, setup, drift, b, sigma, what)
+        def block_step(sl, u=u, b=b, sigma=sigma, per_state=per_state, what=what, k=k):
+            u_sl = u[:, sl] if per_state else u
+
+            def drift(y):
+                return problem.sde.evaluate(y, u_sl)[0]
+
+            prob[sl, k], nbr[sl, k], dt[sl, k] = _step(problem, setup, drift, x[:, sl], b[:, sl],
+                                                       sigma[:, sl], setup.in_avoid[sl], what)
+
+        # numpy and scipy's ufuncs release the GIL, so blocks run in parallel in threads; the
+        # blocks' work arrays, not the whole grid's, are what the build holds on top of the chain
+        with ThreadPoolExecutor(max(1, min(numba.get_num_threads(), len(blocks)))) as pool:
+            list(pool.map(block_step, blocks))  # re-raises a block's exception (DynamicsError)
     return prob, nbr, dt

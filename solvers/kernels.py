@@ -276,12 +276,18 @@ def line_gs_sweep(weights, nbr, b, x, line_start, stride, length, col, lower, in
 
 
 @njit(cache=True, nogil=True)
-def blocks_are_adjacent(block_of, nbr, n_blocks):
-    """True if every neighbour of every cell lies in the cell's block or a cyclically adjacent one."""
+def blocks_are_adjacent(block_of, nbr, n_blocks, weights):
+    """True if every neighbour of every cell lies in the cell's block or a cyclically adjacent one.
+
+    Jumps of weight 0 are skipped where ``weights`` has the shape of ``nbr`` (the semi-Lagrangian
+    chain points its target jump at one fixed, non-free state); pass an empty array to test all."""
     n, J = nbr.shape
+    weighted = weights.shape[0] == n
     for s in range(n):
         b = block_of[s]
         for j in range(J):
+            if weighted and weights[s, j] == 0.0:
+                continue
             step = (block_of[nbr[s, j]] - b) % n_blocks
             if step != 0 and step != 1 and step != n_blocks - 1:
                 return False

@@ -26,12 +26,70 @@ from .common import chain_for, finish
 from .linear import PolicySystem, hierarchy_for
 
 
+def flown_chain(problem, policy, grid):
+    """The problem on ``grid`` and the chain of ``policy`` as it is flown there with nearest lookup:
+    every node takes the control of its nearest node of the problem's grid, clipped at the grid's
+    edges, so that nodes beyond them keep the edge's controls as the closed loop does."""
+    on_grid = problem.with_(grid=grid)
+    flown = np.asarray(policy, dtype=np.int64)[problem.grid.nearest_index(on_grid.coordinates)]
+    return on_grid, policy_chain(on_grid, problem.controls.values[flown].T)
+
+
+def _policy_solve(chain, policy, options: SolveOptions, value0, name: str,
+                  overwrite_chain: bool = False):
+    """U of one policy on one chain: ``(U, converged, iterations, residual, bound, message)``.
+    ``overwrite_chain`` lets the system take the chain's probabilities (the chain is then spent)."""
+    free = chain.free_mask(hjb=False)
+    system = PolicySystem(chain, policy, free, np.zeros(chain.n_states), chain.dt, 0.0,
+                          hierarchy_for(chain, free), overwrite_chain=overwrite_chain)
+    progress = Progress(f"bk {name}", options.progress, callback=options.callback)
+    U, info = system.solve(value0, options.tol, options.max_iterations, progress)
+    progress.close(info.iterations, info.residual)
+    finite = bool(np.all(np.isfinite(U)))
+    converged = info.converged and finite and bool((U[free] >= 0).all())
+    bound = info.residual * float(np.max(U)) / max(1.0 - info.residual, 1e-300) if finite else None
+    if converged:
+        message = (f"relative residual {info.residual:.3g} <= tol {options.tol:g} after "
+                   f"{info.iterations} GMRES iterations")
+    else:
+        message = (f"relative residual {info.residual:.3g} > tol {options.tol:g} after "
+                   f"{info.iterations} iterations ({info.message}); check that the policy "
+                   "reaches the target from every state, or raise max_iterations")
+    return U, converged, info.iterations, info.residual, bound, message
+
+
+def _evaluation_grid(problem):
+    """The grid U is computed on: the problem's, extended by ``settings.bk_margin``."""
+    margin = problem.settings.bk_margin
+    return problem.grid.extended(margin) if margin else problem.grid
+
+
+def _needs_expressions(problem) -> tuple[bool, str]:
+    sde = problem.sde
+    if sde.drift_expressions is None or sde.diffusion_expressions is None:
+        return False, ("needs dynamics written as expressions (a problem file): the grid it adds "
+                       "evaluates them with one control value per state")
+    if not isinstance(problem.costs.running, (int, float, Expression)):
+        return False, "needs a running cost that is a number or an expression"
+    return True, ""
+
+
 @register
 class Kolmogorov(PolicySolver):
-    """Expected time to the target under a fixed policy, by GMRES on the policy's linear system."""
+    """Expected time to the target under a fixed policy, by GMRES on the policy's linear system.
+
+    With ``settings.bk_margin`` the system is the policy as flown on the grid extended beyond the
+    named edges (:func:`flown_chain`), and U is read back at the problem's nodes.
+    """
 
     name = "kolmogorov"
     kind = "policy"
+
+    def can_solve(self, problem) -> tuple[bool, str]:
+        if problem.settings.bk_margin:
+            ok, why = _needs_expressions(problem)
+            return ok, (f"with bk_margin {why}" if not ok else "")
+        return True, ""
 
     def solve(self, problem, policy, chain=None, *, options: SolveOptions | None = None,
               value0=None):
@@ -40,37 +98,41 @@ class Kolmogorov(PolicySolver):
         options = options or SolveOptions(tol=1e-6)
         if policy is None:
             raise ArgumentError("kolmogorov needs the policy (an index into the control set per state)")
-        chain = chain_for(problem, chain)
+        ok, why = self.can_solve(problem)
+        if not ok:
+            raise ArgumentError(f"{self.name} {why}; remove bk_margin")
+        if chain is not None:
+            chain = chain_for(problem, chain)  # refuses a chain of another problem
+        n = problem.grid.size
         policy = np.asarray(policy)
-        if policy.shape != (chain.n_states,):
-            raise ArgumentError(f"policy must have shape ({chain.n_states},), got {policy.shape}")
-        if policy.min() < 0 or policy.max() >= chain.n_controls:
-            raise ArgumentError(f"policy entries must be in [0, {chain.n_controls})")
-        if not (chain.status == TARGET).any():
-            raise ArgumentError("the problem has no target states, so the expected time to the "
-                                "target is infinite; the Kolmogorov solve needs a target")
-        start = time.perf_counter()
+        if policy.shape != (n,):
+            raise ArgumentError(f"policy must have shape ({n},), got {policy.shape}")
+        if policy.min() < 0 or policy.max() >= problem.controls.size:
+            raise ArgumentError(f"policy entries must be in [0, {problem.controls.size})")
         full_policy = policy.astype(np.int64)
-        free = chain.free_mask(hjb=False)
-        boundary = np.zeros(chain.n_states)
-        system = PolicySystem(chain, full_policy, free, boundary, chain.dt, 0.0,
-                              hierarchy_for(chain, free))
-        progress = Progress(f"bk {self.name}", options.progress, callback=options.callback)
-        U, info = system.solve(value0, options.tol, options.max_iterations, progress)
-        progress.close(info.iterations, info.residual)
-        finite = bool(np.all(np.isfinite(U)))
-        converged = info.converged and finite and (U[free] >= 0).all()
-        bound = info.residual * float(np.max(U)) / max(1.0 - info.residual, 1e-300) if finite else None
-        if converged:
-            message = (f"relative residual {info.residual:.3g} <= tol {options.tol:g} after "
-                       f"{info.iterations} GMRES iterations")
+        start = time.perf_counter()
+        grid = _evaluation_grid(problem)
+        if grid is problem.grid:
+            chain = chain_for(problem, chain)
+            _require_target(chain)
+            U, *rest = _policy_solve(chain, full_policy, options, value0, self.name)
         else:
-            message = (f"relative residual {info.residual:.3g} > tol {options.tol:g} after "
-                       f"{info.iterations} iterations ({info.message}); check that the policy "
-                       "reaches the target from every state, or raise max_iterations")
-        return finish(self.name, U, full_policy, info.iterations, info.residual,
-                      time.perf_counter() - start, converged, message, options, bound,
-                      status=None if finite else "failed")
+            on_grid, flown = flown_chain(problem, full_policy, grid)
+            _require_target(flown)
+            guess = None if value0 is None else problem.grid.interpolate(value0, on_grid.coordinates)
+            U, *rest = _policy_solve(flown, np.zeros(grid.size, dtype=np.int64), options, guess,
+                                     self.name, overwrite_chain=True)
+            U = U[grid.nearest_index(problem.coordinates)]
+        converged, iterations, residual, bound, message = rest
+        finite = bool(np.all(np.isfinite(U)))
+        return finish(self.name, U, full_policy, iterations, residual, time.perf_counter() - start,
+                      converged, message, options, bound, status=None if finite else "failed")
+
+
+def _require_target(chain) -> None:
+    if not (chain.status == TARGET).any():
+        raise ArgumentError("the problem has no target states, so the expected time to the "
+                            "target is infinite; the Kolmogorov solve needs a target")
 
 
 @register
@@ -84,22 +146,23 @@ class RichardsonKolmogorov(PolicySolver):
     two grids; that is what makes the extrapolation sound here, where extrapolating the HJB over
     grids, whose policies change with h, is not (docs/validation.md).
 
-    The refined grid holds one control per state (:func:`occtoolbox.chain.policy_chain`), so it
-    costs about ``2^ndim / K`` times the problem's chain. ``info`` reports the largest relative
-    correction ``max |U_{h/2} - U_h| / max U``, an estimate of the error of ``U_h`` itself.
+    Close to the target the two values can be outside that asymptotic range (within a step or two
+    of it, where U is a fraction of a step). There the correction is limited so that U is never
+    below half the finer value: ``U = max(2 U_{h/2} - U_h, U_{h/2} / 2)``, continuous in both, so
+    that solver tolerances cannot flip a state between two rules. ``info`` counts those states.
+
+    With ``settings.bk_margin`` both grids are extended beyond the named edges, as
+    :class:`Kolmogorov` does. The refined grid holds one control per state
+    (:func:`occtoolbox.chain.policy_chain`), so it costs about ``2^ndim / K`` times the problem's
+    chain. ``info`` reports the largest relative correction ``max |U_{h/2} - U_h| / max U``, an
+    estimate of the error of ``U_h`` itself.
     """
 
     name = "kolmogorov-richardson"
     kind = "policy"
 
     def can_solve(self, problem) -> tuple[bool, str]:
-        sde = problem.sde
-        if sde.drift_expressions is None or sde.diffusion_expressions is None:
-            return False, ("needs dynamics written as expressions (a problem file): the refined grid "
-                           "evaluates them with one control value per state")
-        if not isinstance(problem.costs.running, (int, float, Expression)):
-            return False, "needs a running cost that is a number or an expression"
-        return True, ""
+        return _needs_expressions(problem)
 
     def solve(self, problem, policy, chain=None, *, options: SolveOptions | None = None,
               value0=None):
@@ -110,41 +173,39 @@ class RichardsonKolmogorov(PolicySolver):
         options = options or SolveOptions(tol=1e-6)
         quiet = replace(options, on_failure="ignore")
         start = time.perf_counter()
+        policy = np.asarray(policy, dtype=np.int64)
+        grid = _evaluation_grid(problem)
+        # on the extended grid where there is a margin (the chain is then not needed)
         coarse = Kolmogorov().solve(problem, policy, chain, options=quiet, value0=value0)
-        fine_problem = problem.with_(grid=problem.grid.refined())
+        fine_problem, fine_chain = flown_chain(problem, policy, grid.refined())
         x_fine = fine_problem.coordinates
-        flown = np.asarray(policy, dtype=np.int64)[problem.grid.nearest_index(x_fine)]
-        fine_chain = policy_chain(fine_problem, problem.controls.values[flown].T)
-        fine = Kolmogorov().solve(fine_problem, np.zeros(fine_problem.grid.size, dtype=np.int64),
-                                  fine_chain, options=quiet,
-                                  value0=problem.grid.interpolate(coarse.value, x_fine))
+        fine_U, fine_ok, fine_iterations, fine_residual, fine_bound, fine_message = _policy_solve(
+            fine_chain, np.zeros(fine_problem.grid.size, dtype=np.int64), quiet,
+            problem.grid.interpolate(coarse.value, x_fine), self.name, overwrite_chain=True)
+        del fine_chain  # spent: its probabilities now hold the system's weights
         U_coarse = coarse.value
-        U_fine = fine.value[fine_problem.grid.nearest_index(problem.coordinates)]
-        U = 2.0 * U_fine - U_coarse
-        # near the target a state's two values can be far from the asymptotic range; never hand out
-        # a negative time: keep the finer value there, and say how many
-        kept = U < 0
-        U = np.where(kept, U_fine, U)
+        U_fine = fine_U[fine_problem.grid.nearest_index(problem.coordinates)]
+        U = np.maximum(2.0 * U_fine - U_coarse, 0.5 * U_fine)
+        limited = int(np.sum(2.0 * U_fine - U_coarse < 0.5 * U_fine))
         finite = bool(np.all(np.isfinite(U)))
-        converged = coarse.success and fine.success and finite
+        converged = coarse.success and fine_ok and finite
         scale = max(float(np.max(U)), 1e-300) if finite else np.inf
         correction = float(np.max(np.abs(U_fine - U_coarse))) / scale if finite else np.inf
         # the linear solves' errors pass through the extrapolation as |2 e_fine - e_coarse|
-        bound = (2.0 * fine.error_bound + coarse.error_bound
-                 if coarse.error_bound is not None and fine.error_bound is not None else None)
+        bound = (2.0 * fine_bound + coarse.error_bound
+                 if coarse.error_bound is not None and fine_bound is not None else None)
         if converged:
-            message = (f"U = 2 U(h/2) - U(h) on {problem.grid.size:,} and {fine_problem.grid.size:,} "
+            message = (f"U = 2 U(h/2) - U(h) on {grid.size:,} and {fine_problem.grid.size:,} "
                        f"states; the largest correction is {correction:.3g} of max U")
         elif not coarse.success:
             message = f"the solve on the problem's grid failed: {coarse.message}"
-        elif not fine.success:
-            message = f"the solve on the refined grid failed: {fine.message}"
+        elif not fine_ok:
+            message = f"the solve on the refined grid failed: {fine_message}"
         else:
             message = "the extrapolated U is not finite; use bk = 'kolmogorov'"
         info = {"correction": correction, "refined_states": fine_problem.grid.size,
-                "coarse_iterations": coarse.iterations, "refined_iterations": fine.iterations,
-                "unextrapolated_states": int(kept.sum())}
-        return finish(self.name, U, np.asarray(policy, dtype=np.int64),
-                      coarse.iterations + fine.iterations, max(coarse.residual, fine.residual),
-                      time.perf_counter() - start, converged, message, options, bound, info=info,
-                      status=None if finite else "failed")
+                "coarse_iterations": coarse.iterations, "refined_iterations": fine_iterations,
+                "limited_states": limited, "evaluation_states": grid.size}
+        return finish(self.name, U, policy, coarse.iterations + fine_iterations,
+                      max(coarse.residual, fine_residual), time.perf_counter() - start, converged,
+                      message, options, bound, info=info, status=None if finite else "failed")

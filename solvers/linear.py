@@ -147,11 +147,13 @@ PARALLEL_CELLS = 20_000
 SMOOTHER_BLOCKS = 8
 
 
-def smoother_blocks(first_index: np.ndarray, n_first: int, nbr: np.ndarray) -> np.ndarray | None:
+def smoother_blocks(first_index: np.ndarray, n_first: int, nbr: np.ndarray,
+                    weights: np.ndarray | None = None) -> np.ndarray | None:
     """Block starts for :func:`kernels.gs_sweep_blocks`, or None where the level is smoothed serially.
 
     Blocks are slabs of whole planes along the first axis (cells are ordered by it). They are valid
-    only if every neighbour lies in the same or a cyclically adjacent block, which is checked here.
+    only if every neighbour lies in the same or a cyclically adjacent block, which is checked here;
+    with ``weights``, jumps of weight 0 (which a sweep multiplies away) are not counted.
     """
     n = first_index.shape[0]
     if n < PARALLEL_CELLS or n_first < 4 or np.any(np.diff(first_index) < 0):
@@ -161,7 +163,8 @@ def smoother_blocks(first_index: np.ndarray, n_first: int, nbr: np.ndarray) -> n
     starts = np.searchsorted(first_index, edges, side="left").astype(np.int64)
     starts[-1] = n
     block_of = np.searchsorted(starts, np.arange(n), side="right") - 1
-    return starts if kernels.blocks_are_adjacent(block_of, nbr, blocks) else None
+    weights = np.empty((0, 0)) if weights is None else weights
+    return starts if kernels.blocks_are_adjacent(block_of, nbr, blocks, weights) else None
 
 
 class Hierarchy:
@@ -271,19 +274,29 @@ class PolicySystem:
 
     def __init__(self, chain: MarkovChain, policy: np.ndarray, free: np.ndarray,
                  boundary: np.ndarray, cost_dt: np.ndarray, discount: float,
-                 hierarchy: Hierarchy | None):
+                 hierarchy: Hierarchy | None, overwrite_chain: bool = False):
         n, J = chain.n_states, chain.prob.shape[2]
         self.free = free
         self.boundary = boundary
-        weights = np.empty((n, J))
+        # a one-control float64 chain can hold the weights in place of its probabilities, as
+        # scipy's overwrite_a does: on a refined grid that saves n J 8 bytes (0.56 GB on 4.1 M states)
+        in_place = (overwrite_chain and chain.n_controls == 1 and chain.prob.dtype == np.float64
+                    and chain.prob.flags.c_contiguous)
+        weights = chain.prob[:, 0] if in_place else np.empty((n, J))
         diag = np.empty(n)
         self.rhs = np.empty(n)
         kernels.policy_system(policy.astype(np.int64), chain.prob, chain.neighbours, chain.dt,
                               cost_dt, discount, free, boundary, weights, diag, self.rhs)
         # level 0 is the fine system; level k+1 the Galerkin operator of aggregation k
         if hierarchy is None:
-            self.ops = [(weights, chain.policy_neighbours(policy), diag)]
-            self.aggs, self.blocks = [], [None]
+            nbr = chain.policy_neighbours(policy)
+            self.ops = [(weights, nbr, diag)]
+            # without a hierarchy (the semi-Lagrangian chain) the Gauss-Seidel preconditioner is the
+            # whole cost; its jumps stay within a few planes, so the two-colour blocks run it in
+            # parallel where they are valid (checked, skipping the zero-weight target jump)
+            stride = n // chain.shape[0]
+            self.aggs = []
+            self.blocks = [smoother_blocks(np.arange(n) // stride, chain.shape[0], nbr, weights)]
         else:
             self.ops = [(weights, hierarchy.neighbours[0], diag)]
             self.aggs, self.blocks = hierarchy.levels, hierarchy.blocks

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -171,13 +172,20 @@ def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
 
 
 @pytest.mark.slow
-def test_accurate_file_meets_the_accuracy_target_against_its_own_edge_model():
-    """The trust issue's measure at 20 random grid states, 4000 runs each, dt = 0.05, the chain's
-    reflecting edge at R_max: |U - MC| <= max(2% of MC, CI95) at >= 18 of 20 (20 measured)."""
+@pytest.mark.parametrize("sample_seed, measured", [(1, 19), (2, 18)])
+def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed, measured):
+    """The trust issue's measure at 20 random grid states, 4000 runs each, dt = 0.05, the closed loop
+    as flown (free edges: r beyond R_max is clipped for the lookup only, which bk_margin models):
+    |U - MC| <= max(2% of MC, CI95) at >= 18 of 20 (measured: 19 and 18 on two samples)."""
     from occtoolbox.closed_loop import closed_loop, sample_states
 
-    controller, hjb, bk = solve_segment(load_problem(path("multi_vehicle_intercept_accurate.toml")))
+    controller, hjb, bk = _accurate()
     assert hjb.success and bk.success and bk.method == "kolmogorov-richardson"
-    result = closed_loop(controller, sample_states(controller, 20, 1), runs=4000, dt=0.05, seed=1,
-                         edges="reflect")
-    assert sum(s.within for s in result.states) >= 18, result
+    result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=4000, dt=0.05,
+                         seed=sample_seed, edges="free")
+    assert sum(s.within for s in result.states) >= 18, (measured, result)
+
+
+@functools.cache
+def _accurate():
+    return solve_segment(load_problem(path("multi_vehicle_intercept_accurate.toml")))
