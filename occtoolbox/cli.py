@@ -415,7 +415,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-time", type=_positive_float, help="paths running then are timeouts "
                    "(default 10 max U)")
     p.add_argument("--edges", choices=("free", "reflect"), default="free",
-                   help="bounded axes: clipped for the lookup only, or reflecting like the chain")
+                   help="bounded axes: clipped for the lookup only (as flown), or reflecting "
+                   "at the grid's edges like a chain without [solver] bk_margin")
     p.add_argument("--avoid", choices=("pass", "stop"), default="pass",
                    help="paths go on through the avoid set (as U assumes) or stop there")
     p.add_argument("--plot", help="PNG of U against the Monte Carlo mean")

@@ -11,7 +11,8 @@ Conventions (the same as the Kolmogorov equation that defines U):
 - the target is tested on the unclipped state after every step; a target or avoid face lying on a
   bounded edge of the grid extends beyond that edge;
 - bounded axes are clipped only for the lookup (``edges="free"``, the physical closed loop), or the
-  path is reflected at the edge as the Markov chain is (``edges="reflect"``);
+  path is reflected at the edge as the Markov chain is (``edges="reflect"``; a problem with
+  ``[solver] bk_margin`` computes U beyond such edges, for the free closed loop);
 - the avoid set is not absorbing for U, so paths go on through it (``avoid="pass"``) and the fraction
   that touched it is reported; ``avoid="stop"`` ends them there instead (the HJB's convention).
 """
