@@ -87,17 +87,17 @@ def test_margin_matches_the_closed_loop_with_free_edges():
     Carlo mean at x = 0 and 0.5 is the controller's U with a margin, within max(2%, CI95) as the
     trust target asks, and far outside it without one."""
     states = np.array([[0.0, 0.5]])
-    U = {}
+    within = {}
     for margin in (None, [4.0, 0.0]):
         controller, hjb, bk = solve_segment(brownian(margin=margin, bk="kolmogorov-richardson"))
         assert hjb.success and bk.success
         result = closed_loop(controller, states, runs=8000, dt=0.0025, edges="free", seed=11)
-        U[margin is None] = [s.within for s in result.states]
+        within["margin" if margin else "none"] = [s.within for s in result.states]
         for s in result.states:
             half = 0.5 * (s.ci95[1] - s.ci95[0])
             assert s.reached == 1.0 and half < 0.02 * s.mc_mean
-    assert U[False] == [True, True]  # with the margin
-    assert U[True] == [False, False]  # the chain's wall at 0 is not the flown loop's
+    assert within["margin"] == [True, True]
+    assert within["none"] == [False, False]  # the chain's wall at 0 is not the flown loop's
 
 
 def test_margin_enters_the_hash_and_is_read_in_file_units():
