@@ -12,6 +12,7 @@ from .closed_loop import closed_loop
 from .convergence import grid_convergence
 from .dynamics import SDE, ControlSet
 from .errors import (
+    AccuracyWarning,
     ArgumentError,
     ControllerFileError,
     ConvergenceError,
@@ -49,6 +50,7 @@ from .supervisor import SwitchingSupervisor
 
 __all__ = [
     "SDE",
+    "AccuracyWarning",
     "ArgumentError",
     "Axis",
     "Box",

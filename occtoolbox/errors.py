@@ -52,6 +52,12 @@ class ConvergenceWarning(UserWarning):
     """A solver stopped before reaching its tolerance (issued when on_failure='warn')."""
 
 
+class AccuracyWarning(UserWarning):
+    """A number was computed to tolerance but is known to be less accurate than that at some states
+    (for example U where the two grids of ``kolmogorov-richardson`` disagree); the message says
+    where and how far."""
+
+
 class ControllerFileError(OcctError, OSError):
     """A saved controller is corrupt, tampered with, stale, or does not match the problem."""
 

@@ -59,12 +59,16 @@ class SolveResult:
 
     def summary(self) -> dict:
         """The JSON fields reported by the CLI."""
-        return {
+        fields = {
             "method": self.method,
             "iterations": int(self.iterations),
             "residual": float(self.residual),
             "seconds": round(float(self.seconds), 4),
         }
+        # states where a backend knows its number is less accurate (kolmogorov-richardson)
+        if "uncertain_states" in self.info:
+            fields["uncertain_states"] = int(self.info["uncertain_states"])
+        return fields
 
     def __repr__(self) -> str:
         lines = [

@@ -16,11 +16,12 @@ from dataclasses import replace
 import numpy as np
 
 from occtoolbox.chain import TARGET, policy_chain
-from occtoolbox.errors import ArgumentError
+from occtoolbox.errors import AccuracyWarning, ArgumentError, warn_caller
 from occtoolbox.expressions import Expression
 from occtoolbox.options import SolveOptions
 from occtoolbox.progress import Progress
 from occtoolbox.registry import PolicySolver, register
+from occtoolbox.sets import Box
 
 from .common import chain_for, finish
 from .linear import PolicySystem, hierarchy_for
@@ -129,6 +130,41 @@ class Kolmogorov(PolicySolver):
                       converged, message, options, bound, status=None if finite else "failed")
 
 
+#: A state's U is flagged as uncertain where its two grids' values differ by more than this fraction
+#: of U(h/2) and more than :data:`UNCERTAIN_OF_MAX` of max U. On the accurate file these are states
+#: next to the target, where the closed loop measured U off by -56% to +20% (docs/validation.md).
+UNCERTAIN = 0.10
+UNCERTAIN_OF_MAX = 0.01
+
+
+def _uncertain(problem, U_fine, U_coarse) -> np.ndarray:
+    spread = np.abs(U_fine - U_coarse)
+    free = ~(problem.target_mask | problem.avoid_mask)
+    return free & (spread > UNCERTAIN * U_fine) & (spread > UNCERTAIN_OF_MAX * float(np.max(U_fine)))
+
+
+def _cells_from_target(problem, mask) -> int:
+    """The largest Chebyshev distance, in cells, from the states of ``mask`` to a target box (-1
+    where the target is not a box)."""
+    target = problem.target
+    if not isinstance(target, Box):
+        return -1
+    grid = problem.grid
+    x = problem.coordinates[:, mask]
+    cells = np.zeros(x.shape[1])
+    for name, lo, hi in target.bounds:
+        d = grid.index(name)
+        axis = grid.axes[d]
+        if axis.periodic:
+            span = axis.hi - axis.lo
+            off = np.abs(np.mod(x[d] - 0.5 * (lo + hi) + 0.5 * span, span) - 0.5 * span)
+            outside = np.maximum(off - 0.5 * (hi - lo), 0.0)
+        else:
+            outside = np.maximum(np.maximum(lo - x[d], x[d] - hi), 0.0)
+        cells = np.maximum(cells, outside / axis.step)
+    return int(np.ceil(cells.max() - 1e-9))
+
+
 def _require_target(chain) -> None:
     if not (chain.status == TARGET).any():
         raise ArgumentError("the problem has no target states, so the expected time to the "
@@ -146,10 +182,15 @@ class RichardsonKolmogorov(PolicySolver):
     two grids; that is what makes the extrapolation sound here, where extrapolating the HJB over
     grids, whose policies change with h, is not (docs/validation.md).
 
-    Close to the target the two values can be outside that asymptotic range (within a step or two
-    of it, where U is a fraction of a step). There the correction is limited so that U is never
+    Close to the target the two values can be far outside that asymptotic range (within a few
+    cells of it, where the true U jumps at the target's faces). The correction is limited so that U is never
     below half the finer value: ``U = max(2 U_{h/2} - U_h, U_{h/2} / 2)``, continuous in both, so
     that solver tolerances cannot flip a state between two rules. ``info`` counts those states.
+
+    Where the two values differ by more than :data:`UNCERTAIN` of U (and :data:`UNCERTAIN_OF_MAX`
+    of max U), U is flagged as uncertain: an :class:`~occtoolbox.errors.AccuracyWarning` names how
+    many such states there are and how far from the target they lie, and ``info["uncertain_index"]``
+    lists them (flat indices).
 
     With ``settings.bk_margin`` both grids are extended beyond the named edges, as
     :class:`Kolmogorov` does. The refined grid holds one control per state
@@ -203,9 +244,21 @@ class RichardsonKolmogorov(PolicySolver):
             message = f"the solve on the refined grid failed: {fine_message}"
         else:
             message = "the extrapolated U is not finite; use bk = 'kolmogorov'"
+        uncertain = _uncertain(problem, U_fine, U_coarse) if finite else np.zeros(0, dtype=bool)
         info = {"correction": correction, "refined_states": fine_problem.grid.size,
                 "coarse_iterations": coarse.iterations, "refined_iterations": fine_iterations,
-                "limited_states": limited, "evaluation_states": grid.size}
+                "limited_states": limited, "evaluation_states": grid.size,
+                "uncertain_states": int(uncertain.sum()),
+                "uncertain_index": np.flatnonzero(uncertain)}
+        if uncertain.any():
+            info["uncertain_cells_from_target"] = _cells_from_target(problem, uncertain)
+            warn_caller(
+                f"{self.name}: at {int(uncertain.sum()):,} states U(h) and U(h/2) differ by more "
+                f"than {UNCERTAIN:.0%} of U (and {UNCERTAIN_OF_MAX:.0%} of max U), so U there is "
+                "far less accurate than elsewhere"
+                + (f"; they lie within {info['uncertain_cells_from_target']} cells of the target, "
+                   "where U jumps at the target's edge" if info["uncertain_cells_from_target"] >= 0
+                   else "") + " (docs/validation.md, 'Near the target')", AccuracyWarning)
         return finish(self.name, U, policy, coarse.iterations + fine_iterations,
                       max(coarse.residual, fine_residual), time.perf_counter() - start, converged,
                       message, options, bound, info=info, status=None if finite else "failed")

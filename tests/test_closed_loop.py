@@ -74,6 +74,9 @@ def test_results_depend_on_the_seed_only(brownian):
      {"axis.0.n": 20, "axis.1.step": 15, "axis.2.step": 15}),
 ])
 @pytest.mark.parametrize("lookup", ["nearest", "linear"])
+# the coarse copy of the accurate file flags its near-target states (tested against the closed loop
+# in tests/test_semi_lagrangian.py); here only the check's mechanics are tested
+@pytest.mark.filterwarnings("ignore::occtoolbox.errors.AccuracyWarning")
 def test_every_shipped_problem_can_be_checked(name, states, sizes, lookup):
     from occtoolbox import problem_from_dict
     from occtoolbox.problem_file import read_toml

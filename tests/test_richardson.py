@@ -87,3 +87,35 @@ def test_the_kolmogorov_backend_enters_the_hash_only_when_it_is_not_the_default(
     assert problem_from_dict(data).hash == default.hash
     data["solver"]["bk"] = "kolmogorov-richardson"
     assert problem_from_dict(data).hash != default.hash
+
+
+def test_uncertain_states_are_those_whose_two_grids_disagree():
+    """The flag: |U(h/2) - U(h)| above 10% of U(h/2) and 1% of max U, free states only; and the
+    Chebyshev distance in cells from the target box, periodic axes wrapped."""
+    from occtoolbox.solvers.kolmogorov import _cells_from_target, _uncertain
+
+    problem = coarse_intercept(12, "uncertain", 30)
+    n = problem.grid.size
+    fine = np.full(n, 100.0)
+    coarse = fine.copy()
+    free = np.flatnonzero(~(problem.target_mask | problem.avoid_mask))
+    coarse[free[:5]] = 115.0  # 15%: flagged
+    coarse[free[5:10]] = 105.0  # 5%: not flagged
+    blocked = np.flatnonzero(problem.avoid_mask)[:3]
+    coarse[blocked] = 200.0  # not free: never flagged
+    mask = _uncertain(problem, fine, coarse)
+    assert set(np.flatnonzero(mask)) == set(free[:5])
+    small = fine * 1e-3  # 15% of a U that is 1e-3 of max U elsewhere: below 1% of max U
+    small[0] = 100.0
+    assert not _uncertain(problem, small, small * 1.15)[1:].any()
+    target = np.zeros(n, dtype=bool)
+    target[np.flatnonzero(problem.target_mask)[:1]] = True
+    assert _cells_from_target(problem, target) == 0
+    x, grid = problem.coordinates, problem.grid
+    r, phi, alpha = (grid.index(name) for name in ("r", "phi", "alpha"))
+    on_box = (np.abs(x[phi]) < 0.1) & (np.abs(x[alpha]) < 0.1)  # phi = alpha = 0: inside in both
+    # r = 59.27: (59.27 - 15) / 18.09 = 2.45 cells above the box's r face
+    assert _cells_from_target(problem, on_box & np.isclose(x[r], 5 + 3 * grid.steps[r])) == 3
+    # phi = -pi at r = 5: 5 cells of pi/6 from the face at -pi/6, across the wrap as well
+    assert _cells_from_target(problem, np.isclose(x[r], 5.0) & np.isclose(x[phi], -np.pi)
+                              & (np.abs(x[alpha]) < 0.1)) == 5

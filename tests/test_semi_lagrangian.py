@@ -186,6 +186,25 @@ def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed, measured)
     assert sum(s.within for s in result.states) >= 18, (measured, result)
 
 
+@pytest.mark.slow
+def test_accurate_file_flags_the_states_where_U_is_off():
+    """The states that kolmogorov-richardson flags as uncertain lie next to the target, and there U
+    is far from the closed loop: at >= 4 of 6 of them (seeded) |U - MC| > 10% of MC (measured:
+    9 of 10 with 16,000 runs, -56% to +20%), where the 40 unflagged states checked are within 1.4%
+    but one."""
+    from occtoolbox.closed_loop import closed_loop
+
+    controller, hjb, bk = _accurate()
+    flagged = bk.info["uncertain_index"]
+    assert 0 < flagged.size < 0.01 * controller.problem.grid.size
+    assert bk.info["uncertain_cells_from_target"] <= 12
+    pick = np.random.default_rng(3).choice(flagged, 6, replace=False)
+    result = closed_loop(controller, controller.problem.coordinates[:, pick], runs=4000, dt=0.05,
+                         seed=3)
+    off = [abs(s.bias) > 0.10 for s in result.states]
+    assert sum(off) >= 4, result
+
+
 @functools.cache
 def _accurate():
     return solve_segment(load_problem(path("multi_vehicle_intercept_accurate.toml")))
