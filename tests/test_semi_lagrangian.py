@@ -187,7 +187,7 @@ def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed, measured)
 
 
 @pytest.mark.slow
-def test_accurate_file_flags_the_states_where_U_is_off():
+def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
     """The states that kolmogorov-richardson flags as uncertain lie next to the target, and there U
     is far from the closed loop: at >= 4 of 6 of them (seeded) |U - MC| > 10% of MC (measured:
     9 of 10 with 16,000 runs, -56% to +20%), where the 40 unflagged states checked are within 1.4%
@@ -195,6 +195,7 @@ def test_accurate_file_flags_the_states_where_U_is_off():
     from occtoolbox.closed_loop import closed_loop
 
     controller, hjb, bk = _accurate()
+    assert hjb.success and bk.success
     flagged = bk.info["uncertain_index"]
     assert 0 < flagged.size < 0.01 * controller.problem.grid.size
     assert bk.info["uncertain_cells_from_target"] <= 12
