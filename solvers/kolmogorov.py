@@ -256,9 +256,12 @@ class RichardsonKolmogorov(PolicySolver):
                 f"{self.name}: at {int(uncertain.sum()):,} states U(h) and U(h/2) differ by more "
                 f"than {UNCERTAIN:.0%} of U (and {UNCERTAIN_OF_MAX:.0%} of max U), so U there is "
                 "far less accurate than elsewhere"
-                + (f"; they lie within {info['uncertain_cells_from_target']} cells of the target, "
-                   "where U jumps at the target's edge" if info["uncertain_cells_from_target"] >= 0
-                   else "") + " (docs/validation.md, 'Near the target')", AccuracyWarning)
+                + (f"; they lie within {info['uncertain_cells_from_target']} cells of the target"
+                   if info["uncertain_cells_from_target"] >= 0 else "")
+                + "; info['uncertain_index'] lists them (docs/validation.md, 'Near the target')",
+                AccuracyWarning)
+            if converged:
+                message += f"; U is uncertain at {int(uncertain.sum()):,} states (AccuracyWarning)"
         return finish(self.name, U, policy, coarse.iterations + fine_iterations,
                       max(coarse.residual, fine_residual), time.perf_counter() - start, converged,
                       message, options, bound, info=info, status=None if finite else "failed")
