@@ -146,6 +146,14 @@ class Axis:
         span = self.hi - self.lo
         return self.lo + np.mod(np.asarray(x, dtype=float) - self.lo, span)
 
+    def offset(self, x: np.ndarray, centre: float) -> np.ndarray:
+        """``x - centre``, on a periodic axis the shorter way round (in ``[-span/2, span/2)``)."""
+        a = x - centre
+        if not self.periodic:
+            return a
+        span = self.hi - self.lo
+        return np.mod(a + 0.5 * span, span) - 0.5 * span
+
     def to_dict(self) -> dict:
         return {
             "name": self.name, "lo": self.lo, "hi": self.hi, "n": self.n,

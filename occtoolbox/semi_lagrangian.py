@@ -159,11 +159,8 @@ def bridge_hit(problem, d: int, start: np.ndarray, end: np.ndarray, tau: np.ndar
         return np.zeros(n)
     lo, hi = bounds[name]
     centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-    axis = grid.axes[d]
-    a = start[d] - centre
-    if axis.periodic:  # measure from the window's centre, on the branch the step starts on
-        span = axis.hi - axis.lo
-        a = np.mod(a + 0.5 * span, span) - 0.5 * span
+    # measured from the window's centre, on the branch the step starts on
+    a = grid.axes[d].offset(start[d], centre)
     z = a + (end[d] - start[d])
     ok = np.isfinite(since) & (since < tau) & (tau > 0)
     t1 = np.where(ok, since, 0.0)

@@ -155,12 +155,7 @@ def _cells_from_target(problem, mask) -> int:
     for name, lo, hi in target.bounds:
         d = grid.index(name)
         axis = grid.axes[d]
-        if axis.periodic:
-            span = axis.hi - axis.lo
-            off = np.abs(np.mod(x[d] - 0.5 * (lo + hi) + 0.5 * span, span) - 0.5 * span)
-            outside = np.maximum(off - 0.5 * (hi - lo), 0.0)
-        else:
-            outside = np.maximum(np.maximum(lo - x[d], x[d] - hi), 0.0)
+        outside = np.maximum(np.abs(axis.offset(x[d], 0.5 * (lo + hi))) - 0.5 * (hi - lo), 0.0)
         cells = np.maximum(cells, outside / axis.step)
     return int(np.ceil(cells.max() - 1e-9))
 
@@ -226,8 +221,9 @@ class RichardsonKolmogorov(PolicySolver):
         del fine_chain  # spent: its probabilities now hold the system's weights
         U_coarse = coarse.value
         U_fine = fine_U[fine_problem.grid.nearest_index(problem.coordinates)]
-        U = np.maximum(2.0 * U_fine - U_coarse, 0.5 * U_fine)
-        limited = int(np.sum(2.0 * U_fine - U_coarse < 0.5 * U_fine))
+        extrapolated = 2.0 * U_fine - U_coarse
+        U = np.maximum(extrapolated, 0.5 * U_fine)
+        limited = int(np.sum(extrapolated < 0.5 * U_fine))
         finite = bool(np.all(np.isfinite(U)))
         converged = coarse.success and fine_ok and finite
         scale = max(float(np.max(U)), 1e-300) if finite else np.inf

@@ -149,3 +149,18 @@ def test_a_margin_needs_expression_dynamics():
     problem = problem.with_(settings=SolverSettings(bk_margin=((problem.grid.names[0], 1.0, 0.0),)))
     ok, why = get_solver("kolmogorov").can_solve(problem)
     assert not ok and "expressions" in why
+
+
+def test_a_bad_margin_in_a_file_is_one_line_from_the_cli(tmp_path, capsys):
+    """The CLI names the file and key, says how to fix it, and prints no traceback."""
+    from occtoolbox.cli import main
+
+    text = path("brownian_exit_1d.toml").read_text().replace(
+        "[solver]", "[solver]\nbk_margin = { y = [0, 1] }")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text)
+    assert main(["solve", str(bad), "--out", str(tmp_path / "b.npz")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "bad.toml" in err and "solver.bk_margin.y" in err and "no axis named 'y'" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.toml"]
