@@ -72,6 +72,7 @@ def cmd_solve(args) -> int:
         f"{bk.seconds:.2f} s [{bk.status}]",
         f"U_max        {summary['U_max']:.4g}",
         f"U_min        {summary['U_min']:.4g}   (outside the target)",
+        f"U error      {_error_text(summary['U_error'])}",
         f"switch bound {summary['switch_bound']}   (Theorem 1, conservative, p = 0.05)",
         f"saved        {out}",
         f"seconds      load {timings['load']:.2f}, chain {timings['chain']:.2f}, HJB "
@@ -82,23 +83,38 @@ def cmd_solve(args) -> int:
     return 0 if not reasons else 1
 
 
+def _error_text(summary) -> str:
+    if summary is None:
+        return "no a posteriori estimate (bk = 'kolmogorov' solves one grid)"
+    return (f"a posteriori estimate: median {summary['median']:.3g} "
+            f"({100 * summary['relative_median']:.2g}% of U), 90% of states within "
+            f"{100 * summary['relative_p90']:.2g}% of U, max {summary['max']:.3g}")
+
+
 def _number(x) -> str:
     return "n/a" if x is None else f"{x:.3g}"
 
 
 # --------------------------------------------------------------------------- query
 def cmd_query(args) -> int:
+    import numpy as np
+
     from .segment import SegmentController
 
     controller = SegmentController.load(args.file)
     x = controller.parse_state(args.state)
+    controller.grid.require_inside(x, "--state")
     V = float(controller.value(x, args.lookup)[0])
     U = float(controller.expected_time(x, args.lookup)[0])
+    error = controller.expected_time_error(x, args.lookup)
+    error = None if error is None or not np.isfinite(error[0]) else float(error[0])
     u = controller.control(x, args.lookup)
     u = float(u[0]) if u.ndim == 1 else u[0].tolist()
-    payload = {"V": V, "U": U, "u": u}
-    _emit(args, payload, f"state {args.state} ({args.lookup} lookup)\nV = {V:.6g}\nU = {U:.6g}\n"
-          f"u = {u}")
+    payload = {"V": V, "U": U, "U_error": error, "u": u}
+    spread = (f" +- {error:.3g} (a posteriori estimate)" if error is not None else
+              "   (no error estimate: solved with bk = 'kolmogorov')")
+    _emit(args, payload, f"state {args.state} ({args.lookup} lookup)\nV = {V:.6g}\nU = {U:.6g}"
+          f"{spread}\nu = {u}")
     return 0
 
 
@@ -232,15 +248,19 @@ def cmd_check(args) -> int:
     if args.plot:
         plot(result, args.plot)
     rows = [f"{'state':34s} {'U':>9s} {'MC mean':>9s} {'95% CI':>21s} {'bias':>8s} "
-            f"{'reached':>8s} {'avoided':>8s} {'timeout':>8s}"]
+            f"{'reached':>8s} {'avoided':>8s} {'timeout':>8s} {'U error':>8s}"]
     for s in result.states:
         state = ",".join(f"{k}={v:.4g}" for k, v in s.state.items())
         rows.append(f"{state[:34]:34s} {s.U:9.2f} {s.mc_mean:9.2f} [{s.ci95[0]:8.2f}, {s.ci95[1]:8.2f}]"
                     f" {100 * s.bias:7.2f}% {s.reached:8.3f} {s.avoided:8.3f} {s.timeouts:8.3f}"
-                    f"{'' if s.within else '  *'}")
+                    f" {s.U_error:8.2f}{'' if s.within else '  *'}{'' if s.covered is not False else '  !'}")
     rows.append(f"{sum(s.within for s in result.states)} of {len(result.states)} states within "
                 f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup, "
                 f"{args.runs} runs per state, seed {result.seed}, {result.seconds:.1f} s")
+    covered = result.covered
+    if covered is not None:
+        rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "
+                    f"{len(result.states)} states (! not covered)")
     _emit(args, result.to_dict(), "\n".join(rows))
     return 0
 
@@ -256,6 +276,7 @@ def cmd_converge(args) -> int:
         check_output_file(args.plot, args.force)
     problem = load_problem(args.problem)
     states = np.stack([problem.grid.parse_state(s) for s in args.state], axis=1)
+    problem.grid.require_inside(states, "--state")
     study = grid_convergence(problem, states, levels=args.levels, coarsest=args.coarsest,
                              method=args.method, progress=not args.quiet)
     if args.plot:

@@ -37,6 +37,9 @@ EDGES = ("free", "reflect")
 AVOID_MODES = ("pass", "stop")
 #: Path status codes.
 RUNNING, REACHED, STOPPED, NONFINITE = 0, 1, 2, 3
+#: Largest time step accepted, as a multiple of :func:`default_dt` (a quarter of a cell per step):
+#: 40 times that crosses ten cells in one step.
+MAX_DT_FACTOR = 40.0
 #: Largest Monte Carlo accepted, in path-steps (an upper bound: finished paths stop).
 MAX_PATH_STEPS = 5e11
 
@@ -208,6 +211,7 @@ class StateCheck:
     avoided: float
     timeouts: float
     runs: int
+    U_error: float = math.nan
 
     @property
     def within(self) -> bool:
@@ -216,10 +220,21 @@ class StateCheck:
         return bool(math.isfinite(self.mc_mean)
                     and abs(self.U - self.mc_mean) <= max(0.02 * self.mc_mean, half))
 
+    @property
+    def covered(self) -> bool | None:
+        """Whether the controller's a posteriori error estimate covers the measured error:
+        ``|U - MC| <= U_error + the CI half-width`` (``None`` without an estimate)."""
+        if not math.isfinite(self.U_error):
+            return None
+        half = 0.5 * (self.ci95[1] - self.ci95[0])
+        return bool(math.isfinite(self.mc_mean) and abs(self.U - self.mc_mean) <= self.U_error + half)
+
     def to_dict(self) -> dict:
         return {"state": self.state, "U": self.U, "mc_mean": self.mc_mean, "ci95": list(self.ci95),
                 "bias": self.bias, "reached": self.reached, "avoided": self.avoided,
-                "timeouts": self.timeouts, "runs": self.runs, "within": self.within}
+                "timeouts": self.timeouts, "runs": self.runs, "within": self.within,
+                "U_error": self.U_error if math.isfinite(self.U_error) else None,
+                "covered": self.covered}
 
 
 @dataclass(frozen=True)
@@ -236,11 +251,18 @@ class ClosedLoopResult:
     seconds: float
     options: dict = field(default_factory=dict)
 
+    @property
+    def covered(self) -> int | None:
+        """States whose U error estimate covers the measured error (``None`` without estimates)."""
+        flags = [s.covered for s in self.states if s.covered is not None]
+        return sum(flags) if flags else None
+
     def to_dict(self) -> dict:
         return {"states": [s.to_dict() for s in self.states],
                 "settings": {"dt": self.dt, "lookup": self.lookup, "edges": self.edges,
                              "avoid": self.avoid, "seed": self.seed, "max_time": self.max_time},
-                "within": sum(s.within for s in self.states), "seconds": round(self.seconds, 3)}
+                "within": sum(s.within for s in self.states), "covered": self.covered,
+                "seconds": round(self.seconds, 3)}
 
     def __repr__(self) -> str:
         inside = sum(s.within for s in self.states)
@@ -314,14 +336,20 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     if problem.target is None:
         raise ArgumentError("the problem has no target, so there is no time to the target to check")
     grid = problem.grid
-    x0 = finite_points(states, grid.names)
+    x0 = grid.require_inside(finite_points(states, grid.names))
     runs = integer("runs", runs, minimum=2, maximum=10**7)
     choice("lookup", lookup, ("nearest", "linear"))
     choice("edges", edges, EDGES)
     choice("avoid", avoid, AVOID_MODES)
     seed_ = seed("seed", seed_)
     correction = boolean("correction", correction)
-    dt = default_dt(problem) if dt is None else real("dt", dt, positive=True)
+    suggested = default_dt(problem)
+    dt = suggested if dt is None else real("dt", dt, positive=True)
+    if dt > MAX_DT_FACTOR * suggested:
+        # a step that jumps many cells at once measures the time step, not the controller
+        raise ArgumentError(f"dt = {dt:g} is more than {MAX_DT_FACTOR:g} times the step at which a "
+                            f"path crosses a quarter of a cell ({suggested:.3g}); use a dt of about "
+                            f"{suggested:.3g} or less")
     U_max = float(np.max(controller.time_grid))
     max_time = real("max_time", max_time, positive=True) if max_time is not None else \
         max(10.0 * U_max, 100.0 * dt)
@@ -406,6 +434,8 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
 
     results = []
     U = controller.expected_time(x0, lookup=lookup)
+    U_error = controller.expected_time_error(x0, lookup=lookup)
+    U_error = np.full(x0.shape[1], np.nan) if U_error is None else U_error
     for j in range(x0.shape[1]):
         sl = slice(j * runs, (j + 1) * runs)
         reached = status[sl] == REACHED
@@ -420,7 +450,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             state, float(U[j]), mean, (mean - half, mean + half),
             (float(U[j]) - mean) / mean if mean > 0 else math.nan,
             float(reached.mean()), float(touched[sl].mean()),
-            float(np.mean(status[sl] == RUNNING)), runs))
+            float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j])))
     return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
                             time.perf_counter() - start, {"correction": correction})
 
@@ -432,8 +462,11 @@ def sample_states(controller, count: int, seed_: int = 0) -> np.ndarray:
     free = np.flatnonzero(~(problem.target_mask | problem.avoid_mask))
     if free.size == 0:
         raise ArgumentError("no grid state lies outside the target and the avoid set")
+    if count > free.size:
+        raise ArgumentError(f"sample: {count:,} states asked for, but only {free.size:,} grid states "
+                            f"lie outside the target and the avoid set; give at most {free.size:,}")
     rng = np.random.default_rng(seed_)
-    pick = rng.choice(free, size=min(count, free.size), replace=False)
+    pick = rng.choice(free, size=count, replace=False)
     return problem.coordinates[:, np.sort(pick)]
 
 

@@ -289,6 +289,27 @@ class Grid:
             out += weight[:, corner] * values[index[:, corner]]
         return out
 
+    def require_inside(self, x, what: str = "state") -> np.ndarray:
+        """``x`` (internal units, shape ``(ndim,)`` or ``(ndim, n)``) as points, refused with an
+        :class:`ArgumentError` naming the axis where a state lies beyond a bounded edge.
+
+        Lookups clip there (r beyond R_max reads R_max), which is right for a flown controller and
+        wrong for a number reported at that state: U and V beyond an edge are not the grid's."""
+        points = self.as_points(x)
+        for d, axis in enumerate(self.axes):
+            if axis.periodic:
+                continue
+            tol = 1e-9 * axis.step
+            bad = (points[d] < axis.lo - tol) | (points[d] > axis.hi + tol)
+            if bad.any():
+                v = points[d, int(np.argmax(bad))] / axis.scale
+                units = f" {axis.units}" if axis.units else ""
+                raise ArgumentError(
+                    f"{what} component {axis.name}={v:.6g}{units} is outside the grid's "
+                    f"[{axis.lo / axis.scale:.6g}, {axis.hi / axis.scale:.6g}]{units}; give a state "
+                    "inside the grid (U and V are not known beyond it)")
+        return points
+
     def parse_state(self, text_or_mapping) -> np.ndarray:
         """A state from ``"r=204,phi=0,alpha=0"`` or a mapping, in the axes' display units."""
         example = ",".join(n + "=0" for n in self.names)

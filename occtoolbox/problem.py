@@ -17,7 +17,7 @@ from .errors import ArgumentError
 from .expressions import Expression
 from .grid import Grid, check_name
 from .scheme import Scheme
-from .sets import Box, Region, union_contains
+from .sets import Box, Region, face_sources, union_contains
 
 GENERATORS = ("ito", "paper")
 
@@ -235,6 +235,25 @@ class SegmentProblem:
     @cached_property
     def avoid_mask(self) -> np.ndarray:
         return union_contains(self.avoid, self.grid, self.coordinates) & ~self.target_mask
+
+    @cached_property
+    def _target_faces(self) -> tuple[np.ndarray, np.ndarray]:
+        return face_sources(self.grid, self.target_mask)
+
+    def flown_policy(self, policy: np.ndarray) -> np.ndarray:
+        """``policy`` as a lookup table flies it: every target node next to the outside takes the
+        control of the node just outside it (:func:`occtoolbox.sets.face_sources`).
+
+        The HJB and Kolmogorov equations never read a target node's control (the target absorbs),
+        so the solvers leave a placeholder there. A lookup does read it, at states up to half a cell
+        outside the box (nearest) or in the cells that straddle a face (multilinear); with the
+        placeholder a noise-free controller can push the state back out at the face and chatter
+        there forever. Returns a new array; ``policy`` is not changed.
+        """
+        policy = np.array(policy, copy=True)
+        faces, sources = self._target_faces
+        policy[faces] = policy[sources]
+        return policy
 
     @property
     def diffusion_factor(self) -> float:

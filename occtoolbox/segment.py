@@ -26,12 +26,16 @@ from .registry import get_solver
 from .result import SolveResult
 
 FORMAT = "occtoolbox-controller"
-#: Version 2: one digest over the metadata (definition included) and the arrays.
-FORMAT_VERSION = 2
+#: Version 3 adds the a posteriori error estimate of U per state (NaN where the Kolmogorov backend
+#: gives none); version 2 files, without it, still load. Both: one digest over the metadata
+#: (definition included) and the arrays.
+FORMAT_VERSION = 3
 LOOKUPS = ("nearest", "linear")
-#: The arrays of a controller file, their dtypes, and the members of its zip archive.
-ARRAYS = {"V": np.dtype("<f8"), "policy": np.dtype("<i4"), "U": np.dtype("<f8")}
-MEMBERS = frozenset(f"{k}.npy" for k in (*ARRAYS, "meta"))
+#: The arrays of a controller file, their dtypes, and the members of its zip archive, per version.
+ARRAYS = {"V": np.dtype("<f8"), "policy": np.dtype("<i4"), "U": np.dtype("<f8"),
+          "U_error": np.dtype("<f8")}
+VERSION_ARRAYS = {2: ("V", "policy", "U"), 3: tuple(ARRAYS)}
+MEMBERS = {v: frozenset(f"{k}.npy" for k in (*names, "meta")) for v, names in VERSION_ARRAYS.items()}
 #: Largest metadata member (problem description and definition as JSON), bytes.
 MAX_META_BYTES = 4_000_000
 META_KEYS = {"format", "version", "problem_hash", "description", "definition", "source", "digest",
@@ -47,7 +51,9 @@ def _digest(meta: Mapping, arrays: Mapping[str, np.ndarray]) -> str:
     bytes: any edit to a controller file, the embedded definition included, changes it."""
     h = hashlib.sha256()
     h.update(_canonical({k: v for k, v in meta.items() if k != "digest"}))
-    for name in ARRAYS:
+    version = meta.get("version")
+    names = VERSION_ARRAYS.get(version, ARRAYS) if isinstance(version, int) else ARRAYS
+    for name in names:
         a = np.ascontiguousarray(arrays[name])
         h.update(f"{name}:{a.dtype.str}:{a.shape}".encode())
         h.update(a.tobytes())
@@ -67,6 +73,10 @@ class SegmentController:
     (radians), shape ``(ndim,)`` or ``(ndim, n)``. Off-grid states are looked up at the nearest grid
     point (as in the paper) or interpolated multilinearly with periodic wrap-around; bounded axes
     are clipped to the grid (so r beyond R_max uses R_max).
+
+    With its problem given, the policy's entries at the target's face nodes are the controls of the
+    nodes just outside them (:meth:`SegmentProblem.flown_policy`): a state outside the target
+    never reads a control that no solver chose.
     """
 
     grid: Grid
@@ -78,6 +88,7 @@ class SegmentController:
     description: Mapping
     problem: SegmentProblem | None = None
     stages: Mapping = field(default_factory=dict)
+    error_grid: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, Grid) or not isinstance(self.controls, ControlSet):
@@ -88,11 +99,21 @@ class SegmentController:
             if arr.shape != (n,):
                 raise DimensionError(f"{name} must have shape ({n},), got {arr.shape}")
             object.__setattr__(self, name, arr)
+        if self.error_grid is not None:
+            error = np.asarray(self.error_grid, dtype=float)
+            if error.shape != (n,):
+                raise DimensionError(f"error_grid must have shape ({n},), got {error.shape}")
+            if np.any(error < 0):
+                raise ArgumentError("error_grid holds error estimates: they cannot be negative")
+            object.__setattr__(self, "error_grid", error)
         policy = self.policy_grid
         if not np.issubdtype(policy.dtype, np.integer) or (
                 n and (policy.min() < 0 or policy.max() >= self.controls.size)):
             # a negative index would silently wrap to the last control
             raise ArgumentError(f"policy_grid must hold control indices in [0, {self.controls.size})")
+        if self.problem is not None and self.problem.target is not None:
+            # lookups next to the target read its face nodes, where the solvers leave a placeholder
+            object.__setattr__(self, "policy_grid", self.problem.flown_policy(policy))
 
     def __repr__(self) -> str:
         outside = self.time_grid > 0
@@ -117,6 +138,16 @@ class SegmentController:
     def expected_time(self, x, lookup: str = "nearest") -> np.ndarray:
         """Expected time U to the target under the controller."""
         return self._lookup(self.time_grid, x, lookup)
+
+    def expected_time_error(self, x, lookup: str = "nearest") -> np.ndarray | None:
+        """The a posteriori estimate of U's error at ``x``, in time units, looked up as U is.
+
+        ``None`` when the Kolmogorov backend gave none (``kolmogorov`` solves one grid; the
+        estimate comes from ``kolmogorov-richardson``'s two). NaN where the estimate is missing.
+        """
+        if self.error_grid is None:
+            return None
+        return self._lookup(self.error_grid, x, lookup)
 
     def control(self, x, lookup: str = "nearest") -> np.ndarray:
         """Control at ``x``: shape ``(n,)`` for a scalar control, ``(n, m)`` otherwise."""
@@ -177,6 +208,9 @@ class SegmentController:
                        {"long_name": "index into the control set",
                         "control_names": ",".join(self.controls.names)}),
         }
+        if self.error_grid is not None:
+            data["U_error"] = (dims, self.error_grid.reshape(shape),
+                               {"long_name": "a posteriori estimate of the error of U (time units)"})
         for c, name in enumerate(self.controls.names):
             data[f"control_{name}"] = (dims, self.controls.values[self.policy_grid, c].reshape(shape),
                                        {"long_name": f"control {name} of the policy"})
@@ -209,7 +243,22 @@ class SegmentController:
             "U_max": U_max,
             "U_min": U_min,
             "switch_bound": conservative_switch_bound(U_min, U_max, p) if U_min > 0 else None,
+            "U_error": self.error_summary(),
         }
+
+    def error_summary(self) -> dict | None:
+        """Quantiles of the a posteriori error estimate of U over the states outside the target,
+        absolute and relative to U (``None`` without an estimate)."""
+        if self.error_grid is None:
+            return None
+        outside = (self.time_grid > 0) & np.isfinite(self.error_grid)
+        if not outside.any():
+            return None
+        error = self.error_grid[outside]
+        relative = error / self.time_grid[outside]
+        return {"max": float(error.max()), "median": float(np.median(error)),
+                "relative_median": float(np.median(relative)),
+                "relative_p90": float(np.quantile(relative, 0.9))}
 
     # ----------------------------------------------------------------- files
     def save(self, path: str | Path, overwrite: bool = False) -> Path:
@@ -222,7 +271,9 @@ class SegmentController:
         path = check_output_file(path, overwrite, hint="overwrite=True (CLI: --force)")
         arrays = {"V": np.asarray(self.value_grid, dtype="<f8"),
                   "policy": np.asarray(self.policy_grid, dtype="<i4"),
-                  "U": np.asarray(self.time_grid, dtype="<f8")}
+                  "U": np.asarray(self.time_grid, dtype="<f8"),
+                  "U_error": (np.full(self.grid.size, np.nan) if self.error_grid is None else
+                              np.asarray(self.error_grid, dtype="<f8"))}
         meta = {
             "format": FORMAT,
             "version": FORMAT_VERSION,
@@ -277,20 +328,26 @@ def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> Segment
         raise _bad(path, "not an occtoolbox controller file (it is not a zip archive)")
     with zipfile.ZipFile(path) as archive:
         infos = {i.filename: i for i in archive.infolist()}
-        if set(infos) != MEMBERS:
+        if "meta.npy" not in infos or not set(infos) <= MEMBERS[FORMAT_VERSION]:
             raise _bad(path, f"unexpected archive members {sorted(infos)[:8]} (expected "
-                       f"{sorted(MEMBERS)})")
+                       f"{sorted(MEMBERS[FORMAT_VERSION])})")
         if infos["meta.npy"].file_size > MAX_META_BYTES:
             raise _bad(path, f"metadata of {infos['meta.npy'].file_size:,} bytes is larger than "
                        f"{MAX_META_BYTES:,}")
         raw = _read_member(archive, "meta.npy", np.dtype("u1"), None, MAX_META_BYTES)
         meta = json.loads(raw.tobytes().decode())
+        grid, controls = _check_meta(path, meta)  # the version too: it says which members to expect
+        members = MEMBERS[meta["version"]]
+        if set(infos) != members:
+            raise _bad(path, f"unexpected archive members {sorted(infos)[:8]} (expected "
+                       f"{sorted(members)} for format v{meta['version']})")
         grid, controls = _check_meta(path, meta)
         n = grid.size
         require_memory(f"controller file {path} ({n:,} states)", 4 * 8 * n,
                        "check that it is the right file")
         arrays = {}
-        for name, dtype in ARRAYS.items():
+        for name in VERSION_ARRAYS[meta["version"]]:
+            dtype = ARRAYS[name]
             member = f"{name}.npy"
             # the uncompressed size, from the zip directory, before anything is inflated
             if infos[member].file_size > n * dtype.itemsize + 4096:
@@ -313,6 +370,11 @@ def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> Segment
     for name in ("V", "U"):
         if not np.all(np.isfinite(arrays[name])):
             raise _bad(path, f"array {name} holds NaN or infinite values")
+    error = arrays.get("U_error")
+    if error is not None and (np.any(error < 0) or np.any(np.isinf(error))):
+        raise _bad(path, "array U_error holds negative or infinite estimates")
+    if error is not None and np.isnan(error).all():
+        error = None  # solved by a backend that gives no estimate
     if problem is None and meta["definition"] is not None:
         try:
             problem = problem_from_dict(meta["definition"], meta["source"] or path)
@@ -322,7 +384,8 @@ def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> Segment
             raise _bad(path, "its embedded problem definition does not match the problem it was "
                        "solved for (the definition was edited)")
     return cls(grid, controls, arrays["V"], policy, arrays["U"], meta["problem_hash"],
-               meta["description"], problem, meta["stages"])
+               meta["description"], problem, meta["stages"], error)
+
 
 
 def _read_member(archive: zipfile.ZipFile, member: str, dtype: np.dtype, shape, limit: int):
@@ -354,9 +417,9 @@ def _check_meta(path, meta) -> tuple[Grid, ControlSet]:
         raise _bad(path, "its metadata is not a JSON object")
     if meta.get("format") != FORMAT:
         raise _bad(path, f"unsupported format {str(meta.get('format'))[:40]!r}")
-    if meta.get("version") != FORMAT_VERSION:
+    if meta.get("version") not in VERSION_ARRAYS or isinstance(meta.get("version"), bool):
         raise _bad(path, f"controller format v{str(meta.get('version'))[:10]} is not the format "
-                   f"v{FORMAT_VERSION} this occtoolbox reads (saved by another version)")
+                   f"v{sorted(VERSION_ARRAYS)} this occtoolbox reads (saved by another version)")
     if set(meta) != META_KEYS:
         raise _bad(path, f"metadata keys {sorted(map(str, meta))[:10]} are not {sorted(META_KEYS)}")
     for key, kinds in (("problem_hash", str), ("digest", str), ("description", dict),
@@ -421,6 +484,7 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
         problem.grid, problem.controls, hjb_result.value, bk_result.policy, bk_result.value,
         problem.hash, problem.describe(), problem,
         {"hjb": hjb_result.summary(), "bk": bk_result.summary()},
+        bk_result.info.get("error_estimate"),
     )
     return controller, hjb_result, bk_result
 

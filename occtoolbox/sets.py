@@ -102,6 +102,45 @@ class HalfSpace:
 Region = Box | HalfSpace
 
 
+def face_sources(grid: Grid, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The nodes of ``inside`` (a flat mask) that border a node outside it, and for each the node
+    outside to copy a control from.
+
+    A node borders the outside when a face neighbour (one step along one axis; periodic axes wrap,
+    bounded ones end at the grid's edge) lies outside ``inside``. Its source is the node reached by
+    stepping outward on every axis where that leaves ``inside``, upward first: for a box, that node
+    is outside (it is so on every axis stepped along), and it is the node diagonally across an
+    edge or corner of the box. These are the only nodes of a box that a nearest or multilinear
+    lookup at a state outside the box reads: such a state is beyond a face on some axis, so the
+    node it reads is one step inside of a node outside on that axis.
+
+    Returns
+    -------
+    faces, sources : ndarray of int64
+        Flat indices, of equal length.
+    """
+    inside = np.asarray(inside, dtype=bool)
+    nodes = np.flatnonzero(inside)
+    k = np.stack(np.unravel_index(nodes, grid.shape)) if nodes.size else \
+        np.zeros((grid.ndim, 0), dtype=np.int64)
+    source = k.copy()
+    for d, axis in enumerate(grid.axes):
+        for sign in (1, -1):
+            j = k.copy()
+            j[d] += sign
+            if axis.periodic:
+                j[d] %= axis.n
+                on_grid = np.ones(nodes.size, dtype=bool)
+            else:
+                on_grid = (j[d] >= 0) & (j[d] < axis.n)
+                j[d] = np.clip(j[d], 0, axis.n - 1)
+            leaves = on_grid & ~inside[np.ravel_multi_index(tuple(j), grid.shape)]
+            step_here = leaves & (source[d] == k[d])  # upward wins where both sides leave
+            source[d] = np.where(step_here, j[d], source[d])
+    moved = np.any(source != k, axis=0)
+    return nodes[moved], np.ravel_multi_index(tuple(source[:, moved]), grid.shape).astype(np.int64)
+
+
 def union_contains(regions: tuple[Region, ...], grid: Grid, x: np.ndarray) -> np.ndarray:
     """Mask of states inside any of ``regions`` (all False for an empty tuple)."""
     x = grid.as_points(x)

@@ -30,9 +30,12 @@ from .linear import PolicySystem, hierarchy_for
 def flown_chain(problem, policy, grid):
     """The problem on ``grid`` and the chain of ``policy`` as it is flown there with nearest lookup:
     every node takes the control of its nearest node of the problem's grid, clipped at the grid's
-    edges, so that nodes beyond them keep the edge's controls as the closed loop does."""
+    edges, so that nodes beyond them keep the edge's controls as the closed loop does, and target
+    face nodes hold the control of the node outside them, as the controller's table does
+    (``SegmentProblem.flown_policy``): refined nodes half a cell outside a face read it."""
     on_grid = problem.with_(grid=grid)
-    flown = np.asarray(policy, dtype=np.int64)[problem.grid.nearest_index(on_grid.coordinates)]
+    flown = problem.flown_policy(np.asarray(policy, dtype=np.int64))[
+        problem.grid.nearest_index(on_grid.coordinates)]
     return on_grid, policy_chain(on_grid, problem.controls.values[flown].T)
 
 
@@ -191,7 +194,9 @@ class RichardsonKolmogorov(PolicySolver):
     :class:`Kolmogorov` does. The refined grid holds one control per state
     (:func:`occtoolbox.chain.policy_chain`), so it costs about ``2^ndim / K`` times the problem's
     chain. ``info`` reports the largest relative correction ``max |U_{h/2} - U_h| / max U``, an
-    estimate of the error of ``U_h`` itself.
+    estimate of the error of ``U_h`` itself, and ``info["error_estimate"]``, the a posteriori
+    estimate of the error of U per state, ``max(|U_{h/2} - U_h|, |U - U_{h/2}|)`` (the controller
+    keeps it as ``error_grid``; docs/validation.md measures how often it covers the closed loop).
     """
 
     name = "kolmogorov-richardson"
@@ -241,7 +246,13 @@ class RichardsonKolmogorov(PolicySolver):
         else:
             message = "the extrapolated U is not finite; use bk = 'kolmogorov'"
         uncertain = _uncertain(problem, U_fine, U_coarse) if finite else np.zeros(0, dtype=bool)
-        info = {"correction": correction, "refined_states": fine_problem.grid.size,
+        # the a posteriori estimate of U's error per state: |U(h/2) - U(h)| estimates the error of
+        # U(h/2) at first order, and so bounds that of the extrapolated U where the two grids are
+        # in the asymptotic range; where the floor acts, the floor's own change is counted too
+        estimate = np.maximum(np.abs(U_fine - U_coarse), np.abs(U - U_fine))
+        estimate[problem.target_mask] = 0.0
+        info = {"error_estimate": estimate, "U_h": U_coarse, "U_h2": U_fine, "correction": correction,
+                "refined_states": fine_problem.grid.size,
                 "coarse_iterations": coarse.iterations, "refined_iterations": fine_iterations,
                 "limited_states": limited, "evaluation_states": grid.size,
                 "uncertain_states": int(uncertain.sum()),

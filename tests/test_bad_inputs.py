@@ -236,7 +236,7 @@ def test_zip_bomb_is_refused_before_inflating(tmp_path, brownian):
     arrays = _members(controller_file)
     f = tmp_path / "bomb.npz"
     with zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
-        for name in ("policy", "U", "meta"):
+        for name in ("policy", "U", "U_error", "meta"):  # every member of the current format
             buffer = io.BytesIO()
             np.save(buffer, arrays[name])
             z.writestr(f"{name}.npy", buffer.getvalue())

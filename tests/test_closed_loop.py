@@ -135,3 +135,33 @@ def test_check_command_json(tmp_path, capsys, brownian):
     assert "--state" in capsys.readouterr().err
     assert main(["check", str(f), "--state", "x=0.5", "--plot", str(png)]) == 2
     assert "--force" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("argv", "words"), [
+    (["check", "{f}", "--state", "x=-50"], ["x=-50", "outside the grid", "[0, 2]"]),
+    (["check", "{f}", "--state", "x=1000"], ["x=1000", "outside the grid"]),
+    (["query", "{f}", "--state", "x=2.5"], ["--state", "x=2.5", "outside the grid"]),
+    (["check", "{f}", "--state", "x=1", "--dt", "1e300"], ["dt = 1e+300", "use a dt of about"]),
+    (["check", "{f}", "--sample", "100000"], ["100,000 states asked for", "at most 40"]),
+])
+def test_check_and_query_refuse_what_would_be_a_wrong_number(tmp_path, capsys, brownian, argv, words):
+    """A state beyond a bounded edge (U there would be the edge's, or 0 below it), a time step that
+    jumps the grid, or more samples than free states: one line naming the argument, exit 2, and no
+    number printed."""
+    f = brownian.save(tmp_path / "b.npz")
+    code = main([a.replace("{f}", str(f)) for a in argv])
+    captured = capsys.readouterr()
+    assert code == 2 and captured.out == ""
+    err = captured.err.strip().splitlines()
+    assert len(err) == 1 and all(w in err[0] for w in words), err
+
+
+def test_closed_loop_refuses_states_outside_the_grid(brownian):
+    with pytest.raises(ArgumentError, match="outside the grid"):
+        closed_loop(brownian, np.array([[-0.5]]), runs=10, dt=0.01)
+
+
+def test_converge_refuses_a_state_outside_the_grid(capsys):
+    code = main(["converge", str(shipped("brownian_exit_1d.toml")), "--state", "x=5", "--levels", "2"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "x=5" in err[0] and "outside the grid" in err[0]

@@ -1,0 +1,189 @@
+"""No controller stalls at its target: lookups outside the target box read controls a solver chose.
+
+The HJB and Kolmogorov solvers leave a placeholder control at target nodes (the target absorbs, so
+no equation reads it), but a lookup at a state up to half a cell outside a face reads the face
+node. Before the face rule, a noise-free boat in a current was pushed back out at the face by the
+placeholder and chattered there until the time limit, from every start. These tests fly
+deterministic closed loops in 1-D, 2-D and 3-D, with both lookups and both schemes, and hold the
+flown time to the controller's own U: reached from every sampled state, within 1.05 U plus one
+cell's crossing time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from occtoolbox import problem_from_dict, solve_segment
+from occtoolbox.closed_loop import closed_loop, sample_states
+from occtoolbox.sets import face_sources
+
+
+def _line() -> dict:
+    """1-D: dx = u dt with u in {-1, 0, 1}; the placeholder (u = -1) pushes out at x = -0.5."""
+    return {"name": "line", "axis": [{"name": "x", "lo": -2.0, "hi": 2.0, "n": 41}],
+            "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}],
+            "drift": {"x": "u"}, "target": {"x": [-0.5, 0.5]},
+            "costs": {"running": 1, "penalty": 0}}
+
+
+def _boat() -> dict:
+    """2-D: unit speed, 16 headings, a current of 0.5 along +x; the placeholder heads along -x."""
+    return {"name": "boat", "parameters": {"c": 0.5},
+            "axis": [{"name": "x", "lo": -3.0, "hi": 3.0, "n": 61},
+                     {"name": "y", "lo": -3.0, "hi": 3.0, "n": 61}],
+            "control": [{"name": "theta", "lo": -math.pi, "hi": math.pi - 2 * math.pi / 16,
+                         "n": 16}],
+            "drift": {"x": "cos(theta) + c", "y": "sin(theta)"},
+            "target": {"x": [-0.5, 0.5], "y": [-0.5, 0.5]},
+            "costs": {"running": 1, "penalty": 0}}
+
+
+def _dubins() -> dict:
+    """3-D: a Dubins car (speed 1, turn rate in {-0.5, 0, 0.5}) to a box in the plane."""
+    return {"name": "dubins_box",
+            "axis": [{"name": "x", "lo": -8.0, "hi": 8.0, "n": 65},
+                     {"name": "y", "lo": -8.0, "hi": 8.0, "n": 65},
+                     {"name": "theta", "lo": -180, "hi": 180, "step": 10, "periodic": True,
+                      "units": "deg"}],
+            "control": [{"name": "w", "lo": -0.5, "hi": 0.5, "n": 3}],
+            "drift": {"x": "cos(theta)", "y": "sin(theta)", "theta": "w"},
+            "target": {"x": [-1.0, 1.0], "y": [-1.0, 1.0]},
+            "costs": {"running": 1, "penalty": 0}}
+
+
+#: (definition, the slowest speed toward the box, how far from the grid's edges the starts lie):
+#: the Dubins car starts two turning diameters inside, so that no flown path leaves the grid (beyond
+#: an open edge the chain reflects, which is the open-edge margin's business, not this test's)
+CASES = {"1-D line": (_line, 1.0, 0.0), "2-D boat": (_boat, 0.5, 0.0),
+         "3-D Dubins": (_dubins, 1.0, 4.0)}
+
+
+def _solve(make, scheme):
+    definition = make()
+    if scheme != "upwind":
+        definition["scheme"] = {"name": scheme}
+    controller, hjb, bk = solve_segment(problem_from_dict(definition))
+    assert hjb.success and bk.success
+    return controller
+
+
+#: The upwind chain's numerical diffusion lets it leak into the Dubins box from a circle that the
+#: flown car never leaves: from (-1.5, 0, 90 deg) the car turns at -0.5 around a circle of radius
+#: 2 that encloses the box, forever, while the chain's U is 6.0. That is the upwind chain's
+#: noise-free bias, not a face's placeholder; the semi-Lagrangian chain arrives.
+UPWIND_CIRCLES = pytest.mark.xfail(strict=True, reason="upwind U of a noise-free Dubins car is not "
+                                   "its flown time: it can circle the box")
+
+
+@pytest.mark.parametrize(("case", "scheme"), [
+    ("1-D line", "upwind"), ("1-D line", "semi-lagrangian"),
+    ("2-D boat", "upwind"), ("2-D boat", "semi-lagrangian"),
+    pytest.param("3-D Dubins", "upwind", marks=UPWIND_CIRCLES), ("3-D Dubins", "semi-lagrangian")])
+def test_noise_free_loop_arrives_within_its_u(case, scheme):
+    """From 20 seeded free states, with either lookup, every flown path reaches the target, and it
+    takes at most 1.05 U plus the time to cross one cell at the slowest speed toward the box."""
+    make, speed, inset = CASES[case]
+    controller = _solve(make, scheme)
+    grid = controller.grid
+    cell = float(max(a.step for a in grid.axes if not a.periodic)) / speed
+    problem = controller.problem
+    free = int((~(problem.target_mask | problem.avoid_mask)).sum())
+    states = sample_states(controller, min(2000, free), seed_=7)
+    inner = np.ones(states.shape[1], dtype=bool)
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            inner &= (states[d] >= axis.lo + inset) & (states[d] <= axis.hi - inset)
+    states = states[:, np.flatnonzero(inner)[:: max(1, int(inner.sum()) // 20)][:20]]
+    for lookup in ("nearest", "linear"):
+        if lookup == "linear" and case != "1-D line":
+            continue  # a heading cannot be interpolated across its seam; the line's control can
+        result = closed_loop(controller, states, runs=2, dt=0.01, lookup=lookup, seed=1)
+        for s in result.states:
+            assert s.reached == 1.0 and s.timeouts == 0.0, (case, scheme, lookup, s.state)
+            assert s.mc_mean <= 1.05 * s.U + cell, (case, scheme, lookup, s.state, s.mc_mean, s.U)
+
+
+def test_starts_half_a_cell_outside_each_face_arrive():
+    """The boat started just outside each face and corner of its box (the states whose nearest
+    node is a face node, so U reads 0 there) reaches it within one cell's crossing time at the
+    slowest speed toward the box (0.5, against the current)."""
+    controller = _solve(_boat, "upwind")
+    h = controller.grid.steps[0]
+    offsets = [(-1, 0), (1, 0), (0, -1), (0, 1), (1, 1), (-1, -1), (1, -1), (-1, 1)]
+    beyond = 0.5 + 0.4 * h  # nearest node: the face node at 0.5
+
+    def coordinate(side):
+        return side * beyond if side else 0.2
+
+    starts = np.array([[coordinate(sx), coordinate(sy)] for sx, sy in offsets]).T
+    result = closed_loop(controller, starts, runs=2, dt=0.002, seed=1)
+    for s in result.states:
+        assert s.reached == 1.0, s.state
+        assert s.mc_mean <= 1.05 * s.U + h / 0.5, (s.state, s.mc_mean, s.U)
+
+
+def test_outside_lookups_never_read_a_placeholder():
+    """At 5,000 seeded states within 1.5 cells outside the boat's box, the nearest lookup's control
+    is the policy of a node outside the box or of a face node that holds one (never the solvers'
+    placeholder); face sources lie outside the box."""
+    controller = _solve(_boat, "upwind")
+    problem = controller.problem
+    grid = problem.grid
+    faces, sources = face_sources(grid, problem.target_mask)
+    assert faces.size and not problem.target_mask[sources].any()
+    assert np.array_equal(controller.policy_grid[faces], controller.policy_grid[sources])
+    rng = np.random.default_rng(11)
+    h = grid.steps[0]
+    x = rng.uniform(-0.5 - 1.5 * h, 0.5 + 1.5 * h, size=(2, 20_000))
+    outside = ~problem.target.contains(grid, x)
+    x = x[:, outside][:, :5000]
+    node = grid.nearest_index(x)
+    reads_target = problem.target_mask[node]
+    assert reads_target.any()  # the case that used to stall is exercised
+    assert np.isin(node[reads_target], faces).all()
+
+
+def test_face_sources_of_a_periodic_box():
+    """On a periodic axis the box's faces wrap: a box across the seam has sources on both sides,
+    and a box touching a bounded edge has no face (and no source) beyond that edge."""
+    from occtoolbox.grid import Axis, Grid
+
+    grid = Grid((Axis("a", 0.0, 1.0, 10, periodic=True), Axis("b", 0.0, 1.0, 5)))
+    inside = np.zeros(grid.shape, dtype=bool)
+    inside[[9, 0, 1], 0:2] = True  # across the seam, touching b's lower edge
+    faces, sources = face_sources(grid, inside.ravel())
+    k = np.stack(np.unravel_index(faces, grid.shape))
+    s = np.stack(np.unravel_index(sources, grid.shape))
+    assert not inside.ravel()[sources].any()
+    assert set(map(tuple, k.T)) == {(9, 0), (1, 0), (9, 1), (0, 1), (1, 1)}  # not (0, 0)
+    # a = 9 steps down across the box's lower face (a = 0 above it is inside, across the seam);
+    # b = 0 lies on the grid's edge, so it steps up only where b + 1 is outside
+    by_face = {tuple(a): tuple(b) for a, b in zip(k.T, s.T, strict=True)}
+    assert by_face[(9, 0)] == (8, 0)
+    assert by_face[(1, 1)] == (2, 2)
+    assert by_face[(0, 1)] == (0, 2)
+
+
+def test_semi_lagrangian_points_off_a_noise_free_face_do_not_leak_into_it():
+    """Semi-Lagrangian chain of the noise-free boat: no jump from a state outside the box puts
+    interpolation weight on a target node (the drift path reaches the box only by crossing a face,
+    which the step stops at and sends to the target jump). Without the one-sided rule
+    (``semi_lagrangian.off_target``), a state next to a face put up to 0.88 of its weight there."""
+    from occtoolbox import build_chain
+
+    definition = _boat()
+    definition["scheme"] = {"name": "semi-lagrangian"}
+    problem = problem_from_dict(definition)
+    chain = build_chain(problem)
+    outside = ~problem.target_mask
+    corners = chain.prob.shape[2] - 1  # the last jump is the target jump
+    for k in range(problem.controls.size):
+        neighbours = chain.control_neighbours(k)[:, :corners]
+        weight = np.asarray(chain.prob[:, k, :corners], dtype=float)
+        leak = (weight * problem.target_mask[neighbours]).sum(axis=1)
+        assert leak[outside].max() <= 1e-12, (k, float(leak[outside].max()))  # rounding only
+    # and the chain still reaches the box: the target jump carries the states that cross a face
+    assert float(np.asarray(chain.prob[outside, :, -1]).max()) == 1.0
