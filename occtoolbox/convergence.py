@@ -204,7 +204,8 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
     Notes
     -----
     Levels that do not fit in memory are skipped and named in ``skipped``: the study then ends at
-    the finest level that fits. Every level's U is its own chain's (the plain ``kolmogorov``
+    the finest level that fits. If not even the coarsest fits, it raises
+    :class:`~occtoolbox.errors.ResourceError`. Every level's U is its own chain's (the plain ``kolmogorov``
     backend), whatever the problem's ``bk``.
     """
     levels = integer("levels", levels, minimum=1, maximum=8)
@@ -222,6 +223,10 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
             controller, hjb, bk = solve_segment(level_problem, method=method, bk_method="kolmogorov",
                                                 progress=progress)
         except ResourceError as exc:
+            if not solved:  # nothing to report: a study of no grid is not a result
+                raise ResourceError(f"no level of the study fits: the coarsest ({factor:g} x the "
+                                    f"file's step) is already too large ({exc}); use a larger "
+                                    "--coarsest") from None
             skipped.append(f"{factor:g} x step: {exc}")
             break
         if not (hjb.success and bk.success):

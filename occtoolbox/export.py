@@ -3,11 +3,13 @@
 Both go through :meth:`SegmentController.to_xarray`. Writes are atomic: the data goes to a temporary
 file (netCDF) or folder (zarr) beside the destination and is renamed into place, so an interrupted
 export leaves nothing half-written, and an existing destination is replaced only with ``overwrite``.
+A folder is replaced only if it is a zarr store this module wrote (:func:`is_exported_zarr`).
 """
 
 from __future__ import annotations
 
 import importlib.util
+import json
 import os
 import shutil
 import tempfile
@@ -40,6 +42,21 @@ def _write(write, path: Path) -> None:
     except (OSError, ValueError, TypeError) as exc:
         raise OutputPathError(f"writing {path} failed ({type(exc).__name__}: {exc}); nothing was "
                               "written there") from exc
+
+
+def is_exported_zarr(path: Path) -> bool:
+    """Whether the folder ``path`` is a zarr store that :func:`export_controller` wrote: its root
+    attributes (``.zattrs``, zarr format 2) name an occtoolbox controller."""
+    attrs = Path(path) / ".zattrs"
+    try:
+        if not attrs.is_file() or attrs.stat().st_size > 16_000_000:
+            return False
+        data = json.loads(attrs.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return False
+    return (isinstance(data, dict) and isinstance(data.get("occtoolbox_version"), str)
+            and isinstance(data.get("problem_hash"), str)
+            and str(data.get("title", "")).startswith("occtoolbox segment controller"))
 
 
 def export_controller(controller: SegmentController, path: str | Path, format: str = "netcdf",
@@ -87,6 +104,11 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
         raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
     if path.exists() and not path.is_dir():
         raise OutputPathError(f"{path} is a file; a zarr store is a folder: give another --out")
+    if path.exists() and not is_exported_zarr(path):
+        # --force replaces a store this toolbox wrote, never a user's folder
+        raise OutputPathError(f"{path} is a folder that occtoolbox did not export (it holds no zarr "
+                              "attributes of an occtoolbox controller); nothing was changed there: "
+                              "give another --out")
     if not path.parent.is_dir():
         raise OutputPathError(f"the folder {path.parent} does not exist; create it first")
     dataset = controller.to_xarray()

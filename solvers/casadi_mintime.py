@@ -39,7 +39,7 @@ from occtoolbox.errors import ArgumentError, DimensionError
 from occtoolbox.options import MinTimeOptions
 from occtoolbox.registry import MinTimeSolver, register
 from occtoolbox.result import CONVERGED, FAILED, UNCERTAIN, SolveResult
-from occtoolbox.sets import Box, HalfSpace
+from occtoolbox.sets import Box, HalfSpace, union_contains
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 TWO_PI = 2.0 * math.pi
@@ -211,6 +211,20 @@ def rollout_policy(problem, states: int):
     return result
 
 
+def _refuse_start_in_sets(problem, x0: np.ndarray) -> None:
+    """A start in the avoid set has no minimum time that avoids it (the path constraints would be
+    violated at t = 0, and IPOPT can still report a solution); one in the target has T* = 0."""
+    point = x0.reshape(-1, 1)
+    where = ", ".join(f"{a.name}={x0[d] / a.scale:.6g}{' ' + a.units if a.units else ''}"
+                      for d, a in enumerate(problem.grid.axes))
+    if problem.target is not None and problem.target.contains(problem.grid, point)[0]:
+        raise ArgumentError(f"the start {where} lies in the target: its minimum time is 0; give a "
+                            "start outside the target")
+    if problem.avoid and union_contains(problem.avoid, problem.grid, point)[0]:
+        raise ArgumentError(f"the start {where} lies in the avoid set, so no path from it avoids "
+                            "the set; give a start outside the [[avoid]] regions")
+
+
 @register
 class CasadiMinTime(MinTimeSolver):
     """Deterministic minimum time from one initial state (validation of the stochastic solvers)."""
@@ -250,6 +264,7 @@ class CasadiMinTime(MinTimeSolver):
         if x0.size != grid.ndim:
             raise DimensionError(f"x0 must have {grid.ndim} components {grid.names}, got {x0.size}")
         x0 = finite_points(x0, grid.names)[:, 0]
+        _refuse_start_in_sets(problem, x0)
         options = options or MinTimeOptions()
         start = time.perf_counter()
         n, m, N = grid.ndim, len(problem.controls.names), options.intervals

@@ -10,7 +10,7 @@ import pytest
 
 from occtoolbox.cli import main
 from occtoolbox.convergence import extrapolate, grid_convergence, observed_order, scaled_problem
-from occtoolbox.errors import ArgumentError
+from occtoolbox.errors import ArgumentError, ResourceError
 from occtoolbox.problem import SolverSettings
 from occtoolbox.scheme import Scheme
 
@@ -76,6 +76,22 @@ def test_levels_that_do_not_fit_are_skipped(monkeypatch):
     study = grid_convergence(brownian_exit(41), np.array([[0.5]]), levels=4, coarsest=1.0)
     assert [lv.shape for lv in study.levels] == [(41,), (81,)] and len(study.skipped) == 1
     assert "needs about" in study.skipped[0]
+
+
+def test_a_study_whose_coarsest_level_does_not_fit_is_refused(monkeypatch, capsys, tmp_path):
+    """With no level solved there is no study: one line naming --coarsest, exit 2, and no plot
+    (it used to exit 0 and write an empty one)."""
+    from occtoolbox.problems import path
+
+    # 41 and 81 states fit in 0.8 x 70 kB (the file loads), 161 do not
+    monkeypatch.setenv("OCCTOOLBOX_MEMORY_LIMIT", str(70_000))
+    with pytest.raises(ResourceError, match="--coarsest"):
+        grid_convergence(brownian_exit(41), np.array([[0.5]]), levels=2, coarsest=0.25)
+    png = tmp_path / "c.png"
+    code = main(["converge", str(path("brownian_exit_1d.toml")), "--state", "x=0.5", "--levels", "2",
+                 "--coarsest", "0.25", "--plot", str(png)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--coarsest" in err[0] and not png.exists()
 
 
 def test_cli_converge_json(capsys, tmp_path):

@@ -74,6 +74,27 @@ def test_cli_export_round_trips(controller, tmp_path, fmt, capsys):
     assert main(["export", str(src), "--format", fmt, "--out", str(out), "--force"]) == 0
 
 
+def test_zarr_force_never_deletes_a_users_folder(controller, tmp_path, capsys):
+    """``export --format zarr --force`` onto a folder of the user's files (not a store occtoolbox
+    wrote, even one with a ``.zattrs`` of its own) is refused in one line, and every file stays."""
+    pytest.importorskip("zarr")
+    src = tmp_path / "b.npz"
+    controller.save(src)
+    for name, files in (("notes", {"a.txt": "my notes", "sub/b.csv": "1,2"}),
+                        ("other.zarr", {".zattrs": '{"title": "someone else\'s store"}',
+                                        ".zgroup": '{"zarr_format": 2}'})):
+        folder = tmp_path / name
+        for rel, text in files.items():
+            (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+            (folder / rel).write_text(text)
+        assert main(["export", str(src), "--format", "zarr", "--out", str(folder), "--force"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "did not export" in err[0] and str(folder) in err[0]
+        for rel, text in files.items():
+            assert (folder / rel).read_text() == text
+        assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []
+
+
 def test_export_without_xarray_says_which_extra(controller, monkeypatch, tmp_path):
     import builtins
 

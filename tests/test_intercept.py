@@ -209,3 +209,11 @@ def test_scenario_needs_intercept_parameters(tmp_path, problems_dir):
     sc = Scenario(problems_dir / "brownian_exit_1d.toml", Pose(0, 0, 0), (Pose(1, 0, 0),))
     with pytest.raises(ArgumentError, match="v_A"):
         simulate(c, sc)
+
+
+def test_a_time_step_beyond_max_time_is_refused():
+    """dt > max_time leaves no step: every run would be reported as not captured."""
+    from occtoolbox import ArgumentError
+
+    with pytest.raises(ArgumentError, match="at most max_time"):
+        SimulationOptions(dt=10.0, max_time=5.0)

@@ -124,6 +124,24 @@ def test_coarse_deterministic_problem(problems_dir):
 
 
 @needs_casadi
+@pytest.mark.parametrize(("state", "words"), [("x=0,y=0", "avoid set"), ("x=3,y=0", "target")])
+def test_mintime_refuses_a_start_in_the_avoid_set_or_target(tmp_path, capsys, state, words):
+    """From inside the avoid set no path avoids it (IPOPT used to report `converged` and a T*); from
+    the target T* is 0. Both: one line naming the start, exit 2, no T* printed."""
+    lines = ['name = "around_a_box"', "[[axis]]", 'name = "x"', "lo = -5", "hi = 5", "n = 41",
+             "[[axis]]", 'name = "y"', "lo = -5", "hi = 5", "n = 41", "[[control]]", 'name = "th"',
+             "lo = -3.14159", "hi = 3.14159", "n = 17", "[drift]", 'x = "cos(th)"', 'y = "sin(th)"',
+             "[target]", "x = [2.9, 3.1]", "y = [-0.1, 0.1]", "[[avoid]]", "x = [-1, 1]", "y = [-1, 1]",
+             "[costs]", "running = 1", "penalty = 100"]
+    f = tmp_path / "box.toml"
+    f.write_text("\n".join(lines) + "\n")
+    code = main(["mintime", str(f), "--state", state])
+    captured = capsys.readouterr()
+    err = captured.err.strip().splitlines()
+    assert code == 2 and captured.out == "" and len(err) == 1 and words in err[0], err
+
+
+@needs_casadi
 def test_mintime_cli_reports_local_optima(problems_dir, capsys):
     code = main(["mintime", str(problems_dir / "double_integrator_2d.toml"), "--state",
                  "x=0.5,v=0.2", "--json"])

@@ -18,7 +18,7 @@ pytest.importorskip("distributed", reason="the study extra is not installed")
 pytest.importorskip("pyarrow", reason="the study extra is not installed")
 
 from occtoolbox import ProblemFileError
-from occtoolbox.errors import OutputExistsError
+from occtoolbox.errors import ArgumentError, OutputExistsError
 from occtoolbox.intercept import study as study_module
 from occtoolbox.intercept.study import load_study, run_study
 
@@ -208,6 +208,7 @@ def test_sizes_from_the_command_line_override_the_file(study_dir):
     ("p = [0.05, 0.2]", "axes.p"),
     ('conditions = ["one_inside_rmax", "first_outside_rmax"]', "scenario.conditions"),
     ('base = "scenario.toml"', "base"),
+    ("p = [0.05, 0.2]", "axes.dt"),
 ])
 def test_bad_study_files_name_the_key(study_dir, tmp_path, edit, key):
     replacement = {
@@ -216,12 +217,21 @@ def test_bad_study_files_name_the_key(study_dir, tmp_path, edit, key):
         "axes.p": "p = [1.5]",
         "scenario.conditions": 'conditions = ["everyone_inside"]',
         "base": 'base = "missing.toml"',
+        "axes.dt": "p = [0.05, 0.2]\ndt = [1.0, 1e9]",  # beyond any max_time: no step at all
     }[key]
     for name in ("coarse.toml", "scenario.toml"):
         (tmp_path / name).write_text((study_dir / name).read_text())
     (tmp_path / "study.toml").write_text(STUDY.replace(edit, replacement))
     with pytest.raises(ProblemFileError, match=key.replace(".", r"\.")):
         load_study(tmp_path / "study.toml")
+
+
+def test_sizes_that_would_give_no_rows_are_refused(study_dir):
+    """--draws 0 (or a library call with draws=0) would be a "complete" study of no rows."""
+    spec = load_study(study_dir / "study.toml")
+    for sizes in ({"draws": 0}, {"runs": 1}, {"draws": "ten"}):
+        with pytest.raises(ArgumentError):
+            spec.with_sizes(**sizes)
 
 
 def test_shipped_studies_parse():

@@ -29,6 +29,9 @@ class Pose:
 
 #: Longest simulation accepted, in time steps (max_time / dt).
 MAX_STEPS = 10_000_000
+#: Fewest time steps a simulation may have: with none, no run that starts outside every target can
+#: be captured, and a study or simulation would report nothing but timeouts.
+MIN_STEPS = 1
 #: Largest Monte Carlo accepted, in vehicle-steps (runs x vehicles x steps, an upper bound since
 #: captured runs stop): about an hour on 2 cores. Split bigger studies into several seeds.
 MAX_WORK = 1e11
@@ -53,6 +56,10 @@ class SimulationOptions:
         choice("lookup", self.lookup, LOOKUPS)
         if self.record_run is not None:
             object.__setattr__(self, "record_run", integer("record_run", self.record_run, minimum=0))
+        if self.steps < MIN_STEPS:
+            raise ArgumentError(f"max_time / dt = {self.max_time:g} / {self.dt:g} gives "
+                                f"{self.steps} steps, fewer than {MIN_STEPS}: no run could be "
+                                "captured after the start; give a dt of at most max_time")
         if self.steps > MAX_STEPS:
             raise ResourceError(f"max_time / dt = {self.max_time:g} / {self.dt:g} = {self.steps:,} "
                                 f"steps, more than the {MAX_STEPS:,} allowed; raise dt or lower "

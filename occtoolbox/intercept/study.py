@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from occtoolbox._io import dumps, write_atomic
+from occtoolbox.checks import integer
 from occtoolbox.errors import (
     ArgumentError,
     MissingDependencyError,
@@ -39,7 +40,7 @@ from occtoolbox.errors import (
 from occtoolbox.problem_file import check_keys, number, problem_from_dict, read_toml
 from occtoolbox.progress import Progress
 
-from .scenario import Pose, Scenario, load_scenario
+from .scenario import MIN_STEPS, Pose, Scenario, load_scenario
 from .study_figures import FIGURES, draw_all, draw_ratios
 
 STUDY_KEYS = {"name", "description", "base", "draws", "runs", "seed", "axes", "scenario"}
@@ -118,8 +119,8 @@ class StudySpec:
 
     def with_sizes(self, runs: int | None = None, draws: int | None = None) -> StudySpec:
         """The same study with ``runs`` and ``draws`` overridden (``--runs``, ``--draws``)."""
-        return replace(self, runs=self.runs if runs is None else int(runs),
-                       draws=self.draws if draws is None else int(draws))
+        return replace(self, runs=self.runs if runs is None else integer("runs", runs, minimum=2),
+                       draws=self.draws if draws is None else integer("draws", draws, minimum=1))
 
 
 def _scenario_record(scenario: Scenario) -> dict:
@@ -240,6 +241,12 @@ def load_study(path: str | Path) -> StudySpec:
         raise ProblemFileError(path, "axes", "expected a table of lists")
     axes = tuple((name, _axis_values(path, name, values, problem_params))
                  for name, values in axes_table.items())
+    max_time = base.simulation.max_time
+    for name, values in axes:
+        if name == "dt" and any(v > max_time / MIN_STEPS for v in values):
+            raise ProblemFileError(path, "axes.dt", f"a dt above the base scenario's max_time "
+                                   f"({max_time:g}) leaves no time step, so no run could be "
+                                   "captured; use values of at most max_time")
     distribution = None
     if "scenario" in data:
         distribution = _scenario_distribution(path, data["scenario"])
