@@ -25,7 +25,6 @@ state and control, so every solver runs on it unchanged.
 
 from __future__ import annotations
 
-import math
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -35,7 +34,7 @@ from scipy.special import log_ndtr, ndtr
 
 from .checks import require_memory
 from .errors import DynamicsError
-from .sets import BOUNDARY_TOLERANCE, Box, union_contains
+from .sets import Box, union_contains
 
 
 def _clip(grid, y: np.ndarray) -> np.ndarray:
@@ -194,18 +193,6 @@ def _restricted(target: Box, drop: list[str]) -> Box | None:
 BLOCK = 1 << 17
 
 
-class _Face(NamedTuple):
-    """The target's interval on one axis and the first grid nodes beyond it, as offsets from the
-    interval's centre (periodic axes: the shorter way round)."""
-
-    axis: int
-    centre: float
-    half: float
-    below: float  # -inf where no node lies below the interval (it reaches the grid's edge)
-    above: float  # +inf likewise
-    noisy: bool
-
-
 class _Setup(NamedTuple):
     """What every control's step shares: computed once per chain."""
 
@@ -214,65 +201,6 @@ class _Setup(NamedTuple):
     target_node: int  # where the target branch points (-1: no target)
     in_avoid: np.ndarray  # grid states inside the avoid set
     watch: Box | None  # the target on the axes without noise, watched along the drift
-    faces: tuple[_Face, ...]  # the target's intervals, for off_target
-
-
-def target_faces(problem, noisy: list[int]) -> tuple[_Face, ...]:
-    """The target's intervals, with the first grid nodes beyond each (see :func:`off_target`)."""
-    if problem.target is None:
-        return ()
-    grid = problem.grid
-    faces = []
-    for name, lo, hi in problem.target.bounds:
-        d = grid.index(name)
-        axis = grid.axes[d]
-        h, tol = axis.step, BOUNDARY_TOLERANCE
-        centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        k_above = math.floor((hi - axis.lo) / h + tol) + 1
-        k_below = math.ceil((lo - axis.lo) / h - tol) - 1
-        above = axis.lo + k_above * h - centre
-        below = axis.lo + k_below * h - centre
-        if not axis.periodic:
-            above = above if k_above <= axis.n - 1 else math.inf
-            below = below if k_below >= 0 else -math.inf
-        elif above - below >= axis.hi - axis.lo:
-            above, below = math.inf, -math.inf  # no node of the circle lies outside the interval
-        faces.append(_Face(d, centre, half, below, above, d in noisy))
-    return tuple(faces)
-
-
-def off_target(grid, faces: tuple[_Face, ...], z: np.ndarray, free: np.ndarray) -> np.ndarray:
-    """Move each point of ``z`` (where ``free``) whose multilinear corners include a target node,
-    and that lies beyond a face of the target on an axis without noise, onto the first grid node
-    beyond that face.
-
-    Interpolating such a point would put part of its probability on the target's face nodes: an
-    absorption the path never makes (along an axis without noise it reaches the target only by the
-    drift, which the step follows and stops at the target). The flown controller reads the face
-    node's control there (the outer neighbour's, ``SegmentProblem.flown_policy``) and flies on
-    until it crosses. Read one-sided, as here, the point takes its outer neighbour's value: at most
-    one cell's crossing time off where the path is heading in, and right where it heads away, where
-    the true U jumps at the face. A point beyond a face on a noisy axis keeps its interpolation:
-    the noise does cross there, and U is continuous across the face.
-    """
-    if not faces:
-        return z
-    offsets = [grid.axes[f.axis].offset(z[f.axis], f.centre) for f in faces]
-    # a corner of the point is a target node only if the point is within a cell of the target on
-    # every axis of the box
-    near = free.copy()
-    for f, off in zip(faces, offsets, strict=True):
-        near &= (off > f.below) & (off < f.above)
-    for f, off in zip(faces, offsets, strict=True):
-        if f.noisy:
-            continue
-        up = near & (off > f.half)
-        down = near & (off < -f.half)
-        if up.any() or down.any():
-            axis = grid.axes[f.axis]
-            z[f.axis] = np.where(up | down,
-                                 axis.wrap(f.centre + np.where(up, f.above, f.below)), z[f.axis])
-    return z
 
 
 def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
@@ -315,7 +243,6 @@ def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
                 rate = spread * m * sigma[d] ** 2
                 hit = np.maximum(hit, bridge_hit(problem, d, x, z, taken, since, rate))
         z = np.where(stays | (hit >= 1.0), clipped, _mirror(grid, z))
-        z = off_target(grid, setup.faces, z, ~stays & (hit < 1.0))
         idx, w = grid.corner_weights(z)
         cols = slice(i * corners_per, (i + 1) * corners_per)
         prob[:, cols] = np.where(moving[:, None], w * ((1.0 - hit) / branches)[:, None], 0.0)
@@ -352,8 +279,7 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
         union_contains(problem.avoid, grid, problem.coordinates) if problem.avoid else
         np.zeros(n, dtype=bool),
         # the noisy axes are handled by the branches and their bridges
-        _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None,
-        target_faces(problem, axes) if has_target else ())
+        _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None)
     prob = np.empty((n, K, J), dtype=dtype)
     nbr = np.empty((n, K, J), dtype=np.int32)
     dt = np.empty((n, K))

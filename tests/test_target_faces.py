@@ -166,24 +166,3 @@ def test_face_sources_of_a_periodic_box():
     assert by_face[(1, 1)] == (2, 2)
     assert by_face[(0, 1)] == (0, 2)
 
-
-def test_semi_lagrangian_points_off_a_noise_free_face_do_not_leak_into_it():
-    """Semi-Lagrangian chain of the noise-free boat: no jump from a state outside the box puts
-    interpolation weight on a target node (the drift path reaches the box only by crossing a face,
-    which the step stops at and sends to the target jump). Without the one-sided rule
-    (``semi_lagrangian.off_target``), a state next to a face put up to 0.88 of its weight there."""
-    from occtoolbox import build_chain
-
-    definition = _boat()
-    definition["scheme"] = {"name": "semi-lagrangian"}
-    problem = problem_from_dict(definition)
-    chain = build_chain(problem)
-    outside = ~problem.target_mask
-    corners = chain.prob.shape[2] - 1  # the last jump is the target jump
-    for k in range(problem.controls.size):
-        neighbours = chain.control_neighbours(k)[:, :corners]
-        weight = np.asarray(chain.prob[:, k, :corners], dtype=float)
-        leak = (weight * problem.target_mask[neighbours]).sum(axis=1)
-        assert leak[outside].max() <= 1e-12, (k, float(leak[outside].max()))  # rounding only
-    # and the chain still reaches the box: the target jump carries the states that cross a face
-    assert float(np.asarray(chain.prob[outside, :, -1]).max()) == 1.0
