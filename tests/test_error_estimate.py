@@ -121,3 +121,27 @@ def test_version_2_files_still_load(tmp_path, small_intercept_controller):
     loaded = SegmentController.load(target)
     assert loaded.error_grid is None
     np.testing.assert_array_equal(loaded.time_grid, c.time_grid)
+
+
+def test_bad_error_estimates_are_refused(tmp_path, small_intercept_controller):
+    """A negative estimate given to the controller is an ArgumentError; a file whose U_error member
+    was edited to hold one is refused on load with one ControllerFileError naming the array."""
+    from dataclasses import replace
+
+    from occtoolbox import segment
+    from occtoolbox.errors import ArgumentError, ControllerFileError
+
+    c = small_intercept_controller
+    with pytest.raises(ArgumentError, match="error_grid"):
+        replace(c, error_grid=np.full(c.grid.size, -1.0))
+    target = tmp_path / "bad.npz"
+    arrays = {"V": c.value_grid.astype("<f8"), "policy": c.policy_grid.astype("<i4"),
+              "U": c.time_grid.astype("<f8"), "U_error": np.full(c.grid.size, -1.0)}
+    meta = {"format": segment.FORMAT, "version": 3, "problem_hash": c.problem_hash,
+            "description": segment._jsonable(c.description),
+            "definition": segment._jsonable(c.problem.definition), "source": c.problem.source,
+            "stages": segment._jsonable({k: dict(v) for k, v in c.stages.items()})}
+    meta["digest"] = segment._digest(meta, arrays)  # a consistent digest: only the values are bad
+    np.savez(target, **arrays, meta=np.frombuffer(segment._canonical(meta), dtype=np.uint8))
+    with pytest.raises(ControllerFileError, match="U_error"):
+        SegmentController.load(target)
