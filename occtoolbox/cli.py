@@ -62,6 +62,7 @@ def cmd_solve(args) -> int:
                "save": saved - solved, "total": saved - started}
     payload = {**summary, "file": str(out), "hjb_status": hjb.status, "bk_status": bk.status,
                "usable": not reasons, "scheme": problem.scheme.name,
+               "bk_method": bk.method, **({"edges": bk.info["edges"]} if "edges" in bk.info else {}),
                "seconds": {k: round(v, 3) for k, v in timings.items()}}
     text = "\n".join([
         f"problem      {problem.name} ({args.problem}), {problem.scheme.name} scheme",
@@ -70,6 +71,7 @@ def cmd_solve(args) -> int:
         f"error bound {_number(hjb.error_bound)}, {hjb.seconds:.2f} s [{hjb.status}]",
         f"Kolmogorov   {bk.method}: {bk.iterations} iterations, residual {bk.residual:.3g}, "
         f"{bk.seconds:.2f} s [{bk.status}]",
+        *([f"edges        {bk.info['edges']}"] if "edges" in bk.info else []),
         f"U_max        {summary['U_max']:.4g}",
         f"U_min        {summary['U_min']:.4g}   (outside the target)",
         f"U error      {_error_text(summary['U_error'])}",

@@ -20,6 +20,8 @@ from .scheme import Scheme
 from .sets import Box, Region, face_sources, union_contains
 
 GENERATORS = ("ito", "paper")
+#: ``SolverSettings.bk_margin`` value that derives the margins from the policy (occtoolbox.edges).
+AUTO_MARGIN = "auto"
 
 
 def solve_bytes(n_states: int, ndim: int, n_controls: int) -> int:
@@ -106,7 +108,8 @@ class SolverSettings:
     grid extended by that much beyond the bounded axis' edges, where the controller flies on with
     its edge entries (nearest lookup clips), as it does in closed loop. Without a margin the chain
     reflects there, which makes U too short near an edge that the flown paths cross (docs/method.md,
-    "Open edges").
+    "Open edges"). ``bk_margin = "auto"`` derives them from the policy after the HJB
+    (:func:`occtoolbox.edges.derive_margins`): the accurate configuration of a problem file uses it.
     """
 
     hjb_method: str = "mca-pi"
@@ -114,12 +117,20 @@ class SolverSettings:
     tol: float = 1e-6
     bk_tol: float = 1e-10
     max_iterations: int = 100_000
-    bk_margin: tuple[tuple[str, float, float], ...] = ()
+    bk_margin: tuple[tuple[str, float, float], ...] | str = ()
 
     def __post_init__(self) -> None:
         real("tol", self.tol, positive=True)
         real("bk_tol", self.bk_tol, positive=True)
         integer("max_iterations", self.max_iterations, minimum=1)
+        for name in ("hjb_method", "bk_method"):
+            if not isinstance(getattr(self, name), str):
+                raise ArgumentError(f"{name} must be a solver name (a string)")
+        if isinstance(self.bk_margin, str):
+            if self.bk_margin != AUTO_MARGIN:
+                raise ArgumentError(f"bk_margin must be {AUTO_MARGIN!r} or (axis, below, above) "
+                                    f"triples, got {self.bk_margin!r}")
+            return
         margins = []
         for entry in self.bk_margin:
             if not (isinstance(entry, tuple | list) and len(entry) == 3
@@ -131,9 +142,11 @@ class SolverSettings:
         if len({m[0] for m in margins}) != len(margins):
             raise ArgumentError("bk_margin names an axis twice; give one (axis, below, above) each")
         object.__setattr__(self, "bk_margin", tuple(margins))
-        for name in ("hjb_method", "bk_method"):
-            if not isinstance(getattr(self, name), str):
-                raise ArgumentError(f"{name} must be a solver name (a string)")
+
+    @property
+    def fixed_margins(self) -> tuple[tuple[str, float, float], ...]:
+        """The margins given by hand (none where they are derived)."""
+        return () if isinstance(self.bk_margin, str) else self.bk_margin
 
 
 @dataclass(frozen=True, repr=False)
@@ -197,7 +210,7 @@ class SegmentProblem:
             names = [b[0] for b in region.bounds] if isinstance(region, Box) else [region.axis]
             for n in names:
                 self.grid.index(n)
-        for name, _, _ in self.settings.bk_margin:
+        for name, _, _ in self.settings.fixed_margins:
             if self.grid.axes[self.grid.index(name)].periodic:
                 raise ArgumentError(f"bk_margin: axis {name!r} is periodic and has no edge; "
                                     "give margins for bounded axes only")
@@ -276,7 +289,8 @@ class SegmentProblem:
             # the Kolmogorov backend changes U beyond the solvers' tolerance only when it is the
             # extrapolating one; it enters then, so that a cached controller of the other is not served
             **({} if self.settings.bk_method == "kolmogorov" else {"bk": self.settings.bk_method}),
-            **({"bk_margin": [list(m) for m in self.settings.bk_margin]}
+            **({"bk_margin": self.settings.bk_margin if isinstance(self.settings.bk_margin, str)
+                else [list(m) for m in self.settings.bk_margin]}
                if self.settings.bk_margin else {}),
         }
 

@@ -16,7 +16,7 @@ from .dynamics import SDE, ControlSet
 from .errors import ArgumentError, OcctError, ProblemFileError
 from .expressions import RESERVED, ExpressionError, parse
 from .grid import Axis, Grid, check_name, check_units
-from .problem import GENERATORS, Costs, SegmentProblem, SolverSettings, check_resources
+from .problem import AUTO_MARGIN, GENERATORS, Costs, SegmentProblem, SolverSettings, check_resources
 from .scheme import PRECISIONS, SCHEME_NAMES, Scheme
 from .sets import Box, HalfSpace
 
@@ -31,7 +31,21 @@ AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
 CONTROL_KEYS = {"name", "lo", "hi", "n"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin"}
-SCHEME_KEYS = {"name", "courant", "max_step", "substeps", "precision"}
+SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision"}
+
+#: ``[scheme] accuracy``: the keys each preset sets, unless the file sets them itself. A file that
+#: names neither an accuracy nor a scheme gets ``"accurate"``; one that names only its scheme gets
+#: that scheme with the library's defaults (the paper file names ``upwind``).
+ACCURACY_PRESETS = {
+    # semi-Lagrangian (far less numerical diffusion), U from two grids extrapolated, and U computed
+    # beyond the edges the flown paths cross, found from the policy (docs/method.md, "Accuracy")
+    "accurate": ({"name": "semi-lagrangian", "courant": 1.5},
+                 {"bk": "kolmogorov-richardson", "bk_margin": AUTO_MARGIN}),
+    # the paper's upwind chain and U on one grid: several times cheaper, biased by the numerical
+    # diffusion (docs/validation.md)
+    "fast": ({"name": "upwind"}, {"bk": "kolmogorov"}),
+}
+DEFAULT_ACCURACY = "accurate"
 
 
 def read_toml(path: Path) -> dict:
@@ -133,8 +147,11 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     if not isinstance(avoid_entries, list):
         raise ProblemFileError(path, "avoid", "expected [[avoid]] tables")
     avoid = tuple(_avoid(path, f"avoid[{i}]", e, grid) for i, e in enumerate(avoid_entries))
-    settings = _settings(path, _section(path, data, "solver", dict, required=False), grid)
-    scheme = _scheme(path, _section(path, data, "scheme", dict, required=False))
+    scheme_table, solver_table = _with_accuracy(
+        path, _section(path, data, "scheme", dict, required=False),
+        _section(path, data, "solver", dict, required=False), has_target=target is not None)
+    settings = _settings(path, solver_table, grid)
+    scheme = _scheme(path, scheme_table)
 
     try:
         problem = SegmentProblem(
@@ -350,6 +367,28 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
         raise ProblemFileError(path, "costs", str(exc)) from None
 
 
+def _with_accuracy(path, scheme: Mapping, solver: Mapping, has_target: bool) -> tuple[dict, dict]:
+    """The ``[scheme]`` and ``[solver]`` tables with the accuracy preset's keys filled in where the
+    file does not set them (:data:`ACCURACY_PRESETS`)."""
+    check_keys(path, "scheme", scheme, SCHEME_KEYS)
+    check_keys(path, "solver", solver, SOLVER_KEYS)
+    accuracy = scheme.get("accuracy", None if "name" in scheme else DEFAULT_ACCURACY)
+    scheme = {k: v for k, v in scheme.items() if k != "accuracy"}
+    if accuracy is None:
+        return scheme, dict(solver)
+    if not isinstance(accuracy, str) or accuracy not in ACCURACY_PRESETS:
+        raise ProblemFileError(path, "scheme.accuracy",
+                               f"must be one of {list(ACCURACY_PRESETS)}, got {accuracy!r}")
+    preset_scheme, preset_solver = ACCURACY_PRESETS[accuracy]
+    if "name" in scheme and scheme["name"] != preset_scheme["name"]:
+        raise ProblemFileError(path, "scheme.name",
+                               f"accuracy = {accuracy!r} uses the {preset_scheme['name']!r} scheme, "
+                               f"not {scheme['name']!r}; remove one of the two keys")
+    if not has_target:  # no expected time to compute, so the preset's U keys do not apply
+        preset_solver = {}
+    return {**preset_scheme, **scheme}, {**preset_solver, **solver}
+
+
 def _settings(path, table: Mapping, grid: Grid) -> SolverSettings:
     check_keys(path, "solver", table, SOLVER_KEYS)
     kwargs = {}
@@ -369,12 +408,15 @@ def _settings(path, table: Mapping, grid: Grid) -> SolverSettings:
     return SolverSettings(**kwargs)
 
 
-def _margins(path, table, grid: Grid) -> tuple[tuple[str, float, float], ...]:
-    """``bk_margin = { r = [below, above] }``, in the axes' file units, to internal units."""
+def _margins(path, table, grid: Grid) -> tuple[tuple[str, float, float], ...] | str:
+    """``bk_margin = { r = [below, above] }``, in the axes' file units, to internal units; or
+    ``"auto"``, derived from the policy (:mod:`occtoolbox.edges`)."""
     key = "solver.bk_margin"
+    if table == AUTO_MARGIN:
+        return AUTO_MARGIN
     if not isinstance(table, Mapping):
-        raise ProblemFileError(path, key, "must be a table of axis = [below, above], e.g. "
-                               "{ r = [0, 20] }")
+        raise ProblemFileError(path, key, f"must be {AUTO_MARGIN!r} or a table of axis = "
+                               "[below, above], e.g. { r = [0, 20] }")
     margins = []
     for name, pair in table.items():
         if name not in grid.names:

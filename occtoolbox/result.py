@@ -68,6 +68,10 @@ class SolveResult:
         # states where a backend knows its number is less accurate (kolmogorov-richardson)
         if "uncertain_states" in self.info:
             fields["uncertain_states"] = int(self.info["uncertain_states"])
+        # the open edges found from the policy where the margins are derived (occtoolbox.edges)
+        for key in ("edges", "bk_margin", "unbounded_edges"):
+            if key in self.info:
+                fields[key] = self.info[key]
         return fields
 
     def __repr__(self) -> str:

@@ -16,9 +16,11 @@ from dataclasses import replace
 import numpy as np
 
 from occtoolbox.chain import TARGET, policy_chain
+from occtoolbox.edges import derive_margins
 from occtoolbox.errors import AccuracyWarning, ArgumentError, warn_caller
 from occtoolbox.expressions import Expression
 from occtoolbox.options import SolveOptions
+from occtoolbox.problem import AUTO_MARGIN
 from occtoolbox.progress import Progress
 from occtoolbox.registry import PolicySolver, register
 from occtoolbox.sets import Box
@@ -62,10 +64,55 @@ def _policy_solve(chain, policy, options: SolveOptions, value0, name: str,
     return U, converged, info.iterations, info.residual, bound, message
 
 
-def _evaluation_grid(problem):
-    """The grid U is computed on: the problem's, extended by ``settings.bk_margin``."""
-    margin = problem.settings.bk_margin
-    return problem.grid.extended(margin) if margin else problem.grid
+def _evaluation(problem, policy, name: str) -> tuple:
+    """The grid U is computed on, and what was found about its edges (for ``info``).
+
+    That is the problem's grid, extended by the margins set by hand (``settings.bk_margin``), or
+    by those derived from the policy where it is ``"auto"`` (:func:`occtoolbox.edges.derive_margins`).
+    """
+    margins = problem.settings.bk_margin
+    info: dict = {}
+    if margins == AUTO_MARGIN:
+        estimate = derive_margins(problem, policy)
+        margins = estimate.margins
+        info = {"bk_margin": [list(m) for m in margins], "edges": estimate.message,
+                "edge_excursions": estimate.excursions, "unbounded_edges": list(estimate.unbounded)}
+        if estimate.unbounded:
+            warn_caller(f"{name}: {estimate.message}", AccuracyWarning)
+        ok, why = _needs_expressions(problem)
+        if margins and not ok:
+            info["edges"] = (f"open edges found ({estimate.message}), but U treats them as "
+                             f"reflecting: the margin {why}")
+            warn_caller(f"{name}: {info['edges']}", AccuracyWarning)
+            margins = ()
+    return (problem.grid.extended(margins) if margins else problem.grid), info
+
+
+def _checked_policy(problem, policy) -> np.ndarray:
+    """``policy`` as int64, refused unless it is one control index per state of the grid."""
+    n = problem.grid.size
+    policy = np.asarray(policy)
+    if policy.shape != (n,) or not np.issubdtype(policy.dtype, np.integer):
+        raise ArgumentError(f"policy must be integers of shape ({n},), got {policy.dtype} of shape "
+                            f"{policy.shape}")
+    if policy.min() < 0 or policy.max() >= problem.controls.size:
+        raise ArgumentError(f"policy entries must be in [0, {problem.controls.size})")
+    return policy.astype(np.int64)
+
+
+def _solve_on(problem, policy, chain, grid, options: SolveOptions, value0, name: str):
+    """U of ``policy`` on ``grid`` (the problem's, or one extended beyond its edges), read back at
+    the problem's nodes: ``(U, converged, iterations, residual, bound, message)``."""
+    if grid is problem.grid:
+        chain = chain_for(problem, chain)
+        _require_target(chain)
+        return _policy_solve(chain, policy, options, value0, name)
+    on_grid, flown = flown_chain(problem, policy, grid)
+    _require_target(flown)
+    guess = None if value0 is None else problem.grid.interpolate(value0, on_grid.coordinates)
+    U, *rest = _policy_solve(flown, np.zeros(grid.size, dtype=np.int64), options, guess, name,
+                             overwrite_chain=True)
+    return (U[grid.nearest_index(problem.coordinates)], *rest)
 
 
 def _needs_expressions(problem) -> tuple[bool, str]:
@@ -90,7 +137,7 @@ class Kolmogorov(PolicySolver):
     kind = "policy"
 
     def can_solve(self, problem) -> tuple[bool, str]:
-        if problem.settings.bk_margin:
+        if problem.settings.fixed_margins:
             ok, why = _needs_expressions(problem)
             return ok, (f"with bk_margin {why}" if not ok else "")
         return True, ""
@@ -107,30 +154,15 @@ class Kolmogorov(PolicySolver):
             raise ArgumentError(f"{self.name} {why}; remove bk_margin")
         if chain is not None:
             chain = chain_for(problem, chain)  # refuses a chain of another problem
-        n = problem.grid.size
-        policy = np.asarray(policy)
-        if policy.shape != (n,):
-            raise ArgumentError(f"policy must have shape ({n},), got {policy.shape}")
-        if policy.min() < 0 or policy.max() >= problem.controls.size:
-            raise ArgumentError(f"policy entries must be in [0, {problem.controls.size})")
-        full_policy = policy.astype(np.int64)
+        full_policy = _checked_policy(problem, policy)
         start = time.perf_counter()
-        grid = _evaluation_grid(problem)
-        if grid is problem.grid:
-            chain = chain_for(problem, chain)
-            _require_target(chain)
-            U, *rest = _policy_solve(chain, full_policy, options, value0, self.name)
-        else:
-            on_grid, flown = flown_chain(problem, full_policy, grid)
-            _require_target(flown)
-            guess = None if value0 is None else problem.grid.interpolate(value0, on_grid.coordinates)
-            U, *rest = _policy_solve(flown, np.zeros(grid.size, dtype=np.int64), options, guess,
-                                     self.name, overwrite_chain=True)
-            U = U[grid.nearest_index(problem.coordinates)]
+        grid, info = _evaluation(problem, full_policy, self.name)
+        U, *rest = _solve_on(problem, full_policy, chain, grid, options, value0, self.name)
         converged, iterations, residual, bound, message = rest
         finite = bool(np.all(np.isfinite(U)))
         return finish(self.name, U, full_policy, iterations, residual, time.perf_counter() - start,
-                      converged, message, options, bound, status=None if finite else "failed")
+                      converged, message, options, bound, info=info,
+                      status=None if finite else "failed")
 
 
 #: A state's U is flagged as uncertain where its two grids' values differ by more than this fraction
@@ -214,33 +246,39 @@ class RichardsonKolmogorov(PolicySolver):
         options = options or SolveOptions(tol=1e-6)
         quiet = replace(options, on_failure="ignore")
         start = time.perf_counter()
-        policy = np.asarray(policy, dtype=np.int64)
-        grid = _evaluation_grid(problem)
+        if policy is None:
+            raise ArgumentError(f"{self.name} needs the policy (an index into the control set per "
+                                "state)")
+        policy = _checked_policy(problem, policy)
+        if chain is not None:
+            chain = chain_for(problem, chain)  # refuses a chain of another problem
+        grid, edge_info = _evaluation(problem, policy, self.name)
         # on the extended grid where there is a margin (the chain is then not needed)
-        coarse = Kolmogorov().solve(problem, policy, chain, options=quiet, value0=value0)
+        U_coarse, coarse_ok, coarse_iterations, coarse_residual, coarse_bound, coarse_message = (
+            _solve_on(problem, policy, chain, grid, quiet, value0, self.name))
+        coarse_ok = coarse_ok and bool(np.all(np.isfinite(U_coarse)))
         fine_problem, fine_chain = flown_chain(problem, policy, grid.refined())
         x_fine = fine_problem.coordinates
         fine_U, fine_ok, fine_iterations, fine_residual, fine_bound, fine_message = _policy_solve(
             fine_chain, np.zeros(fine_problem.grid.size, dtype=np.int64), quiet,
-            problem.grid.interpolate(coarse.value, x_fine), self.name, overwrite_chain=True)
+            problem.grid.interpolate(U_coarse, x_fine), self.name, overwrite_chain=True)
         del fine_chain  # spent: its probabilities now hold the system's weights
-        U_coarse = coarse.value
         U_fine = fine_U[fine_problem.grid.nearest_index(problem.coordinates)]
         extrapolated = 2.0 * U_fine - U_coarse
         U = np.maximum(extrapolated, 0.5 * U_fine)
         limited = int(np.sum(extrapolated < 0.5 * U_fine))
         finite = bool(np.all(np.isfinite(U)))
-        converged = coarse.success and fine_ok and finite
+        converged = coarse_ok and fine_ok and finite
         scale = max(float(np.max(U)), 1e-300) if finite else np.inf
         correction = float(np.max(np.abs(U_fine - U_coarse))) / scale if finite else np.inf
         # the linear solves' errors pass through the extrapolation as |2 e_fine - e_coarse|
-        bound = (2.0 * fine_bound + coarse.error_bound
-                 if coarse.error_bound is not None and fine_bound is not None else None)
+        bound = (2.0 * fine_bound + coarse_bound
+                 if coarse_bound is not None and fine_bound is not None else None)
         if converged:
             message = (f"U = 2 U(h/2) - U(h) on {grid.size:,} and {fine_problem.grid.size:,} "
                        f"states; the largest correction is {correction:.3g} of max U")
-        elif not coarse.success:
-            message = f"the solve on the problem's grid failed: {coarse.message}"
+        elif not coarse_ok:
+            message = f"the solve on the problem's grid failed: {coarse_message}"
         elif not fine_ok:
             message = f"the solve on the refined grid failed: {fine_message}"
         else:
@@ -253,10 +291,10 @@ class RichardsonKolmogorov(PolicySolver):
         estimate[problem.target_mask] = 0.0
         info = {"error_estimate": estimate, "U_h": U_coarse, "U_h2": U_fine, "correction": correction,
                 "refined_states": fine_problem.grid.size,
-                "coarse_iterations": coarse.iterations, "refined_iterations": fine_iterations,
+                "coarse_iterations": coarse_iterations, "refined_iterations": fine_iterations,
                 "limited_states": limited, "evaluation_states": grid.size,
                 "uncertain_states": int(uncertain.sum()),
-                "uncertain_index": np.flatnonzero(uncertain)}
+                "uncertain_index": np.flatnonzero(uncertain), **edge_info}
         if uncertain.any():
             info["uncertain_cells_from_target"] = _cells_from_target(problem, uncertain)
             warn_caller(
@@ -269,6 +307,6 @@ class RichardsonKolmogorov(PolicySolver):
                 AccuracyWarning)
             if converged:
                 message += f"; U is uncertain at {int(uncertain.sum()):,} states (AccuracyWarning)"
-        return finish(self.name, U, policy, coarse.iterations + fine_iterations,
-                      max(coarse.residual, fine_residual), time.perf_counter() - start, converged,
+        return finish(self.name, U, policy, coarse_iterations + fine_iterations,
+                      max(coarse_residual, fine_residual), time.perf_counter() - start, converged,
                       message, options, bound, info=info, status=None if finite else "failed")

@@ -24,7 +24,7 @@ LAYERS = [
                     "chain_kernels"}),
     ("model", {"grid", "sets", "dynamics", "scheme"}),
     ("problem", {"problem", "problem_file", "problems"}),
-    ("chain", {"chain", "semi_lagrangian"}),
+    ("chain", {"chain", "semi_lagrangian", "edges"}),
     ("solvers", {"solvers"}),
     ("controller", {"segment", "cache", "export"}),
     ("analysis", {"closed_loop", "convergence", "validation", "plotting", "supervisor"}),

@@ -105,8 +105,11 @@ def test_margin_enters_the_hash_and_is_read_in_file_units():
     assert brownian(margin=[0.0, 0.0]).hash != plain.hash  # named, so it is part of the problem
     assert brownian(margin=[1.0, 0.0]).hash != brownian(margin=[2.0, 0.0]).hash
     data = read_toml(path("multi_vehicle_intercept_accurate.toml"))
-    assert data["solver"]["bk_margin"] == {"r": [0, 20]}
+    data["solver"]["bk_margin"] = {"r": [0, 20]}
     assert problem_from_dict(data).settings.bk_margin == (("r", 0.0, 20.0),)
+    data["solver"]["bk_margin"] = {"alpha": [0, 20]}  # periodic: no edge
+    with pytest.raises(ProblemFileError, match=r"bk_margin\.alpha.*periodic"):
+        problem_from_dict(data)
 
 
 @pytest.mark.parametrize("value, match", [

@@ -53,6 +53,7 @@ def test_box_avoid_set_matches_the_taut_string():
     assert r.status == CONVERGED, r.message
 
 
+@pytest.mark.slow  # 2-5 minutes on 2 cores: the default suite keeps to 10
 @needs_casadi
 def test_stationary_vehicle_intercept_against_ompl():
     """Three random states of the paper's intercept with v_G = 0 against OMPL's Dubins shortest

@@ -30,11 +30,13 @@ def test_lqr_against_riccati():
     assert_all_pass(val.lqr_case(quick=True))
 
 
+@pytest.mark.slow  # 2-5 minutes on 2 cores: the default suite keeps to 10
 @needs_casadi
 def test_double_integrator_casadi_and_mca():
     assert_all_pass(val.double_integrator_case(quick=True))
 
 
+@pytest.mark.slow  # 2-5 minutes on 2 cores: the default suite keeps to 10
 @needs_casadi
 def test_dubins_casadi_ompl_closed_form():
     checks = val.dubins_case(quick=True)
@@ -56,6 +58,7 @@ def test_intercept_mca_converges_to_casadi():
     assert_all_pass(val.intercept_case(quick=False, report=report))
 
 
+@pytest.mark.slow  # 2-5 minutes on 2 cores: the default suite keeps to 10
 @needs_casadi
 def test_intercept_quick_case():
     report = val.Report()
