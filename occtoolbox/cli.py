@@ -41,16 +41,21 @@ def cmd_solve(args) -> int:
     loaded = time.perf_counter()
     chain = build_chain(problem)  # built here so that its time is reported apart from the solvers'
     built = time.perf_counter()
-    with warnings.catch_warnings():
+    with warnings.catch_warnings(record=True) as caught:
         # a solve that did not converge is reported once, below, as the error or in the JSON
         warnings.simplefilter("ignore", ConvergenceWarning)
+        warnings.simplefilter("always")
         controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet,
                                             chain=chain)
     solved = time.perf_counter()
     reasons = unusable_reasons(controller, hjb, bk)
     if reasons and not args.allow_unconverged:
+        # one message: what the solve warned about a result that is not saved is moot
         raise UnusableResultError(f"{'; '.join(reasons)}. Nothing was written; pass "
                                   "--allow-unconverged to save it anyway")
+    for w in caught:
+        if not issubclass(w.category, ConvergenceWarning):
+            warnings.showwarning(w.message, w.category, w.filename, w.lineno)
     for reason in reasons:
         print(f"warning: {reason} (saved because of --allow-unconverged)", file=sys.stderr)
     controller.save(out, overwrite=args.force)

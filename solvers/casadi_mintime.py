@@ -138,6 +138,7 @@ def coarse_deterministic(problem, states: int):
     from occtoolbox.dynamics import SDE
     from occtoolbox.expressions import parse
     from occtoolbox.grid import Grid
+    from occtoolbox.scheme import Scheme
 
     grid = problem.grid
     widths = {name: hi - lo for name, lo, hi in problem.target.bounds}
@@ -168,8 +169,11 @@ def coarse_deterministic(problem, states: int):
     zero = parse("0", ())
     sde = SDE.from_expressions(grid.names, problem.controls.names, problem.sde.drift_expressions,
                                (zero,) * grid.ndim, problem.sde.params)
+    # the upwind chain whatever the problem's scheme: a rough policy is all a warm start needs, and
+    # value iteration on the semi-Lagrangian chain took 5 times longer (77 s against 15 s for the
+    # box-avoid test of tests/test_mintime.py)
     coarse = problem.with_(grid=Grid(best), sde=sde, name=f"{problem.name}-rollout",
-                           definition=None)
+                           definition=None, scheme=Scheme(precision=problem.scheme.precision))
     return coarse if coarse.target_mask.any() else None
 
 

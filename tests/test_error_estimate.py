@@ -72,7 +72,7 @@ def test_estimate_survives_the_file_and_reaches_the_commands(tmp_path, capsys):
              "[[axis]]", 'name = "x"', "lo = 0.0", "hi = 2.0", "n = 41",
              "[[control]]", 'name = "u"', "lo = -0.5", "hi = 0.5", "n = 3",
              "[drift]", 'x = "mu + u"', "[diffusion]", 'x = "sigma"', "[target]", "x = [2.0, 2.0]",
-             "[costs]", "running = 1", "penalty = 0",
+             "[costs]", "running = 1", "penalty = 0", "[scheme]", 'accuracy = "fast"',
              "[solver]", 'hjb = "mca-pi"', 'bk = "kolmogorov-richardson"', "tol = 1e-8",
              "bk_tol = 1e-10"]
     problem_file.write_text("\n".join(lines) + "\n")

@@ -34,6 +34,7 @@ AROUND_A_BOX = {
 TAUT_STRING = math.sqrt(5) + 2 + math.hypot(1.9, 0.9)
 
 
+@pytest.mark.slow  # about 60 s on 2 cores: the default suite keeps to 10 minutes
 @needs_casadi
 def test_box_avoid_set_matches_the_taut_string():
     from occtoolbox.options import MinTimeOptions

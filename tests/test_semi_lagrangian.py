@@ -112,7 +112,7 @@ def test_scheme_in_problem_file(tmp_path):
     assert not chain.structured and chain.neighbours.shape == (problem.grid.size, 3, 2 * 8 + 1)
     for bad, key in (({"name": "upwinds"}, "scheme.name"), ({"name": "semi-lagrangian", "tau": 1},
                      "scheme.tau"), ({"name": "semi-lagrangian", "courant": -1}, "scheme.courant"),
-                     ({"courant": 2}, "scheme")):
+                     ({"accuracy": "fast", "courant": 2}, "scheme")):
         data["scheme"] = bad
         with pytest.raises(ProblemFileError, match=key.replace(".", r"\.")):
             problem_from_dict(data, "sl.toml")

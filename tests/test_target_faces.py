@@ -63,8 +63,7 @@ CASES = {"1-D line": (_line, 1.0, 0.0), "2-D boat": (_boat, 0.5, 0.0),
 
 def _solve(make, scheme):
     definition = make()
-    if scheme != "upwind":
-        definition["scheme"] = {"name": scheme}
+    definition["scheme"] = {"name": scheme}  # named: the library's defaults, not a preset
     controller, hjb, bk = solve_segment(problem_from_dict(definition))
     assert hjb.success and bk.success
     return controller

@@ -114,6 +114,7 @@ def test_lp_matches_value_iteration_on_double_integrator(problems_dir):
     assert np.abs(lp.value - vi.value).max() <= 1e-6
 
 
+@pytest.mark.slow  # about 30 s on 2 cores: the default suite keeps to 10 minutes
 @needs_casadi
 def test_mintime_cli_json(problems_dir, capsys, tmp_path):
     plot = tmp_path / "path.png"
