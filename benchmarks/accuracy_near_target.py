@@ -23,18 +23,7 @@ import numpy as np
 import occtoolbox as occt
 from occtoolbox.closed_loop import closed_loop, sample_states
 from occtoolbox.problems import path
-
-
-def cells_from_target(problem) -> np.ndarray:
-    """Chebyshev distance of every grid state from the target box, in cells."""
-    x = problem.coordinates
-    cells = np.zeros(problem.grid.size)
-    for name, lo, hi in problem.target.bounds:
-        d = problem.grid.index(name)
-        axis = problem.grid.axes[d]
-        outside = np.maximum(np.abs(axis.offset(x[d], 0.5 * (lo + hi))) - 0.5 * (hi - lo), 0.0)
-        cells = np.maximum(cells, outside / axis.step)
-    return cells
+from occtoolbox.sets import cells_outside
 
 
 def main() -> None:
@@ -53,7 +42,8 @@ def main() -> None:
         controller, hjb, bk = occt.solve_segment(problem)
     solve_seconds = time.perf_counter() - start
     free = ~(problem.target_mask | problem.avoid_mask)
-    near = np.flatnonzero(free & (cells_from_target(problem) <= args.cells + 1e-9))
+    cells = cells_outside(problem.target, problem.grid, problem.coordinates)
+    near = np.flatnonzero(free & (cells <= args.cells + 1e-9))
     sets = {"near": (problem.coordinates[:, np.sort(np.random.default_rng(23).choice(near, 20,
                                                                                     replace=False))],
                      0.05)}

@@ -141,6 +141,19 @@ def face_sources(grid: Grid, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return nodes[moved], np.ravel_multi_index(tuple(source[:, moved]), grid.shape).astype(np.int64)
 
 
+def cells_outside(box: Box, grid: Grid, x: np.ndarray) -> np.ndarray:
+    """Chebyshev distance of the states ``x`` (shape ``(ndim, n)``) from ``box``, in cells of each
+    axis (0 inside; periodic axes measured the short way round)."""
+    x = grid.as_points(x)
+    cells = np.zeros(x.shape[1])
+    for name, lo, hi in box.bounds:
+        d = grid.index(name)
+        axis = grid.axes[d]
+        outside = np.maximum(np.abs(axis.offset(x[d], 0.5 * (lo + hi))) - 0.5 * (hi - lo), 0.0)
+        cells = np.maximum(cells, outside / axis.step)
+    return cells
+
+
 def union_contains(regions: tuple[Region, ...], grid: Grid, x: np.ndarray) -> np.ndarray:
     """Mask of states inside any of ``regions`` (all False for an empty tuple)."""
     x = grid.as_points(x)

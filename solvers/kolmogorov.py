@@ -23,7 +23,7 @@ from occtoolbox.options import SolveOptions
 from occtoolbox.problem import AUTO_MARGIN
 from occtoolbox.progress import Progress
 from occtoolbox.registry import PolicySolver, register
-from occtoolbox.sets import Box
+from occtoolbox.sets import Box, cells_outside
 
 from .common import chain_for, finish
 from .linear import PolicySystem, hierarchy_for
@@ -181,18 +181,10 @@ def _uncertain(problem, U_fine, U_coarse) -> np.ndarray:
 def _cells_from_target(problem, mask) -> int:
     """The largest Chebyshev distance, in cells, from the states of ``mask`` to a target box (-1
     where the target is not a box)."""
-    target = problem.target
-    if not isinstance(target, Box):
+    if not isinstance(problem.target, Box):
         return -1
-    grid = problem.grid
-    x = problem.coordinates[:, mask]
-    cells = np.zeros(x.shape[1])
-    for name, lo, hi in target.bounds:
-        d = grid.index(name)
-        axis = grid.axes[d]
-        outside = np.maximum(np.abs(axis.offset(x[d], 0.5 * (lo + hi))) - 0.5 * (hi - lo), 0.0)
-        cells = np.maximum(cells, outside / axis.step)
-    return int(np.ceil(cells.max() - 1e-9))
+    cells = cells_outside(problem.target, problem.grid, problem.coordinates[:, mask])
+    return int(np.ceil(cells.max(initial=0.0) - 1e-9))
 
 
 def _require_target(chain) -> None:
