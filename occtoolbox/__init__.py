@@ -8,7 +8,7 @@ many such controllers with the Markov-inequality rule of Theorem 1.
 from ._version import __version__
 from .bounds import conservative_switch_bound, switch_bound
 from .chain import MarkovChain, build_chain
-from .closed_loop import closed_loop
+from .closed_loop import closed_loop, closed_loop_paths
 from .convergence import grid_convergence
 from .dynamics import SDE, ControlSet
 from .errors import (
@@ -92,6 +92,7 @@ __all__ = [
     "build_chain",
     "check_fleet",
     "closed_loop",
+    "closed_loop_paths",
     "conservative_switch_bound",
     "get_solver",
     "grid_convergence",

@@ -79,6 +79,15 @@ def check_output_folder(path: str | Path, names, overwrite: bool) -> Path:
     return path
 
 
+def _read_umask() -> int:
+    mask = os.umask(0)  # reading the umask means setting it: done once, at import, before threads
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()
+
+
 def write_atomic(path: str | Path, data: bytes, overwrite: bool = False) -> Path:
     """Write ``data`` to ``path`` so that readers see the old file or the whole new one, never part.
 
@@ -90,6 +99,8 @@ def write_atomic(path: str | Path, data: bytes, overwrite: bool = False) -> Path
     path = check_output_file(path, overwrite)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
     try:
+        # mkstemp makes the file private (0600); a result file gets the mode any new file gets here
+        os.chmod(tmp, 0o666 & ~_UMASK)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()

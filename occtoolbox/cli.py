@@ -1,4 +1,6 @@
-"""Command line: ``occtoolbox solve | query | check | converge | simulate | reproduce | study |
+"""Stochastic optimal feedback control: solve a problem file, check, plot and export controllers.
+
+Commands: ``occtoolbox solve | query | check | plot | converge | simulate | reproduce | study |
 mintime | export | validate``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
@@ -272,6 +274,54 @@ def cmd_check(args) -> int:
     return 0
 
 
+# --------------------------------------------------------------------------- plot
+def _slice(text: str) -> tuple[str, str]:
+    from .errors import ArgumentError
+
+    name, sep, value = text.partition("=")
+    if not sep or not name.strip() or not value.strip():
+        raise ArgumentError(f"--slice {text!r}: expected NAME=VALUE, e.g. --slice alpha=0")
+    return name.strip(), value.strip()
+
+
+def cmd_plot(args) -> int:
+    import numpy as np
+
+    from ._io import save_figure
+    from .errors import ArgumentError
+    from .segment import SegmentController
+    from .views import slice_data
+
+    check_output_file(args.out, args.force)  # before any work
+    controller = SegmentController.load(args.controller)
+    slices = dict(_slice(s) for s in args.slice or [])
+    if (args.paths is None) != (args.state is None):
+        raise ArgumentError("--paths N and --state go together: N closed-loop paths from the state")
+    data, _, at, _ = slice_data(controller, args.what, slices, args.control)
+    paths = None
+    if args.paths:
+        from .closed_loop import closed_loop_paths
+
+        if controller.problem is None:
+            raise OcctError(f"{args.controller} carries no problem definition, so its paths cannot "
+                            "be flown; solve it from a problem file")
+        paths = closed_loop_paths(controller, controller.parse_state(args.state), args.paths,
+                                  dt=args.dt, seed_=args.seed)
+    figure = controller.plot(args.what, slices, paths=paths, control=args.control)
+    save_figure(figure, args.out)
+    finite = data[np.isfinite(data)]
+    payload = {"file": str(args.out), "what": args.what, "slice": at,
+               "range": [float(finite.min()), float(finite.max())] if finite.size else None,
+               "paths": 0 if paths is None else int(paths.shape[0])}
+    where = ", ".join(f"{k} = {v:g}" for k, v in at.items()) or "the grid"
+    text = (f"wrote {args.out}: {args.what} on {where}"
+            + (f", range [{payload['range'][0]:.4g}, {payload['range'][1]:.4g}]"
+               if payload["range"] else "")
+            + (f", {payload['paths']} closed-loop paths" if paths is not None else ""))
+    _emit(args, payload, text)
+    return 0
+
+
 # --------------------------------------------------------------------------- converge
 def cmd_converge(args) -> int:
     import numpy as np
@@ -390,7 +440,8 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="occtoolbox", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="occtoolbox", description=__doc__.splitlines()[0],
+                     epilog="occtoolbox COMMAND --help describes each command; docs/cli.md has all")
     parser.add_argument("--version", action="version", version=f"occtoolbox {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -450,6 +501,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="PNG of U against the Monte Carlo mean")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_check)
+
+    p = common(sub.add_parser("plot", help="picture of a controller's V, U, error or policy on a "
+                              "2-D slice of its grid"))
+    p.add_argument("controller", help="controller file written by solve")
+    p.add_argument("--what", choices=("U", "V", "error", "policy"), default="U",
+                   help="U (expected time as flown, default), V, error (the a posteriori estimate "
+                   "of U) or policy")
+    p.add_argument("--slice", action="append", help="NAME=VALUE in file units: cut that axis at "
+                   "its nearest node; every axis but two (repeat)")
+    p.add_argument("--control", help="with --what policy: the control component to draw")
+    p.add_argument("--paths", type=_bounded_int(1, 1000), help="draw N closed-loop paths from --state")
+    p.add_argument("--state", help="start of the paths, e.g. r=100,phi=0,alpha=180 (file units)")
+    p.add_argument("--dt", type=_positive_float, help="Euler-Maruyama step of the paths (default as "
+                   "check)")
+    p.add_argument("--seed", type=SEED, default=0)
+    p.add_argument("--out", required=True, help="PNG file to write")
+    p.add_argument("--force", action="store_true", help="overwrite an existing PNG")
+    p.set_defaults(func=cmd_plot)
 
     p = common(sub.add_parser("converge", help="grid-convergence study of U: order and "
                               "extrapolated value"))

@@ -250,6 +250,8 @@ class ClosedLoopResult:
     max_time: float
     seconds: float
     options: dict = field(default_factory=dict)
+    #: The recorded paths (``closed_loop(record=N)``): shape ``(N, ndim, steps + 1)``, internal units.
+    paths: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     @property
     def covered(self) -> int | None:
@@ -297,7 +299,7 @@ def default_dt(problem, samples: int = 20_000, fraction: float = 0.25) -> float:
 def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
                 lookup: str = "nearest", seed_: int = 0, max_time: float | None = None,
                 edges: str = "free", avoid: str = "pass", correction: bool = True,
-                progress: bool = False, **kwargs) -> ClosedLoopResult:
+                progress: bool = False, record: int = 0, **kwargs) -> ClosedLoopResult:
     """Monte Carlo of the closed loop from ``states``, against the controller's U.
 
     Parameters
@@ -320,6 +322,9 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     avoid : {'pass', 'stop'}
     correction : bool
         Move the target's faces out by ``0.5826 sigma_d sqrt(dt)`` (see :data:`BGK`).
+    record : int
+        Keep every step of the first ``record`` paths from the first state (``result.paths``, for
+        pictures); a path that ended keeps its last state.
 
     Returns
     -------
@@ -343,6 +348,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     choice("avoid", avoid, AVOID_MODES)
     seed_ = seed("seed", seed_)
     correction = boolean("correction", correction)
+    record = integer("record", record, minimum=0, maximum=runs)
     suggested = default_dt(problem)
     dt = suggested if dt is None else real("dt", dt, positive=True)
     if dt > MAX_DT_FACTOR * suggested:
@@ -398,6 +404,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         _inside(X, active, lo_, hi_, periodic, span, tol, widen, into)
         return into[: active.size]
 
+    trace = [X[:, :record].copy()] if record else None
     k = 0
     while active.size and k <= steps:
         t = k * dt
@@ -428,6 +435,8 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
                               for d, a in enumerate(axes))
             raise DynamicsError(f"the drift or diffusion is NaN or infinite at {where} (t = {t:g}) "
                                 "in the closed loop; fix the dynamics there")
+        if trace is not None and active[0] < record:  # active stays sorted
+            trace.append(X[:, :record].copy())
         k += 1
         bar.update(k, float(active.size))
     bar.close(k, float(active.size))
@@ -451,8 +460,23 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             (float(U[j]) - mean) / mean if mean > 0 else math.nan,
             float(reached.mean()), float(touched[sl].mean()),
             float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j])))
+    recorded = None if trace is None else np.stack(trace, axis=-1).transpose(1, 0, 2)
     return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
-                            time.perf_counter() - start, {"correction": correction})
+                            time.perf_counter() - start, {"correction": correction}, recorded)
+
+
+def closed_loop_paths(controller, state, count: int, *, dt: float | None = None, seed_: int = 0,
+                      lookup: str = "nearest", max_time: float | None = None) -> np.ndarray:
+    """``count`` closed-loop paths from one state, as :func:`closed_loop` flies them, for pictures
+    (:meth:`occtoolbox.segment.SegmentController.plot`): shape ``(count, ndim, steps + 1)``, internal
+    units; a path that ended keeps its last state."""
+    count = integer("paths", count, minimum=1, maximum=1000)
+    x0 = finite_points(state, controller.grid.names)
+    if x0.shape[1] != 1:
+        raise ArgumentError(f"paths start from one state, got {x0.shape[1]}")
+    result = closed_loop(controller, x0, runs=max(count, 2), dt=dt, lookup=lookup, seed_=seed_,
+                         max_time=max_time, record=count)
+    return result.paths
 
 
 def sample_states(controller, count: int, seed_: int = 0) -> np.ndarray:

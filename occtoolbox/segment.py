@@ -168,6 +168,17 @@ class SegmentController:
         """A state in the axes' display units, e.g. ``"r=204,phi=0,alpha=0"`` (see Grid.parse_state)."""
         return self.grid.parse_state(text_or_mapping)
 
+    def plot(self, what: str = "U", slices=None, paths=None, control: str | None = None):
+        """A matplotlib Figure of V, U, the error estimate or the policy on a 2-D slice of the grid.
+
+        ``slices`` (``{axis: value}`` in file units) cuts every axis but two at its nearest node;
+        ``paths`` (:func:`occtoolbox.closed_loop.closed_loop_paths`) are drawn over it. See
+        :func:`occtoolbox.views.controller_figure`.
+        """
+        from .views import controller_figure
+
+        return controller_figure(self, what, slices, paths, control)
+
     # ----------------------------------------------------------------- exports
     def to_xarray(self):
         """The controller as an :class:`xarray.Dataset`, for the PyData tools (netCDF, zarr, plots).

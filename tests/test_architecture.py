@@ -26,7 +26,7 @@ LAYERS = [
     ("problem", {"problem", "problem_file", "problems"}),
     ("chain", {"chain", "semi_lagrangian", "edges"}),
     ("solvers", {"solvers"}),
-    ("controller", {"segment", "cache", "export"}),
+    ("controller", {"segment", "cache", "export", "views"}),
     ("analysis", {"closed_loop", "convergence", "validation", "plotting", "supervisor"}),
     ("application", {"intercept"}),
     ("interface", {"cli", "__main__"}),
