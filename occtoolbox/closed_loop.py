@@ -334,6 +334,11 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         seed_ = kwargs.pop("seed")
     if kwargs:
         raise ArgumentError(f"unknown arguments {sorted(kwargs)}")
+    from .segment import SegmentController
+
+    if not isinstance(controller, SegmentController):
+        raise ArgumentError(f"controller must be a SegmentController (solve_segment or "
+                            f"SegmentController.load), got {type(controller).__name__}")
     problem = controller.problem
     if problem is None:
         raise ArgumentError("the controller carries no problem definition; solve it from a problem "

@@ -75,6 +75,9 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
     MissingDependencyError
         If xarray or the format's writer is not installed.
     """
+    if not isinstance(controller, SegmentController):
+        raise ArgumentError(f"controller must be a SegmentController (SegmentController.load(path) "
+                            f"reads a file), got {type(controller).__name__}")
     if format not in FORMATS:
         raise ArgumentError(f"format must be one of {FORMATS}, got {format!r}")
     _need("xarray", f"export to {format}")

@@ -98,6 +98,10 @@ class SegmentController:
             arr = np.asarray(getattr(self, name))
             if arr.shape != (n,):
                 raise DimensionError(f"{name} must have shape ({n},), got {arr.shape}")
+            if name != "policy_grid":
+                if not (np.issubdtype(arr.dtype, np.floating) or np.issubdtype(arr.dtype, np.integer)):
+                    raise ArgumentError(f"{name} must hold real numbers, got an array of {arr.dtype}")
+                arr = arr.astype(float, copy=False)
             object.__setattr__(self, name, arr)
         if self.error_grid is not None:
             error = np.asarray(self.error_grid, dtype=float)
@@ -202,6 +206,13 @@ class SegmentController:
                                          "with pip install 'occtoolbox[export]'") from None
         from ._version import __version__
 
+        U = self.time_grid
+        bad = int(np.sum(~np.isfinite(U))), int(np.sum(U < 0))
+        if any(bad):
+            # an exported file travels without the solve's messages: it must not carry such a U
+            raise ArgumentError(f"U is NaN or infinite at {bad[0]:,} states and negative at {bad[1]:,}: "
+                                "the controller's solve did not converge (it was saved with "
+                                "--allow-unconverged); solve it again before exporting it")
         dims = self.grid.names
         shape = self.grid.shape
         coords = {}

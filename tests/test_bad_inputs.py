@@ -648,3 +648,58 @@ def test_output_errors_are_typed(tmp_path, brownian):
         controller.save(tmp_path / "missing" / "c.npz")
     with pytest.raises(OutputPathError):
         controller.save(tmp_path)
+
+
+# ---------------------------------------------------------------- 11. library types
+def _line_controller():
+    from occtoolbox.problem_file import problem_from_dict
+    from occtoolbox.segment import solve_segment
+
+    data = {"axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 11}],
+            "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}],
+            "drift": {"x": "u"}, "diffusion": {"x": "0.1"}, "target": {"x": [0.9, 1.0]},
+            "scheme": {"accuracy": "fast"}}
+    return solve_segment(problem_from_dict(data))[0]
+
+
+def test_library_entry_points_refuse_the_wrong_types_with_occtoolbox_errors(tmp_path, problems_dir):
+    import dataclasses
+
+    from occtoolbox.closed_loop import closed_loop
+    from occtoolbox.errors import ArgumentError
+    from occtoolbox.export import export_controller
+    from occtoolbox.intercept.study import load_study, run_study
+
+    spec = load_study(problems_dir / "studies" / "p_sweep.toml")
+    controller = _line_controller()
+    out = tmp_path / "out"
+    calls = {
+        "closed_loop(None)": (lambda: closed_loop(None, np.zeros(1)), "SegmentController"),
+        "load_study(None)": (lambda: load_study(None), "path of a study file"),
+        "run_study(str)": (lambda: run_study(str(problems_dir / "studies" / "p_sweep.toml"),
+                                             out=out), "StudySpec"),
+        "run_study(workers='2')": (lambda: run_study(spec, out=out, workers="2"), "workers"),
+        "run_study(workers=-1)": (lambda: run_study(spec, out=out, workers=-1), "workers"),
+        "export_controller(str)": (lambda: export_controller(str(tmp_path / "c.npz"),
+                                                             tmp_path / "c.nc"), "SegmentController"),
+        "V of strings": (lambda: dataclasses.replace(controller, value_grid=np.full(11, "a")),
+                         "real numbers"),
+    }
+    for label, (call, says) in calls.items():
+        with pytest.raises(ArgumentError, match=says):
+            call()
+        assert not out.exists(), label
+
+
+@pytest.mark.parametrize("fill", [np.nan, -1.0])
+def test_to_xarray_refuses_a_u_that_is_not_a_time(fill):
+    pytest.importorskip("xarray")
+    import dataclasses
+
+    from occtoolbox.errors import ArgumentError
+
+    controller = _line_controller()
+    U = controller.time_grid.copy()
+    U[3] = fill
+    with pytest.raises(ArgumentError, match="solve it again"):
+        dataclasses.replace(controller, time_grid=U).to_xarray()

@@ -216,6 +216,8 @@ def _axis_values(path, name: str, values, problem_params) -> tuple:
 
 def load_study(path: str | Path) -> StudySpec:
     """Parse a study file; every mistake names the file, the key and the fix."""
+    if not isinstance(path, str | Path):
+        raise ArgumentError(f"load_study needs the path of a study file, got {type(path).__name__}")
     path = Path(path)
     data = read_toml(path)
     check_keys(path, "", data, STUDY_KEYS)
@@ -496,6 +498,13 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
     overwrite : bool
         Start again in a non-empty ``out``.
     """
+    if not isinstance(spec, StudySpec):
+        raise ArgumentError(f"spec must be a StudySpec (load_study(path) reads a study file), got "
+                            f"{type(spec).__name__}")
+    if workers is not None:
+        workers = integer("workers", workers, minimum=1, maximum=1024)
+    if not isinstance(out, str | Path):
+        raise ArgumentError(f"out must be a folder path, got {type(out).__name__}")
     _need_study_extra()
     import dask
     from distributed import Client, LocalCluster, as_completed
