@@ -81,7 +81,7 @@ def derive_margins(problem, policy: np.ndarray) -> EdgeEstimate:
     """Open edges and margins of ``policy`` (a control index per state of ``problem``'s grid).
 
     The paths are simulated for every outward edge node at once (vectorised over paths, a Python
-    loop over time steps only). Runs in well under a second on the paper grid.
+    loop over time steps only). About 1.4 s on the paper grid (2,588 starts) on 2 cores.
     """
     grid = problem.grid
     bounded = [d for d, axis in enumerate(grid.axes) if not axis.periodic]
@@ -91,8 +91,8 @@ def derive_margins(problem, policy: np.ndarray) -> EdgeEstimate:
     flown = problem.flown_policy(np.asarray(policy, dtype=np.int64))
     controls = problem.controls.values
     x_all = problem.coordinates
-    # an edge node in the avoid set is not a start: there the model ends (on the paper problem r = 0
-    # lies in the collision set r <= 5, where the relative dynamics are singular), not the grid
+    # an edge node in the avoid set is not a start: there the model ends, not the grid (the paper's
+    # r = 5 edge lies in the collision set r <= 5, where the relative dynamics turn singular)
     outside_target = ~(problem.target_mask | problem.avoid_mask)
     starts = np.zeros(grid.size, dtype=bool)
     for d in bounded:
@@ -111,8 +111,9 @@ def derive_margins(problem, policy: np.ndarray) -> EdgeEstimate:
     x = x_all[:, index].copy()
     steps = grid.steps[:, None]
     b, s = problem.sde.evaluate(x, controls[flown[index]].T)
-    # the noise's scale where the paths leave (evaluating it along them would double the cost)
-    sigma = np.abs(s).max(axis=1, initial=0.0)
+    # the noise's standard deviation per sqrt(time) where the paths leave (evaluating it along them
+    # would double the cost); the 'paper' generator's sigma^2 d2 doubles the variance
+    sigma = np.abs(s).max(axis=1, initial=0.0) * math.sqrt(2.0 * problem.diffusion_factor)
     rate = float(np.max(np.sum(np.abs(b) / steps, axis=0)))
     dt = 1.0 / (STEPS_PER_CELL * rate)
     horizon = HORIZON_TRAVERSALS * sum(a.n for a in grid.axes) / max(float(np.median(
@@ -146,8 +147,8 @@ def derive_margins(problem, policy: np.ndarray) -> EdgeEstimate:
         left[ids[out]] = True
         # a path ends in the target, back on the grid, or in the avoid set (a collision: the model
         # ends there, and the penalty, not the time, is what the path costs)
-        arrived = problem.target.contains(grid, xa) | union_contains(problem.avoid, grid, xa)
-        done = arrived | (left[ids] & ~out)
+        ended = problem.target.contains(grid, xa) | union_contains(problem.avoid, grid, xa)
+        done = ended | (left[ids] & ~out)
         active[ids[done]] = False
         longest_out = max(longest_out, float(time_out[ids].max(initial=0.0)))
     excursions, unbounded, margins = {}, [], []

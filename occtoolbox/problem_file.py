@@ -38,7 +38,8 @@ SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision
 #: that scheme with the library's defaults (the paper file names ``upwind``).
 ACCURACY_PRESETS = {
     # semi-Lagrangian (far less numerical diffusion), U from two grids extrapolated, and U computed
-    # beyond the edges the flown paths cross, found from the policy (docs/method.md, "Accuracy")
+    # beyond the edges the flown paths cross, found from the policy (docs/problem-files.md,
+    # "Accuracy")
     "accurate": ({"name": "semi-lagrangian", "courant": 1.5},
                  {"bk": "kolmogorov-richardson", "bk_margin": AUTO_MARGIN}),
     # the paper's upwind chain and U on one grid: several times cheaper, biased by the numerical
