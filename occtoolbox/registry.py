@@ -113,7 +113,14 @@ def register(cls: type[Solver]) -> type[Solver]:
 
 def _load_builtin() -> None:
     # The one import against the direction of dependencies: names resolve to backends at run time.
-    importlib.import_module("occtoolbox.solvers")
+    package = importlib.import_module("occtoolbox.solvers")
+    if getattr(package, "__file__", None) is None:
+        # a folder without __init__.py imports as an empty namespace package: numba's caches that an
+        # uninstalled regular install left in site-packages shadow an editable install this way
+        where = ", ".join(map(str, getattr(package, "__path__", []))) or "site-packages"
+        raise SolverNotFoundError(
+            f"occtoolbox.solvers is an empty folder ({where}), not the package: it is left over from "
+            "an earlier install; delete that folder and install occtoolbox again")
 
 
 def get_solver(name: str, kind: str | None = None, problem=None) -> Solver:

@@ -703,3 +703,18 @@ def test_to_xarray_refuses_a_u_that_is_not_a_time(fill):
     U[3] = fill
     with pytest.raises(ArgumentError, match="solve it again"):
         dataclasses.replace(controller, time_grid=U).to_xarray()
+
+
+def test_a_leftover_solvers_folder_is_named_not_reported_as_no_solvers(monkeypatch, tmp_path):
+    """A site-packages folder left by an uninstalled regular install (numba's caches) imports as an
+    empty namespace package and shadows an editable install; the registry says so."""
+    import types
+
+    from occtoolbox import registry
+    from occtoolbox.errors import SolverNotFoundError
+
+    ghost = types.ModuleType("occtoolbox.solvers")
+    ghost.__path__ = [str(tmp_path / "occtoolbox" / "solvers")]
+    monkeypatch.setattr(registry.importlib, "import_module", lambda name: ghost)
+    with pytest.raises(SolverNotFoundError, match=r"empty folder .*occtoolbox/solvers.*delete"):
+        registry.get_solver("mca-pi")
