@@ -143,6 +143,7 @@ def test_mintime_refuses_a_start_in_the_avoid_set_or_target(tmp_path, capsys, st
     assert code == 2 and captured.out == "" and len(err) == 1 and words in err[0], err
 
 
+@pytest.mark.slow  # about 28 s on 2 cores: the default suite keeps to 10 minutes
 @needs_casadi
 def test_mintime_cli_reports_local_optima(problems_dir, capsys):
     code = main(["mintime", str(problems_dir / "double_integrator_2d.toml"), "--state",

@@ -59,7 +59,10 @@ def test_pure_drift_is_exact():
 
 
 @pytest.mark.parametrize("scheme", ["upwind", "semi-lagrangian"])
-@pytest.mark.parametrize("method", HJB)
+# Gauss-Seidel VI, the reference, takes 20-25 s per scheme here: -m slow, so that the default suite
+# keeps to 10 minutes; policy iteration and the LP fit the same slope in the default suite
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow) if m == "mca-vi" else m
+                                    for m in HJB])
 def test_first_order_convergence(method, scheme):
     """Error at grid points shrinks like h: fitted slope of log(err) vs log(h) is about 1 for both
     schemes (semi-Lagrangian: max errors 0.066, 0.034, 0.019, 0.010, slope 0.9)."""
