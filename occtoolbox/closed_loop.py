@@ -253,6 +253,18 @@ class ClosedLoopResult:
     #: The recorded paths (``closed_loop(record=N)``): shape ``(N, ndim, steps + 1)``, internal units.
     paths: np.ndarray | None = field(default=None, repr=False, compare=False)
 
+    def _repr_html_(self) -> str:
+        from ._html import html_table
+
+        worst = max((abs(s.bias) for s in self.states if math.isfinite(s.bias)), default=math.nan)
+        return html_table(f"ClosedLoopResult: {len(self.states)} states", [
+            ("within max(2%, CI95)", f"{sum(s.within for s in self.states)} of {len(self.states)}"),
+            ("estimate covers", "no estimate" if self.covered is None else
+             f"{self.covered} of {len(self.states)}"),
+            ("worst |bias|", f"{100 * worst:.2f}%"), ("dt", f"{self.dt:g}"),
+            ("lookup", self.lookup), ("edges", self.edges), ("seed", self.seed),
+            ("seconds", f"{self.seconds:.1f}")])
+
     @property
     def covered(self) -> int | None:
         """States whose U error estimate covers the measured error (``None`` without estimates)."""

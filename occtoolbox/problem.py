@@ -11,6 +11,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from ._html import html_table
 from .checks import format_bytes, integer, real, require_memory
 from .dynamics import SDE, ControlSet
 from .errors import ArgumentError
@@ -225,6 +226,20 @@ class SegmentProblem:
                 f"({', '.join(self.controls.names)}), {target}, {len(self.avoid)} avoid "
                 f"region{'s' if len(self.avoid) != 1 else ''}, {self.scheme.name} scheme, "
                 f"{self.generator} generator{source})")
+
+    def _repr_html_(self) -> str:
+        axes = ", ".join(f"{a.name} [{a.lo / a.scale:g}, {a.hi / a.scale:g}]"
+                         f"{' ' + a.units if a.units else ''} ({a.n}"
+                         f"{', periodic' if a.periodic else ''})" for a in self.grid.axes)
+        target = ("none" if self.target is None else
+                  ", ".join(f"{n} [{lo:g}, {hi:g}]" for n, lo, hi in self.target.bounds))
+        return html_table(f"SegmentProblem: {self.name}", [
+            ("grid", f"{'x'.join(map(str, self.grid.shape))} = {self.grid.size:,} states"),
+            ("axes", axes), ("controls", f"{self.controls.size} ({', '.join(self.controls.names)})"),
+            ("target (internal units)", target), ("avoid regions", len(self.avoid)),
+            ("scheme", self.scheme.name), ("solvers", f"{self.settings.hjb_method}, "
+                                                      f"{self.settings.bk_method}"),
+            ("source", self.source or "Python")])
 
     def __reduce__(self):
         # only the definition travels: cached coordinates and masks are rebuilt on first use, and

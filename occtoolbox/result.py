@@ -7,6 +7,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from ._html import html_table
+
 CONVERGED = "converged"
 MAX_ITERATIONS = "max_iterations"
 FAILED = "failed"
@@ -90,3 +92,12 @@ class SolveResult:
         if self.policy is not None:
             lines.append(f"  policy: array{np.shape(self.policy)}")
         return "SolveResult(\n" + "\n".join("  " + ln for ln in lines) + "\n)"
+
+    def _repr_html_(self) -> str:
+        value = (f"array{np.shape(self.value)} in [{np.nanmin(self.value):.6g}, "
+                 f"{np.nanmax(self.value):.6g}]" if np.size(self.value) else "empty")
+        return html_table(f"SolveResult: {self.method}", [
+            ("status", self.status), ("message", self.message), ("iterations", self.iterations),
+            ("residual", f"{self.residual:.3e}"),
+            ("error bound", "n/a" if self.error_bound is None else f"{self.error_bound:.3e}"),
+            ("seconds", f"{self.seconds:.3f}"), ("value", value)])

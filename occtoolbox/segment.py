@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ._html import html_table
 from ._io import check_output_file, write_atomic
 from .bounds import conservative_switch_bound
 from .chain import MarkovChain, build_chain
@@ -171,6 +172,20 @@ class SegmentController:
     def parse_state(self, text_or_mapping) -> np.ndarray:
         """A state in the axes' display units, e.g. ``"r=204,phi=0,alpha=0"`` (see Grid.parse_state)."""
         return self.grid.parse_state(text_or_mapping)
+
+    def _repr_html_(self) -> str:
+        outside = self.time_grid > 0
+        U = self.time_grid[outside] if outside.any() else self.time_grid
+        name = self.description.get("name", "segment") if self.description else "segment"
+        error = self.error_summary()
+        return html_table(f"SegmentController: {name}", [
+            ("grid", f"{'x'.join(map(str, self.grid.shape))} ({', '.join(self.grid.names)})"),
+            ("controls", self.controls.size),
+            ("U outside the target", f"[{float(U.min()):.4g}, {float(U.max()):.4g}]"),
+            ("V", f"[{float(np.min(self.value_grid)):.4g}, {float(np.max(self.value_grid)):.4g}]"),
+            ("U error estimate", "none (bk = 'kolmogorov')" if error is None else
+             f"median {error['median']:.3g}, 90% within {100 * error['relative_p90']:.2g}% of U"),
+            ("problem hash", self.problem_hash[:12])])
 
     def plot(self, what: str = "U", slices=None, paths=None, control: str | None = None):
         """A matplotlib Figure of V, U, the error estimate or the policy on a 2-D slice of the grid.

@@ -19,7 +19,7 @@ import occtoolbox.solvers
 
 #: Lowest first. A module may import its own layer or lower ones only.
 LAYERS = [
-    ("foundation", {"errors", "_version", "checks", "_io", "progress", "threads", "result",
+    ("foundation", {"errors", "_version", "checks", "_io", "_html", "progress", "threads", "result",
                     "expressions", "options", "bounds", "registry", "table_kernels",
                     "chain_kernels"}),
     ("model", {"grid", "sets", "dynamics", "scheme"}),

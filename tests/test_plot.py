@@ -180,3 +180,22 @@ def test_result_files_get_the_mode_of_any_new_file(tmp_path):
     plain.write_bytes(b"x")
     path = write_atomic(tmp_path / "a.bin", b"x")
     assert (path.stat().st_mode & 0o777) == (plain.stat().st_mode & 0o777) == 0o666 & ~mask
+
+
+def test_notebook_reprs_are_small_escaped_tables(boat):
+    """SegmentProblem, SegmentController, SolveResult and ClosedLoopResult show one small table in a
+    notebook, and a name with markup in it is shown, not run."""
+    from occtoolbox.closed_loop import closed_loop
+
+    data = _boat()
+    data["name"] = "<b>boat</b>"
+    problem = problem_from_dict(data)
+    controller, hjb, _ = solve_segment(problem)
+    check = closed_loop(controller, controller.parse_state("x=-1.5,y=1.2,w=0.5"), runs=50, seed_=1)
+    for obj, says in ((problem, "21x21x3 = 1,323 states"), (controller, "U outside the target"),
+                      (hjb, hjb.status), (check, "within max(2%, CI95)")):
+        text = obj._repr_html_()
+        assert text.startswith("<table>") and text.endswith("</table>") and text.count("<table") == 1
+        assert says in text, (type(obj).__name__, text)
+        assert "<b>boat</b>" not in text
+    assert "&lt;b&gt;boat&lt;/b&gt;" in problem._repr_html_()
