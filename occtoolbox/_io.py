@@ -29,8 +29,10 @@ def stdout_to_stderr():
         os.close(saved)
 
 
-def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force") -> Path:
-    """Check, before any work, that ``path`` can be written as a file.
+def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force",
+                      example: str = "controller.npz") -> Path:
+    """Check, before any work, that ``path`` can be written as a file (``example`` names such a
+    file in the message for a folder).
 
     Raises
     ------
@@ -42,7 +44,7 @@ def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force") 
     path = Path(path)
     if path.is_dir():
         raise OutputPathError(f"{path} is a folder; give a file name inside it, such as "
-                              f"{path / 'controller.npz'}")
+                              f"{path / example}")
     parent = path.parent
     if not parent.is_dir():
         raise OutputPathError(f"{path}: the folder {parent} does not exist; create it first or "

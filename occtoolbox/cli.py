@@ -179,7 +179,7 @@ def cmd_mintime(args) -> int:
 
     problem = load_problem(args.problem)
     if args.plot:
-        check_output_file(args.plot, args.force)
+        check_output_file(args.plot, args.force, example="plot.png")
     x0 = problem.grid.parse_state(args.state)
     solver = get_solver("casadi-mintime", kind="mintime", problem=problem)
     result = solver.solve(problem, x0, options=MinTimeOptions(
@@ -222,7 +222,7 @@ def cmd_validate(args) -> int:
     from . import validation
 
     if args.plot:
-        check_output_file(args.plot, args.force)
+        check_output_file(args.plot, args.force, example="plot.png")
     report = validation.run(quick=args.quick)
     if args.plot and report.convergence:
         validation.plot_convergence(report, args.plot)
@@ -241,7 +241,7 @@ def cmd_check(args) -> int:
     from .segment import SegmentController
 
     if args.plot:
-        check_output_file(args.plot, args.force)
+        check_output_file(args.plot, args.force, example="plot.png")
     controller = SegmentController.load(args.controller)
     if controller.problem is None:
         raise OcctError(f"{args.controller} carries no problem definition; solve it from a problem "
@@ -292,7 +292,7 @@ def cmd_plot(args) -> int:
     from .segment import SegmentController
     from .views import slice_data
 
-    check_output_file(args.out, args.force)  # before any work
+    check_output_file(args.out, args.force, example="plot.png")  # before any work
     controller = SegmentController.load(args.controller)
     slices = dict(_slice(s) for s in args.slice or [])
     if (args.paths is None) != (args.state is None):
@@ -330,7 +330,7 @@ def cmd_converge(args) -> int:
     from .problem_file import load_problem
 
     if args.plot:
-        check_output_file(args.plot, args.force)
+        check_output_file(args.plot, args.force, example="plot.png")
     problem = load_problem(args.problem)
     states = np.stack([problem.grid.parse_state(s) for s in args.state], axis=1)
     problem.grid.require_inside(states, "--state")

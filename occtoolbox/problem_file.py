@@ -52,6 +52,8 @@ DEFAULT_ACCURACY = "accurate"
 def read_toml(path: Path) -> dict:
     """Read a TOML file, turning I/O and syntax errors into one clear message."""
     path = Path(path)
+    if path.is_dir():
+        raise ProblemFileError(path, None, "is a folder, not a TOML file; give the file inside it")
     if not path.is_file():
         raise ProblemFileError(path, None, "file not found (or not a regular file); check the path")
     try:

@@ -343,6 +343,9 @@ class SegmentController:
             If given, the file must have been solved for exactly this problem (same hash).
         """
         path = Path(path)
+        if path.is_dir():
+            raise ControllerFileError(f"{path} is a folder, not a controller file; give the .npz "
+                                      "file that occtoolbox solve wrote")
         if not path.is_file():
             raise ControllerFileError(f"{path}: no such controller file")
         try:

@@ -718,3 +718,28 @@ def test_a_leftover_solvers_folder_is_named_not_reported_as_no_solvers(monkeypat
     monkeypatch.setattr(registry.importlib, "import_module", lambda name: ghost)
     with pytest.raises(SolverNotFoundError, match=r"empty folder .*occtoolbox/solvers.*delete"):
         registry.get_solver("mca-pi")
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["solve", "{dir}"], "is a folder, not a TOML file"),
+    (["check", "{dir}", "--sample", "2"], "is a folder, not a controller file"),
+    (["query", "{dir}", "--state", "x=1"], "is a folder, not a controller file"),
+    (["plot", "{npz}", "--out", "{dir}"], "such as {dir}/plot.png"),
+    (["check", "{npz}", "--sample", "2", "--plot", "{dir}"], "such as {dir}/plot.png"),
+])
+def test_a_folder_where_a_file_belongs_is_called_a_folder(tmp_path, capsys, argv, says):
+    from occtoolbox.problem_file import problem_from_dict
+    from occtoolbox.segment import solve_segment
+
+    folder = tmp_path / "results"
+    folder.mkdir()
+    data = {"axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 11}],
+            "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}],
+            "drift": {"x": "u"}, "diffusion": {"x": "0.1"}, "target": {"x": [0.9, 1.0]},
+            "scheme": {"accuracy": "fast"}}
+    npz = tmp_path / "line.npz"
+    solve_segment(problem_from_dict(data))[0].save(npz)
+    names = {"dir": str(folder), "npz": str(npz)}
+    err = one_line_error(capsys, [a.format(**names) for a in argv])
+    assert says.format(**names) in err
+    assert list(folder.iterdir()) == []
