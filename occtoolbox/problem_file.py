@@ -20,6 +20,8 @@ from .problem import AUTO_MARGIN, GENERATORS, Costs, SegmentProblem, SolverSetti
 from .scheme import PRECISIONS, SCHEME_NAMES, Scheme
 from .sets import Box, HalfSpace
 
+#: Deepest chain of problem files that extend one another.
+MAX_EXTENDS = 8
 #: Largest problem or scenario file read, in bytes: real files are a few KB.
 MAX_FILE_BYTES = 1_000_000
 
@@ -121,6 +123,7 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     """Build a problem from the parsed contents of a problem file (``path`` is used in messages)."""
     if not isinstance(data, Mapping):
         raise ProblemFileError(path, None, "expected a table of keys (the contents of a TOML file)")
+    data = _extended(data, path)
     check_keys(path, "", data, TOP_KEYS)
     generator = data.get("generator", "ito")
     if not isinstance(generator, str) or generator not in GENERATORS:
@@ -173,6 +176,41 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
             path, "target", "the target box contains no grid point; widen it or refine the grid"
         )
     return problem
+
+
+def _extended(data: Mapping, path, chain: tuple = ()) -> dict:
+    """``data`` with its ``extends = "other.toml"`` resolved: the other file's keys, with this file's
+    over them. Tables merge key by key, arrays (``[[axis]]``, ``[[avoid]]``, ...) and values replace.
+    ``name`` and ``description`` are not inherited: they say which file this is. The other file's
+    path is relative to this one's; it may extend a third, up to :data:`MAX_EXTENDS` deep."""
+    if "extends" not in data:
+        return dict(data)
+    base_name = data["extends"]
+    if not isinstance(base_name, str) or not base_name.strip():
+        raise ProblemFileError(path, "extends", "must be the path of another problem file, relative "
+                               f"to this one, e.g. \"multi_vehicle_intercept.toml\"; got {base_name!r}")
+    here = Path(str(path)).resolve()
+    base_path = (here.parent / base_name).resolve()
+    if base_path == here or base_path in chain:
+        raise ProblemFileError(path, "extends", f"{base_name} leads back to this file: the files "
+                               "extend each other in a cycle; make one of them stand alone")
+    if len(chain) >= MAX_EXTENDS:
+        raise ProblemFileError(path, "extends", f"more than {MAX_EXTENDS} files extend one another; "
+                               "write one of them out in full")
+    base = _extended(read_toml(base_path), base_path, (*chain, here))
+    for key in ("name", "description"):
+        base.pop(key, None)
+    return _merge(base, {k: v for k, v in data.items() if k != "extends"})
+
+
+def _merge(base: Mapping, over: Mapping) -> dict:
+    merged = dict(base)
+    for key, value in over.items():
+        if isinstance(value, Mapping) and isinstance(merged.get(key), Mapping):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
 
 
 def _parameters(path, table: Mapping) -> dict[str, float]:

@@ -182,3 +182,76 @@ def test_evaluation_reusing_control_free_parts_is_exact():
             np.testing.assert_array_equal(got, want)
 
     check()
+
+
+# ---------------------------------------------------------------- extends
+def test_the_fleet_kinds_are_the_problems_they_were():
+    """Rewritten as two parameters over the paper's file, each kind is the same discrete problem
+    as when it was written out in full (the hashes of before the rewrite)."""
+    from occtoolbox.problems import path
+
+    expected = {
+        "intercept_fast_erratic": "05207813eb1984992517e24810a1d614a1cd3e7b2460a0dfb67625e8baba1c4b",
+        "intercept_slow_calm": "2634c937e9e8cda61f736648d0260e5c4c25e6ab42aefe575edcaf2b7dbd1131"}
+    paper = load_problem(path("multi_vehicle_intercept.toml"))
+    for name, digest in expected.items():
+        problem = load_problem(path(f"{name}.toml"))
+        assert problem.hash == digest and problem.name == name
+        assert "extends" not in problem.definition
+        assert problem.grid == paper.grid and problem.scheme == paper.scheme
+
+
+_BASE = """name = "base"
+[parameters]
+a = 1.0
+b = 2.0
+[[axis]]
+name = "x"
+lo = 0.0
+hi = 1.0
+n = 11
+[[control]]
+name = "u"
+lo = -1.0
+hi = 1.0
+n = 3
+[drift]
+x = "a*u"
+[diffusion]
+x = "0.1*b"
+[target]
+x = [0.9, 1.0]
+[solver]
+tol = 1e-7
+bk_tol = 1e-9
+"""
+
+
+def test_tables_merge_and_arrays_replace(tmp_path):
+    (tmp_path / "base.toml").write_text(_BASE)
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "base.toml"\n[parameters]\nb = 5.0\n[solver]\ntol = 1e-5\n'
+                     '[[axis]]\nname = "x"\nlo = 0.0\nhi = 2.0\nn = 21\n')
+    problem = load_problem(child)
+    assert problem.name == "child"  # the name is the file's own, not inherited
+    assert problem.sde.params == {"a": 1.0, "b": 5.0}
+    assert problem.settings.tol == 1e-5 and problem.settings.bk_tol == 1e-9
+    assert problem.grid.shape == (21,) and problem.grid.axes[0].hi == 2.0
+    # a chain of three, each file relative to the one that names it
+    (tmp_path / "sub").mkdir()
+    grandchild = tmp_path / "sub" / "grandchild.toml"
+    grandchild.write_text('extends = "../child.toml"\nname = "g"\n[parameters]\na = 3.0\n')
+    assert load_problem(grandchild).sde.params == {"a": 3.0, "b": 5.0}
+
+
+@pytest.mark.parametrize(("files", "says"), [
+    ({"a.toml": 'extends = "a.toml"'}, "cycle"),
+    ({"a.toml": 'extends = "b.toml"', "b.toml": 'extends = "a.toml"'}, "cycle"),
+    ({"a.toml": 'extends = "missing.toml"'}, "missing.toml"),
+    ({"a.toml": "extends = 3"}, "extends"),
+])
+def test_bad_extends_are_refused_by_name(tmp_path, files, says):
+    for name, text in files.items():
+        (tmp_path / name).write_text(text + "\n")
+    with pytest.raises(ProblemFileError, match=says):
+        load_problem(tmp_path / "a.toml")
