@@ -289,10 +289,16 @@ class RichardsonKolmogorov(PolicySolver):
                 "uncertain_index": np.flatnonzero(uncertain), **edge_info}
         if uncertain.any():
             info["uncertain_cells_from_target"] = _cells_from_target(problem, uncertain)
+            # how far off such a U may be: its own a posteriori estimate, relative to U there
+            relative = estimate[uncertain] / np.maximum(np.abs(U[uncertain]), 1e-300)
+            info["uncertain_relative_error"] = {"median": float(np.median(relative)),
+                                                "max": float(relative.max())}
             warn_caller(
                 f"{self.name}: at {int(uncertain.sum()):,} states U(h) and U(h/2) differ by more "
                 f"than {UNCERTAIN:.0%} of U (and {UNCERTAIN_OF_MAX:.0%} of max U), so U there is "
-                "far less accurate than elsewhere"
+                f"far less accurate than elsewhere: its error estimate there is "
+                f"{np.median(relative):.0%} of U at the median, up to {relative.max():.0%} "
+                "(U_error per state)"
                 + (f"; they lie within {info['uncertain_cells_from_target']} cells of the target"
                    if info["uncertain_cells_from_target"] >= 0 else "")
                 + "; info['uncertain_index'] lists them (docs/validation.md, 'Near the target')",

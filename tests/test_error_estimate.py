@@ -145,3 +145,23 @@ def test_bad_error_estimates_are_refused(tmp_path, small_intercept_controller):
     np.savez(target, **arrays, meta=np.frombuffer(segment._canonical(meta), dtype=np.uint8))
     with pytest.raises(ControllerFileError, match="U_error"):
         SegmentController.load(target)
+
+
+def test_an_uncertain_flag_says_how_far_off_u_may_be():
+    """The warning on states whose two grids disagree gives the estimate's size there, relative to
+    U, and info holds the same numbers, computed from the per-state estimate."""
+    import warnings
+
+    from occtoolbox.errors import AccuracyWarning
+
+    problem = problem_from_dict(_brownian(41, "semi-lagrangian"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        _, _, bk = solve_segment(problem)
+    flagged = bk.info["uncertain_index"]
+    assert flagged.size > 0
+    relative = bk.info["error_estimate"][flagged] / bk.value[flagged]
+    assert bk.info["uncertain_relative_error"] == {"median": pytest.approx(np.median(relative)),
+                                                   "max": pytest.approx(relative.max())}
+    text = next(str(w.message) for w in caught if issubclass(w.category, AccuracyWarning))
+    assert f"up to {relative.max():.0%}" in text and f"{np.median(relative):.0%} of U" in text
