@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit, prange
 
+from ._html import html_table
 from .checks import boolean, choice, finite_points, integer, real, seed
 from .errors import ArgumentError, DynamicsError, ResourceError
 from .expressions import BINARY, CALL, CONST, NAME, UNARY, Expression
@@ -254,8 +255,6 @@ class ClosedLoopResult:
     paths: np.ndarray | None = field(default=None, repr=False, compare=False)
 
     def _repr_html_(self) -> str:
-        from ._html import html_table
-
         worst = max((abs(s.bias) for s in self.states if math.isfinite(s.bias)), default=math.nan)
         return html_table(f"ClosedLoopResult: {len(self.states)} states", [
             ("within max(2%, CI95)", f"{sum(s.within for s in self.states)} of {len(self.states)}"),
