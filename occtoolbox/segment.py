@@ -120,13 +120,18 @@ class SegmentController:
             # lookups next to the target read its face nodes, where the solvers leave a placeholder
             object.__setattr__(self, "policy_grid", self.problem.flown_policy(policy))
 
-    def __repr__(self) -> str:
+    def _name_and_times(self) -> tuple[str, float, float]:
+        """The problem's name and the range of U outside the target, for the reprs."""
         outside = self.time_grid > 0
         U_min = float(self.time_grid[outside].min()) if outside.any() else 0.0
         name = self.description.get("name", "segment") if self.description else "segment"
+        return name, U_min, float(self.time_grid.max())
+
+    def __repr__(self) -> str:
+        name, U_min, U_max = self._name_and_times()
         return (f"SegmentController({name!r}: {'x'.join(map(str, self.grid.shape))} grid "
                 f"({', '.join(self.grid.names)}), {self.controls.size} controls, U in "
-                f"[{U_min:.4g}, {float(self.time_grid.max()):.4g}] outside the target, problem hash "
+                f"[{U_min:.4g}, {U_max:.4g}] outside the target, problem hash "
                 f"{self.problem_hash[:12]})")
 
     # ----------------------------------------------------------------- lookups
@@ -174,14 +179,12 @@ class SegmentController:
         return self.grid.parse_state(text_or_mapping)
 
     def _repr_html_(self) -> str:
-        outside = self.time_grid > 0
-        U = self.time_grid[outside] if outside.any() else self.time_grid
-        name = self.description.get("name", "segment") if self.description else "segment"
+        name, U_min, U_max = self._name_and_times()
         error = self.error_summary()
         return html_table(f"SegmentController: {name}", [
             ("grid", f"{'x'.join(map(str, self.grid.shape))} ({', '.join(self.grid.names)})"),
             ("controls", self.controls.size),
-            ("U outside the target", f"[{float(U.min()):.4g}, {float(U.max()):.4g}]"),
+            ("U outside the target", f"[{U_min:.4g}, {U_max:.4g}]"),
             ("V", f"[{float(np.min(self.value_grid)):.4g}, {float(np.max(self.value_grid)):.4g}]"),
             ("U error estimate", "none (bk = 'kolmogorov')" if error is None else
              f"median {error['median']:.3g}, 90% within {100 * error['relative_p90']:.2g}% of U"),

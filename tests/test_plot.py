@@ -199,3 +199,20 @@ def test_notebook_reprs_are_small_escaped_tables(boat):
         assert says in text, (type(obj).__name__, text)
         assert "<b>boat</b>" not in text
     assert "&lt;b&gt;boat&lt;/b&gt;" in problem._repr_html_()
+
+
+def test_bad_library_plot_arguments_raise_occtoolbox_errors(boat):
+    from occtoolbox.closed_loop import closed_loop
+
+    controller, _ = boat
+    state = controller.parse_state("x=-1.5,y=1.2,w=0.5")
+    for call, says in (
+            (lambda: controller.plot("value", {"w": 0.5}), "what must be one of"),
+            (lambda: controller.plot("policy", {"w": 0.5}, control="v"), "control 'v'"),
+            (lambda: controller.plot("U", {"w": "high"}), "expected a number"),
+            (lambda: controller.plot("U", {"w": 0.5}, paths=np.zeros((2, 2, 5))), "paths must have"),
+            (lambda: closed_loop_paths(controller, state, 0), "paths"),
+            (lambda: closed_loop_paths(controller, np.zeros((3, 2)), 2), "one state"),
+            (lambda: closed_loop(controller, state, runs=10, record=11), "record")):
+        with pytest.raises(ArgumentError, match=says):
+            call()
