@@ -10,9 +10,48 @@ import math
 import os
 import sys
 import tempfile
+import zipfile
 from pathlib import Path
 
+from ._version import __version__
 from .errors import OutputExistsError, OutputPathError
+
+#: What every file occtoolbox writes carries, so that ``--force`` replaces only the toolbox's own
+#: files: the PNG ``Software`` text, the controller archive's ``meta.npy`` format, the netCDF and
+#: JSON ``occtoolbox_version`` key.
+SOFTWARE = f"occtoolbox {__version__}"
+_SNIFF = 1 << 16  # bytes read to recognise a file: the PNG text chunks and HDF5 root attributes
+
+
+def is_own_file(path: str | Path) -> bool:
+    """Whether ``path`` is a file that occtoolbox wrote (a controller, a figure, a netCDF export or
+    a results JSON), recognised by its content, never by its name."""
+    path = Path(path)
+    try:
+        if not path.is_file():
+            return False
+        with open(path, "rb") as fh:
+            head = fh.read(_SNIFF)
+        if head.startswith(b"\x89PNG\r\n\x1a\n"):
+            return b"tEXtSoftware\x00occtoolbox" in head
+        if head.startswith(b"\x89HDF\r\n\x1a\n"):
+            return b"occtoolbox_version" in head
+        if head.startswith(b"PK"):
+            with zipfile.ZipFile(path) as archive, archive.open("meta.npy") as meta:
+                return b'"occtoolbox-controller"' in meta.read(_SNIFF)
+        if head.lstrip().startswith(b"{"):
+            data = json.loads(path.read_text())
+            return isinstance(data, dict) and isinstance(data.get("occtoolbox_version"), str)
+    except (OSError, KeyError, ValueError, UnicodeDecodeError, zipfile.BadZipFile):
+        return False
+    return False
+
+
+def _refuse_foreign(path: Path, hint: str) -> None:
+    if not is_own_file(path):
+        raise OutputExistsError(f"{path} exists and is not a file occtoolbox wrote; {hint} replaces "
+                                "only occtoolbox's own files: choose another name, or move that "
+                                "file away yourself")
 
 
 @contextlib.contextmanager
@@ -53,6 +92,8 @@ def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force",
         raise OutputPathError(f"{path}: the folder {parent} is not writable; choose another path")
     if path.exists() and not overwrite:
         raise OutputExistsError(f"{path} exists; pass {hint} to overwrite it or choose another file")
+    if path.exists():
+        _refuse_foreign(path, hint)
     return path
 
 
@@ -78,6 +119,8 @@ def check_output_folder(path: str | Path, names, overwrite: bool) -> Path:
         folders = [n for n in names if (path / n).is_dir()]
         if folders:
             raise OutputPathError(f"{path / folders[0]} is a folder; move it away")
+        for name in existing:
+            _refuse_foreign(path / name, "--force")
     return path
 
 
@@ -150,7 +193,7 @@ def save_figure(fig, path: str | Path) -> Path:
     try:
         fig.tight_layout()
         buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=110)
+        fig.savefig(buffer, format="png", dpi=110, metadata={"Software": SOFTWARE})
         return write_atomic(path, buffer.getvalue(), overwrite=True)
     finally:
         plt.close(fig)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import platformdirs
 
+from ._io import is_own_file
 from ._version import __version__
 from .errors import ControllerFileError, OutputPathError, UnusableResultError
 from .problem import SegmentProblem
@@ -67,8 +68,11 @@ def cached_controller(problem: SegmentProblem, progress: bool = False
                                   f"controller: {'; '.join(reasons)}")
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise OutputPathError(f"cannot create the cache folder {path.parent}: {exc.strerror}; set "
-                              "OCCTOOLBOX_CACHE to a writable folder") from None
-    controller.save(path, overwrite=True)  # the cache is ours; a user's files are never touched
+        if path.exists() and not is_own_file(path):
+            path.unlink()  # a damaged entry: the cache's by its name, not a user's file
+        controller.save(path, overwrite=True)
+    except OSError as exc:  # a read-only or full cache costs the next run a solve, not this one
+        why = getattr(exc, "strerror", None) or str(exc)
+        print(f"note: could not cache the controller in {path.parent} ({why}); it is used "
+              "uncached. Set OCCTOOLBOX_CACHE to a writable folder to keep it", file=sys.stderr)
     return controller, False, path

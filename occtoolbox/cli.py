@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import threading
 import time
 import warnings
 from dataclasses import replace
@@ -21,7 +22,7 @@ from pathlib import Path
 from ._io import check_output_file, dumps
 from ._version import __version__
 from .checks import MAX_SEED
-from .errors import ConvergenceWarning, OcctError, UnusableResultError
+from .errors import ArgumentError, ConvergenceWarning, OcctError, UnusableResultError
 
 
 def _emit(args, payload: dict, text: str) -> None:
@@ -276,7 +277,6 @@ def cmd_check(args) -> int:
 
 # --------------------------------------------------------------------------- plot
 def _slice(text: str) -> tuple[str, str]:
-    from .errors import ArgumentError
 
     name, sep, value = text.partition("=")
     if not sep or not name.strip() or not value.strip():
@@ -288,7 +288,6 @@ def cmd_plot(args) -> int:
     import numpy as np
 
     from ._io import save_figure
-    from .errors import ArgumentError
     from .segment import SegmentController
     from .views import slice_data
 
@@ -343,8 +342,49 @@ def cmd_converge(args) -> int:
 
 
 # --------------------------------------------------------------------------- study
-#: Seconds ``occtoolbox study --scheduler`` waits to reach the scheduler.
+#: Seconds ``occtoolbox study --scheduler`` waits to reach the scheduler, unless --connect-timeout.
 SCHEDULER_TIMEOUT = 30
+
+
+def _scheduler_client(address: str, timeout: float):
+    """A client of the scheduler at ``address``; a malformed address or one that does not answer
+    within ``timeout`` seconds is one line naming --scheduler."""
+    from distributed import Client
+    from distributed.comm import parse_address
+    from distributed.comm.addressing import parse_host_port
+    from distributed.comm.registry import get_backend
+
+    try:
+        scheme, location = parse_address(address)
+        get_backend(scheme)
+        if scheme in ("tcp", "tls"):
+            parse_host_port(location)
+    except (ValueError, TypeError) as exc:
+        raise ArgumentError(f"--scheduler {address!r} is not a Dask scheduler address ({exc}); give "
+                            "one such as tcp://host:8786") from None
+    # Client's own timeout covers the TCP connection, not the handshake after it: a port that
+    # accepts and never answers would hold it for minutes, so the wait is bounded here, in a daemon
+    # thread that the process may leave behind
+    outcome: dict = {}
+
+    def connect() -> None:
+        try:
+            outcome["client"] = Client(address, timeout=timeout)
+        except Exception as exc:  # handed to the main thread, which raises or reports it
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=connect, name="occtoolbox-connect", daemon=True)
+    thread.start()
+    thread.join(timeout + 2)
+    if "client" in outcome:
+        return outcome["client"]
+    exc = outcome.get("error")
+    if exc is not None and not isinstance(exc, OSError | TimeoutError | ValueError):
+        raise exc
+    why = f" ({str(exc).splitlines()[0][:160]})" if exc is not None else " (no answer)"
+    raise OcctError(f"cannot reach the Dask scheduler at {address} within {timeout:g} s{why}; "
+                    "check the address, raise --connect-timeout, or run without --scheduler for a "
+                    "local cluster")
 
 
 def cmd_study(args) -> int:
@@ -353,13 +393,7 @@ def cmd_study(args) -> int:
     spec = load_study(args.study).with_sizes(runs=args.runs, draws=args.draws)
     client = None
     if args.scheduler:
-        from distributed import Client
-
-        try:
-            client = Client(args.scheduler, timeout=SCHEDULER_TIMEOUT)
-        except OSError as exc:
-            raise OcctError(f"cannot reach the Dask scheduler at {args.scheduler} ({exc}); check the "
-                            "address, or run without --scheduler for a local cluster") from None
+        client = _scheduler_client(args.scheduler, args.connect_timeout or SCHEDULER_TIMEOUT)
     try:
         result = run_study(spec, client=client, out=args.out or f"occtoolbox-study-{spec.name}",
                            resume=args.resume, overwrite=args.force, workers=args.workers,
@@ -383,6 +417,7 @@ def cmd_study(args) -> int:
     lines.append(f"all cells    median ratio {ratio['median']:.3f}, IQR [{ratio['q25']:.3f}, "
                  f"{ratio['q75']:.3f}] (paper: 420.41 / 513.95 = 0.818)" if ratio["median"] is not None
                  else "all cells    no ratio (no draw captured in both modes)")
+    lines += [f"resume       {note}" for note in s["resume_notes"]]
     lines.append(f"results      {result.out}/results.parquet, summary.json and figures"
                  + ("" if s["complete"] else " (incomplete: rerun with --resume)"))
     _emit(args, s, "\n".join(lines))
@@ -555,6 +590,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="processes of the local cluster (default: one per core)")
     where.add_argument("--scheduler", help="address of an existing Dask scheduler, "
                        "e.g. tcp://host:8786")
+    p.add_argument("--connect-timeout", type=_positive_float, metavar="SECONDS",
+                   help=f"how long to wait for --scheduler (default {SCHEDULER_TIMEOUT} s)")
     p.add_argument("--out", help="folder for results.parquet, summary.json and figures "
                    "(default: occtoolbox-study-NAME)")
     p.add_argument("--resume", action="store_true", help="compute only the cells --out is missing")

@@ -56,6 +56,9 @@ def read_toml(path: Path) -> dict:
     path = Path(path)
     if path.is_dir():
         raise ProblemFileError(path, None, "is a folder, not a TOML file; give the file inside it")
+    if path.is_symlink() and not path.exists():
+        raise ProblemFileError(path, None, "is a symbolic link that leads to no file (a loop, or a "
+                               "missing target); point it at a TOML file")
     if not path.is_file():
         raise ProblemFileError(path, None, "file not found (or not a regular file); check the path")
     try:

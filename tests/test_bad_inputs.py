@@ -3,9 +3,11 @@ a traceback, a silently wrong number or a lost file. Classes follow the hardenin
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import math
+import os
 import threading
 import zipfile
 
@@ -743,3 +745,92 @@ def test_a_folder_where_a_file_belongs_is_called_a_folder(tmp_path, capsys, argv
     err = one_line_error(capsys, [a.format(**names) for a in argv])
     assert says.format(**names) in err
     assert list(folder.iterdir()) == []
+
+
+@pytest.mark.parametrize("command", ["solve", "study", "mintime"])
+def test_a_symlink_loop_as_a_problem_or_study_file_is_named(tmp_path, capsys, command):
+    loop = tmp_path / "loop.toml"
+    (tmp_path / "other.toml").symlink_to(loop)
+    loop.symlink_to(tmp_path / "other.toml")
+    argv = [command, str(loop)] + (["--state", "x=1"] if command == "mintime" else [])
+    err = one_line_error(capsys, argv)
+    assert "symbolic link that leads to no file" in err and "loop.toml" in err
+
+
+FORCE_CASES = {
+    "solve": ["solve", "{problem}", "--out", "{mine}/data.npz", "--force"],
+    "check": ["check", "{controller}", "--sample", "2", "--plot", "{mine}/notes.png", "--force"],
+    "plot": ["plot", "{controller}", "--out", "{mine}/notes.png", "--force"],
+    "converge": ["converge", "{problem}", "--state", "x=1", "--plot", "{mine}/notes.png", "--force"],
+    "mintime": ["mintime", "{problem}", "--state", "x=1", "--plot", "{mine}/notes.png", "--force"],
+    "validate": ["validate", "--quick", "--plot", "{mine}/notes.png", "--force"],
+    "export": ["export", "{controller}", "--out", "{mine}/table.nc", "--force"],
+    "reproduce": ["reproduce", "--out", "{mine}", "--force"],
+}
+
+
+def test_every_command_with_force_is_covered():
+    """study has its own test (tests/test_study.py: a folder that is not a study is never cleared)."""
+    from occtoolbox.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.__class__.__name__ == "_SubParsersAction")
+    forcing = {name for name, command in sub.choices.items()
+               if any("--force" in a.option_strings for a in command._actions)}
+    assert forcing == {*FORCE_CASES, "study"}
+
+
+@pytest.mark.parametrize("command", sorted(FORCE_CASES))
+def test_force_never_replaces_a_file_occtoolbox_did_not_write(brownian, tmp_path, capsys, command):
+    """--force replaces only the toolbox's own files, recognised by their content (the PNG
+    Software text, the controller format, the netCDF and JSON occtoolbox_version): a user's PNG,
+    npz or HDF5 file of the same name is refused in one line and left as it was."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    problem, controller, _ = brownian
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    fig = plt.figure()
+    for name in ("notes.png", "fig3_switch_bound.png"):
+        fig.savefig(mine / name)  # matplotlib's own PNG, not occtoolbox's
+    plt.close(fig)
+    np.savez(mine / "data.npz", x=np.arange(3))
+    (mine / "table.nc").write_bytes(b"\x89HDF\r\n\x1a\n" + bytes(100))
+    before = {p.name: p.read_bytes() for p in mine.iterdir()}
+    argv = [a.format(problem=problem, controller=controller, mine=mine)
+            for a in FORCE_CASES[command]]
+    err = one_line_error(capsys, argv)
+    assert "is not a file occtoolbox wrote" in err and "--force" in err, err
+    assert {p.name: p.read_bytes() for p in mine.iterdir()} == before
+
+
+def test_force_does_replace_the_toolboxs_own_files(brownian, tmp_path, capsys):
+    from occtoolbox._io import is_own_file
+
+    problem = brownian[0]
+    out, picture = tmp_path / "c.npz", tmp_path / "v.png"
+    for _ in range(2):  # the second run replaces what the first wrote
+        assert main(["solve", str(problem), "--out", str(out), "--force", "--quiet"]) == 0
+        assert main(["plot", str(out), "--out", str(picture), "--force"]) == 0
+    assert is_own_file(out) and is_own_file(picture)
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EACCES])
+def test_a_cache_that_cannot_be_written_costs_a_note_not_the_solve(tmp_path, monkeypatch, capsys,
+                                                                   code):
+    from occtoolbox.cache import cached_controller
+
+    monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
+
+    def refuse(self, path, overwrite=False):
+        raise OSError(code, os.strerror(code), str(path))
+
+    monkeypatch.setattr(SegmentController, "save", refuse)
+    problem = load_problem(_brownian_file(tmp_path))
+    controller, hit, _ = cached_controller(problem)
+    err = capsys.readouterr().err
+    assert not hit and controller.time_grid.max() > 0
+    assert "could not cache" in err and os.strerror(code) in err and "OCCTOOLBOX_CACHE" in err

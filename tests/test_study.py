@@ -189,6 +189,12 @@ def test_impossible_conditions_and_an_unreachable_scheduler_give_one_line(study_
                      "--workers", "1", "--quiet", "--draws", "1"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "met the conditions" in err[0] and "widen" in err[0], err
+    # the corrected study then starts in the folder of the failed start: no cell was done there,
+    # so it is neither "another study's results" nor in need of --force
+    (tmp_path / "study.toml").write_text(STUDY)
+    assert cli.main(["study", str(tmp_path / "study.toml"), "--out", str(tmp_path / "o"),
+                     "--workers", "1", "--quiet", "--draws", "1", "--runs", "20"]) == 0
+    assert capsys.readouterr().err == ""
     monkeypatch.setattr(cli, "SCHEDULER_TIMEOUT", 2)
     assert cli.main(["study", str(study_dir / "study.toml"), "--out", str(tmp_path / "o2"),
                      "--scheduler", "tcp://127.0.0.1:9", "--quiet"]) == 2
@@ -253,3 +259,123 @@ def test_cells_split_into_pieces_give_the_same_table(study_dir, reference, monke
     split = run_study(spec, out=study_dir / "split", workers=2)
     assert len(list((split.out / "cells").glob("*.parquet"))) == 8 and split.summary["complete"]
     assert rows(split) == rows(reference)
+
+
+def test_a_resume_sets_aside_every_file_that_is_not_its_own(study_dir, reference):
+    """Cells are recognised by the digest and piece written in them, not by their names: a
+    truncated cell, another piece under a cell's name, a stray copy, a damaged study.json and a
+    damaged controller are each reported, moved to set-aside/ and recomputed, and the resumed
+    table equals the uninterrupted one."""
+    import shutil
+
+    out = study_dir / "tampered"
+    shutil.copytree(reference.out, out)
+    cells, controllers = out / "cells", out / "controllers"
+    truncated = cells / "cell-00000-0000000.parquet"
+    truncated.write_bytes(truncated.read_bytes()[:100])
+    shutil.copy(cells / "cell-00002-0000000.parquet", cells / "cell-00001-0000000.parquet")
+    shutil.copy(cells / "cell-00002-0000000.parquet", cells / "cell-00002-0000000 (copy).parquet")
+    (cells / "cell-00003-0000000.parquet").unlink()  # so that its controller is needed again
+    damaged = next(iter(sorted(controllers.glob("*.npz"))))
+    damaged.write_bytes(damaged.read_bytes()[:1000])
+    (out / "study.json").write_text("{not json")
+    resumed = run_study(load_study(study_dir / "study.toml"), out=out, workers=1, resume=True)
+    assert rows(resumed) == rows(reference)
+    notes = resumed.summary["resume_notes"]
+    assert len(notes) == 5, notes
+    for name, why in (("cell-00000-0000000.parquet", "cannot be read as parquet"),
+                      ("cell-00001-0000000.parquet", "another piece"),
+                      ("cell-00002-0000000 (copy).parquet", "no piece of this study"),
+                      (damaged.name, "not an occtoolbox controller"),
+                      ("study.json", "damaged")):
+        assert any(name in note and why in note for note in notes), (name, notes)
+    aside = sorted(p.name for p in (out / "set-aside").rglob("*") if p.is_file())
+    assert aside == sorted(["cell-00000-0000000.parquet", "cell-00001-0000000.parquet",
+                            "cell-00002-0000000 (copy).parquet", damaged.name])
+    assert resumed.summary["complete"]
+
+
+def test_scheduler_addresses_that_cannot_work_give_one_line(study_dir, tmp_path, capsys):
+    """A malformed address is refused before any connection; a port that accepts and never answers
+    is given up after --connect-timeout, not after minutes."""
+    import socket
+
+    from occtoolbox import cli
+
+    for address, words in (("garbage", "not a Dask scheduler address"),
+                           ("tcp://host:notaport", "not a Dask scheduler address"),
+                           ("http://127.0.0.1:8787", "unknown address scheme")):
+        assert cli.main(["study", str(study_dir / "study.toml"), "--out", str(tmp_path / "o"),
+                         "--scheduler", address, "--quiet"]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--scheduler" in err[0] and words in err[0], err
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen(8)  # the kernel accepts the connection; nobody ever answers
+        port = silent.getsockname()[1]
+        start = time.perf_counter()
+        assert cli.main(["study", str(study_dir / "study.toml"), "--out", str(tmp_path / "o"),
+                         "--scheduler", f"tcp://127.0.0.1:{port}", "--connect-timeout", "1",
+                         "--quiet"]) == 2
+        waited = time.perf_counter() - start
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "within 1 s" in err[0] and "--connect-timeout" in err[0], err
+    assert waited < 20, waited
+    assert not (tmp_path / "o").exists()
+
+
+def test_more_workers_than_cores_are_capped_with_a_word():
+    cores = os.cpu_count() or 1
+    with pytest.warns(UserWarning, match=f"more than this machine's {cores} cores"):
+        assert study_module._local_workers(cores + 1000) == cores
+    assert study_module._local_workers(None) == cores
+
+
+@pytest.mark.parametrize("name", ["a/../../escaped", "x" * 300, ".hidden", ""])
+def test_a_study_name_must_name_one_folder(study_dir, tmp_path, name):
+    for file in ("coarse.toml", "scenario.toml"):
+        (tmp_path / file).write_text((study_dir / file).read_text())
+    (tmp_path / "study.toml").write_text(STUDY.replace('name = "tiny"', f'name = "{name}"'))
+    with pytest.raises(ProblemFileError, match=r"key 'name'.*cannot name a folder"):
+        load_study(tmp_path / "study.toml")
+
+
+def test_checks_run_in_the_driver_and_errors_in_tasks_keep_their_type(study_dir, tmp_path):
+    """A Monte Carlo too large is refused before the folder is made; an occtoolbox error raised
+    inside a task (ResourceError is a MemoryError, which Dask cannot rebuild) reaches the driver as
+    the same type and message, with no worker log of it."""
+    from distributed import Client, LocalCluster
+
+    from occtoolbox.errors import OutputPathError, ResourceError
+    from occtoolbox.intercept.simulate import check_size
+
+    spec = load_study(study_dir / "study.toml").with_sizes(runs=10**7)
+    with pytest.raises(ResourceError, match="vehicle-steps"):
+        run_study(spec, out=tmp_path / "big", workers=1)
+    assert not (tmp_path / "big").exists()
+    (tmp_path / "file").write_text("a user's file")
+    with pytest.raises(OutputPathError, match="cannot write the study folder"):
+        run_study(load_study(study_dir / "study.toml"), out=tmp_path / "file" / "sub", workers=1)
+    assert (tmp_path / "file").read_text() == "a user's file"
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster, Client(cluster) as client:
+        value = client.submit(study_module._guarded, check_size, 10**8, 5, 10**6).result()
+    with pytest.raises(ResourceError, match="vehicle-steps") as caught:
+        study_module._unguarded(value)
+    assert type(caught.value) is ResourceError
+    problem = study_module._guarded(load_study, tmp_path / "missing.toml")
+    with pytest.raises(ProblemFileError, match=r"missing\.toml"):
+        study_module._unguarded(problem)
+
+
+def test_a_swept_parameter_is_blamed_for_its_own_values_and_may_be_unquoted(study_dir, tmp_path):
+    for file in ("coarse.toml", "scenario.toml"):
+        (tmp_path / file).write_text((study_dir / file).read_text())
+    quoted = '"parameters.v_G" = [0.4, 0.5]'
+    (tmp_path / "plain.toml").write_text(STUDY.replace(quoted, "parameters.v_G = [0.4, 0.5]"))
+    plain = load_study(tmp_path / "plain.toml")
+    assert plain.cells() == load_study(study_dir / "study.toml").cells()
+    (tmp_path / "bad.toml").write_text(STUDY.replace(quoted, '"parameters.v_G" = [0.4, "fast"]'))
+    with pytest.raises(ProblemFileError, match=r"bad\.toml, key 'axes\.parameters\.v_G'.*'fast'"):
+        run_study(load_study(tmp_path / "bad.toml"), out=tmp_path / "o", workers=1)
+    assert not (tmp_path / "o").exists()  # refused before the folder was made

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from occtoolbox._io import check_output_folder, dumps, write_atomic
+from occtoolbox._version import __version__
 from occtoolbox.bounds import conservative_switch_bound, switch_bound
 from occtoolbox.errors import OutputPathError
 
@@ -229,6 +230,7 @@ def reproduce(out: str | Path = "occtoolbox-reproduce", scenario: str | Path | S
                   "problems": solved},
         "seconds": {"controller": round(t_solve, 2), "total": round(time.perf_counter() - start, 2)},
         "figures": [str(folder / f) for f in FIGURES[:4]],
+        "occtoolbox_version": __version__,
     }
     write_atomic(folder / FIGURES[4], dumps(results, indent=2).encode(), overwrite=True)
     return ReproduceResult(results, folder, options.runs, options.seed, tuple(solved))

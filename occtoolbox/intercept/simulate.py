@@ -265,6 +265,20 @@ def load_fleet(scenario: Scenario, progress: bool = False) -> tuple[list[Segment
     return [by_hash[by_path[p].hash] for p in scenario.problems], solved
 
 
+def check_size(runs: int, n_vehicles: int, steps: int) -> None:
+    """Refuse a Monte Carlo too long or too large for this machine, before it starts: a study
+    checks every cell with this in its driver, before any task is sent."""
+    work = float(runs) * n_vehicles * (steps + 1)
+    if work > MAX_WORK:
+        raise ResourceError(
+            f"{runs:,} runs x {n_vehicles} vehicles x {steps + 1:,} steps = {work:.3g} vehicle-steps, "
+            f"more than the {MAX_WORK:.0e} allowed (about an hour); use fewer runs (several seeds), "
+            "a larger dt or a smaller max_time")
+    # positions, headings, lookups, noise and masks: about 8 arrays per (run, vehicle), 12 per run
+    require_memory(f"a Monte Carlo of {runs:,} runs x {n_vehicles} vehicles",
+                   8.0 * runs * (8 * n_vehicles + 12), "use fewer runs and combine several seeds")
+
+
 def simulate(controllers: SegmentController | Sequence[SegmentController], scenario: Scenario,
              options: SimulationOptions | None = None, supervisor: SwitchingSupervisor | None = None,
              progress: bool = False) -> SimulationResult:
@@ -292,15 +306,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
     runs, steps = options.runs, options.steps
-    work = float(runs) * n_vehicles * (steps + 1)
-    if work > MAX_WORK:
-        raise ResourceError(
-            f"{runs:,} runs x {n_vehicles} vehicles x {steps + 1:,} steps = {work:.3g} vehicle-steps, "
-            f"more than the {MAX_WORK:.0e} allowed (about an hour); use fewer runs (several seeds), "
-            "a larger dt or a smaller max_time")
-    # positions, headings, lookups, noise and masks: about 8 arrays per (run, vehicle), 12 per run
-    require_memory(f"a Monte Carlo of {runs:,} runs x {n_vehicles} vehicles",
-                   8.0 * runs * (8 * n_vehicles + 12), "use fewer runs and combine several seeds")
+    check_size(runs, n_vehicles, steps)
     rng = np.random.default_rng(options.seed)
     rec = options.record_run
     if rec is not None and not 0 <= rec < runs:

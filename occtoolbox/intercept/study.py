@@ -20,6 +20,7 @@ import itertools
 import json
 import math
 import os
+import re
 import tempfile
 import time
 from collections.abc import Mapping
@@ -33,9 +34,11 @@ from occtoolbox.checks import integer
 from occtoolbox.errors import (
     ArgumentError,
     MissingDependencyError,
+    OcctError,
     OutputExistsError,
     OutputPathError,
     ProblemFileError,
+    warn_caller,
 )
 from occtoolbox.problem_file import check_keys, number, problem_from_dict, read_toml
 from occtoolbox.progress import Progress
@@ -59,6 +62,14 @@ FAULT_ONCE_ENV = "OCCTOOLBOX_STUDY_FAULT_ONCE"
 #: still spreads over the workers. Fixed, not sized to the cluster, so that a study resumed on
 #: another number of workers finds the same pieces.
 DRAWS_PER_TASK = 25
+#: Tasks kept in flight per worker: enough that no worker waits for the driver.
+TASKS_PER_WORKER = 4
+#: A study's name names its default output folder (``occtoolbox-study-<name>``), so it is one plain
+#: folder name: no separators, no leading dot, short enough for any file system.
+NAME_PATTERN = re.compile(r"[\w+-][\w .+-]{0,79}")
+#: Where a resumed study moves the files of its folder that are not its own (stray, damaged or
+#: another study's cells and controllers), so that nothing is deleted and nothing is merged.
+SET_ASIDE = "set-aside"
 
 
 # --------------------------------------------------------------------------- the study file
@@ -241,8 +252,15 @@ def load_study(path: str | Path) -> StudySpec:
     axes_table = data.get("axes", {})
     if not isinstance(axes_table, dict):
         raise ProblemFileError(path, "axes", "expected a table of lists")
+    flat = {}
+    for name, values in axes_table.items():
+        if name == "parameters" and isinstance(values, dict):
+            # parameters.sigma = [...] unquoted is TOML for a table {sigma = [...]}: the same axis
+            flat.update({f"parameters.{param}": v for param, v in values.items()})
+        else:
+            flat[name] = values
     axes = tuple((name, _axis_values(path, name, values, problem_params))
-                 for name, values in axes_table.items())
+                 for name, values in flat.items())
     max_time = base.simulation.max_time
     for name, values in axes:
         if name == "dt" and any(v > max_time / MIN_STEPS for v in values):
@@ -255,8 +273,13 @@ def load_study(path: str | Path) -> StudySpec:
     elif any(name == "vehicles" for name, _ in axes):
         raise ProblemFileError(path, "axes.vehicles", "sweeping the number of vehicles needs a "
                                "[scenario] distribution to draw them from")
-    return StudySpec(str(data.get("name", path.stem)), str(path), base, axes, sizes["draws"],
-                     sizes["runs"], sizes["seed"], distribution, problem_data)
+    name = data.get("name", path.stem)
+    if not isinstance(name, str) or not NAME_PATTERN.fullmatch(name):
+        raise ProblemFileError(path, "name", f"{name!r} cannot name a folder: use at most 80 letters, "
+                               "digits, spaces or ._+- (no '/' and no leading dot); it names the "
+                               "default output folder occtoolbox-study-<name>")
+    return StudySpec(name, str(path), base, axes, sizes["draws"], sizes["runs"], sizes["seed"],
+                     distribution, problem_data)
 
 
 # --------------------------------------------------------------------------- one cell
@@ -435,11 +458,18 @@ def _need_study_extra() -> None:
                                          "them with pip install 'occtoolbox[study]'")
 
 
-def _write_rows(path: Path, rows: list[dict]) -> None:
+#: Keys of a cell file's parquet metadata: what makes it this study's piece, read on --resume.
+DIGEST_KEY, PIECE_KEY = b"occtoolbox.study", b"occtoolbox.piece"
+
+
+def _write_rows(path: Path, rows: list[dict], digest: str, piece: tuple[int, int, int]) -> None:
+    """Write one piece's rows atomically, with the study digest and the piece in the file, so that
+    a resumed study recognises its cells by content, not by name."""
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.Table.from_pylist(rows)
+    table = pa.Table.from_pylist(rows).replace_schema_metadata(
+        {DIGEST_KEY: digest.encode(), PIECE_KEY: json.dumps(list(piece)).encode()})
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
@@ -452,29 +482,116 @@ def _write_rows(path: Path, rows: list[dict]) -> None:
             os.unlink(tmp)
 
 
-def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool) -> set[Path]:
+def _cell_fault(path: Path, piece: tuple[int, int, int] | None, digest: str) -> str | None:
+    """Why the file at ``path`` in ``cells/`` is not the finished ``piece`` of this study, or None."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if piece is None:
+        return "its name is no piece of this study"
+    try:
+        table = pq.read_table(path)
+    except (pa.ArrowException, OSError) as exc:
+        return f"it cannot be read as parquet: {str(exc).splitlines()[0].split('. ')[0][:160]}"
+    meta = table.schema.metadata or {}
+    if meta.get(DIGEST_KEY) != digest.encode():
+        return "it was written by another study, or by an older occtoolbox"
+    if meta.get(PIECE_KEY) != json.dumps(list(piece)).encode():
+        return "it holds another piece than its name says"
+    cell, lo, hi = piece
+    try:
+        cells, draws = table.column("cell").to_pylist(), table.column("draw").to_pylist()
+    except KeyError:
+        return "it has no cell or draw column"
+    if set(cells) != {cell} or sorted(draws) != sorted(2 * list(range(lo, hi))):
+        return f"its rows are not cell {cell}'s draws {lo} to {hi - 1}, each in both modes"
+    return None
+
+
+def _set_aside(out: Path, path: Path, reason: str, notes: list[str]) -> None:
+    """Move ``path`` (under ``out``) into ``out/set-aside/``, never over another file, and say why."""
+    folder = out / SET_ASIDE / path.parent.relative_to(out)
+    folder.mkdir(parents=True, exist_ok=True)
+    target, n = folder / path.name, 1
+    while target.exists():
+        target, n = folder / f"{path.name}.{n}", n + 1
+    os.replace(path, target)
+    notes.append(f"set aside {path.relative_to(out)} ({reason}): moved to {target.relative_to(out)}")
+
+
+def _resumable_cells(out: Path, spec: StudySpec, notes: list[str]) -> set[Path]:
+    """The finished pieces in ``out/cells``; every other file there is set aside, so that a resumed
+    table equals an uninterrupted one."""
+    expected = {_piece_file(out, piece): piece for piece in pieces(spec)}
+    digest = spec.digest()
+    done = set()
+    for path in sorted((out / "cells").iterdir()) if (out / "cells").is_dir() else ():
+        if path.name.startswith(".") and path.name.endswith(".tmp"):
+            path.unlink()  # our own half-written piece of a killed run
+            continue
+        fault = (f"{path.name} is a folder" if path.is_dir()
+                 else _cell_fault(path, expected.get(path), digest))
+        if fault:
+            _set_aside(out, path, fault, notes)
+        else:
+            done.add(path)
+    return done
+
+
+def _read_marker(marker: Path, notes: list[str]) -> dict | None:
+    """``study.json``, or None (said in ``notes``) where it is damaged: the cells carry their own
+    digest, so a resume needs it only to tell another study's folder from this one's."""
+    try:
+        record = json.loads(marker.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        notes.append(f"{marker.name} was damaged ({exc}); rewritten, and each cell checked by the "
+                     "study digest it carries")
+        return None
+    return record if isinstance(record, dict) else None
+
+
+def _prepare_out(out: Path, spec: StudySpec, resume: bool, overwrite: bool,
+                 notes: list[str]) -> set[Path]:
     """Create or check the output folder; returns the files of the pieces already done."""
     marker = out / "study.json"
     record = {"name": spec.name, "source": spec.source, "digest": spec.digest(),
               "cells": len(spec.cells())}
+    try:
+        return _prepare_folder(out, marker, record, spec, resume, overwrite, notes)
+    except OSError as exc:
+        if isinstance(exc, OcctError):
+            raise
+        raise OutputPathError(f"cannot write the study folder {out} ({exc.strerror or exc}); give "
+                              "another --out") from None
+
+
+def _prepare_folder(out: Path, marker: Path, record: dict, spec: StudySpec, resume: bool,
+                    overwrite: bool, notes: list[str]) -> set[Path]:
     if out.exists() and not out.is_dir():
         raise OutputPathError(f"{out} is a file; a study writes a folder: give another --out")
     if out.exists() and any(out.iterdir()):
         if not marker.is_file():  # a folder of the user's, never cleared, even with --force
             raise OutputExistsError(f"{out} is not empty and holds no study (no study.json); "
                                     "choose another --out")
+        old = _read_marker(marker, notes) if resume else None
+        started = any((out / "cells").glob("cell-*.parquet")) if (out / "cells").is_dir() else False
         if resume:
-            old = json.loads(marker.read_text())
-            if old.get("digest") != record["digest"]:
+            if old is not None and old.get("digest") != record["digest"] and started:
                 raise OutputExistsError(f"{out} holds the results of another study (or of this one "
                                         "with other runs, draws or files); choose another --out")
-            return set((out / "cells").glob("cell-*.parquet"))
-        if not overwrite:
+            done = _resumable_cells(out, spec, notes)
+            (out / "controllers").mkdir(exist_ok=True)
+            write_atomic(marker, dumps(record, indent=2).encode(), overwrite=True)
+            return done
+        if started and not overwrite:
             raise OutputExistsError(f"{out} is not empty; pass --resume to finish the study it "
                                     "holds, --force to start it again, or another --out")
-        for sub in ("cells", "controllers"):
-            for p in (out / sub).glob("*") if (out / sub).is_dir() else ():
-                p.unlink()
+        # a study's own folder, to start again (--force), or one whose start failed before any
+        # cell was done: that needs no --force, and its controllers are checked by hash on use
+        for sub in ("cells", "controllers") if overwrite else ():
+            for path in (out / sub).glob("*") if (out / sub).is_dir() else ():
+                if path.is_file():
+                    path.unlink()
     (out / "cells").mkdir(parents=True, exist_ok=True)
     (out / "controllers").mkdir(exist_ok=True)
     write_atomic(marker, dumps(record, indent=2).encode(), overwrite=True)
@@ -491,12 +608,14 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
     ----------
     client : distributed.Client, optional
         An existing cluster's client (``--scheduler``). Without one a LocalCluster of processes is
-        started, ``workers`` of them (default: one per core), each with one Dask thread and its share
-        of the cores for numba.
+        started, ``workers`` of them (default, and at most: one per core), each with one Dask
+        thread and its share of the cores for numba.
     resume : bool
-        Keep the cells ``out`` already holds (from an interrupted run of the same study).
+        Keep the cells ``out`` already holds (from an interrupted run of the same study). Each is
+        recognised by the study digest and piece written in it; any other file in ``cells/`` or
+        ``controllers/`` is moved to ``set-aside/`` and recomputed (the summary's ``resume_notes``).
     overwrite : bool
-        Start again in a non-empty ``out``.
+        Start again in a non-empty ``out`` that holds a study.
     """
     if not isinstance(spec, StudySpec):
         raise ArgumentError(f"spec must be a StudySpec (load_study(path) reads a study file), got "
@@ -511,14 +630,19 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
 
     out = Path(out)
     cells = spec.cells()
-    done = _prepare_out(out, spec, resume, overwrite)
+    _check_sizes(spec, cells)
+    hashes, problems = _segments(spec, dict(enumerate(cells)))  # every swept value checked first
+    notes: list[str] = []
+    done = _prepare_out(out, spec, resume, overwrite, notes)
+    if resume:
+        _check_controller_files(out, notes)
     start = time.perf_counter()
     stages = {}
     own = client is None
     cluster = None
     try:
         if own:
-            n = workers or os.cpu_count() or 1
+            n = _local_workers(workers)
             # no dashboard, so the workers' statistical profiler serves nobody; it samples the
             # compute thread every 10 ms and cost 5-17% of the cells' time on 2 cores
             with dask.config.set({"distributed.worker.profile.enabled": False}):
@@ -531,8 +655,8 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
         stages["cluster"] = time.perf_counter() - start
         every = pieces(spec)
         todo = [piece for piece in every if _piece_file(out, piece) not in done]
-        hashes, problems = _segments(spec, {i: cells[i] for i in {piece[0] for piece in todo}})
-        controllers = _controllers(spec, problems, out, client)
+        needed = {hashes[piece[0]] for piece in todo}
+        controllers = _controllers(spec, {h: problems[h] for h in needed}, out, client, notes)
         stages["segments"] = time.perf_counter() - start - stages["cluster"]
         if todo:
             _warm_up(client, spec, cells[todo[0][0]], controllers[hashes[todo[0][0]]], threads)
@@ -540,17 +664,30 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
                              - stages["segments"])
         futures = {}
         digest = spec.digest()
-        for piece in todo:
+
+        def submit(piece: tuple[int, int, int]):
             i, lo, hi = piece
-            future = client.submit(_timed_cell, spec, i, cells[i], controllers[hashes[i]], threads,
-                                   (lo, hi), key=f"cell-{i}-{lo}-{digest}", pure=False)
+            future = client.submit(_guarded, _timed_cell, spec, i, cells[i], controllers[hashes[i]],
+                                   threads, (lo, hi), key=f"cell-{i}-{lo}-{digest}", pure=False)
             futures[future] = piece
+            return future
+
+        # a bounded window of tasks in flight, topped up as each finishes: a study of a million
+        # draws starts at once (its first progress within one task's time) instead of spending
+        # minutes submitting 10^5 tasks, and the scheduler holds a few per worker, not all
+        queue = iter(todo)
+        window = TASKS_PER_WORKER * max(1, len(client.scheduler_info()["workers"]))
+        running = as_completed([submit(piece) for piece in itertools.islice(queue, window)])
         bar = Progress(f"study {spec.name}", progress, quantity="tasks done")
         finished = len(every) - len(todo)
         compute = 0.0
-        for future in as_completed(futures):
-            rows, seconds = future.result()
-            _write_rows(_piece_file(out, futures[future]), rows)
+        for future in running:
+            piece = futures.pop(future)
+            rows, seconds = _unguarded(future.result())
+            _write_rows(_piece_file(out, piece), rows, digest, piece)
+            following = next(queue, None)
+            if following is not None:
+                running.add(submit(following))
             compute += seconds
             finished += 1
             elapsed = time.perf_counter() - start
@@ -566,7 +703,75 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
                 client.close()
             if cluster is not None:
                 cluster.close()
-    return _finish(spec, out, time.perf_counter() - start, stages)
+    return _finish(spec, out, time.perf_counter() - start, stages, notes)
+
+
+def _check_sizes(spec: StudySpec, cells: list[dict]) -> None:
+    """Every cell's Monte Carlo fits, checked here before any task, not found out inside one."""
+    from .simulate import check_size
+
+    base = spec.base
+    default_vehicles = (len(spec.distribution.vehicles) if spec.distribution is not None
+                        else len(base.vehicles))
+    for cell in cells:
+        options = replace(base.simulation, dt=float(cell.get("dt", base.simulation.dt)))
+        check_size(spec.runs, int(cell.get("vehicles", default_vehicles)), options.steps)
+
+
+def _local_workers(workers: int | None) -> int:
+    """Processes of a local cluster: one per core by default, and never more (each one beyond the
+    cores only adds start-up time and memory; a thousand of them never finish starting)."""
+    cores = os.cpu_count() or 1
+    if workers is not None and workers > cores:
+        warn_caller(f"workers={workers} is more than this machine's {cores} cores; using {cores} "
+                    "(give --scheduler for a larger cluster)", UserWarning)
+        return cores
+    return workers or cores
+
+
+@dataclass(frozen=True)
+class _TaskError:
+    """An occtoolbox error raised inside a Dask task, returned as a value: the driver raises it
+    again as the same type and message, so the user reads one line, not a worker's "Compute
+    Failed" log and remote traceback (and ResourceError, a MemoryError, which Dask cannot rebuild
+    on the client, keeps its type)."""
+
+    kind: str
+    message: str
+    attributes: tuple[tuple[str, object], ...]
+
+    def error(self) -> OcctError:
+        from occtoolbox import errors
+
+        cls = getattr(errors, self.kind, OcctError)
+        try:  # without calling __init__, whose arguments (ProblemFileError's) made the message
+            exc = cls.__new__(cls)
+            Exception.__init__(exc, self.message)
+        except TypeError:  # MemoryError's __new__ (ResourceError) refuses that
+            exc = cls(self.message)
+        exc.__dict__.update(dict(self.attributes))
+        return exc
+
+
+def _guarded(function, *args):
+    """``function(*args)`` inside a task, with an occtoolbox error (its own, or one an argument
+    future already carries) returned as a :class:`_TaskError`."""
+    for arg in args:
+        if isinstance(arg, _TaskError):
+            return arg
+    try:
+        return function(*args)
+    except OcctError as exc:
+        plain = tuple((k, v) for k, v in vars(exc).items()
+                      if isinstance(v, str | int | float | type(None)))
+        return _TaskError(type(exc).__name__, str(exc), plain)
+
+
+def _unguarded(value):
+    """A task's value, or its occtoolbox error raised here, in the driver."""
+    if isinstance(value, _TaskError):
+        raise value.error()
+    return value
 
 
 def _warm_up(client, spec: StudySpec, cell: Mapping, controller, threads: int) -> None:
@@ -574,11 +779,12 @@ def _warm_up(client, spec: StudySpec, cell: Mapping, controller, threads: int) -
     numba's cache and receives the segment controller once, at start-up rather than in its first
     task. The time is the study's ``warm_up`` stage."""
     tiny = spec.with_sizes(runs=8, draws=1)
-    futures = [client.submit(_cell_rows, tiny, 0, cell, controller, threads, (0, 1),
+    futures = [client.submit(_guarded, _cell_rows, tiny, 0, cell, controller, threads, (0, 1),
                              workers=[worker], allow_other_workers=True, pure=False,
                              key=f"warm-up-{worker}")
                for worker in client.scheduler_info()["workers"]]
-    client.gather(futures)
+    for value in client.gather(futures):
+        _unguarded(value)
 
 
 def _segments(spec: StudySpec, cells: Mapping[int, dict]) -> tuple[dict[int, str], dict]:
@@ -589,34 +795,68 @@ def _segments(spec: StudySpec, cells: Mapping[int, dict]) -> tuple[dict[int, str
     for i, cell in cells.items():
         key = tuple(sorted((k, v) for k, v in cell.items() if k.startswith("parameters.")))
         if key not in by_parameters:
-            by_parameters[key] = cell_problem(spec, cell)
+            try:
+                by_parameters[key] = cell_problem(spec, cell)
+            except ProblemFileError as exc:  # the swept value is at fault, not the problem file
+                values = ", ".join(f"{k} = {v!r}" for k, v in key)
+                raise ProblemFileError(spec.source, "axes." + ", axes.".join(k for k, _ in key),
+                                       f"the cell {values} makes the segment problem invalid "
+                                       f"({exc}); change those axis values") from None
         hashes[i] = by_parameters[key].hash
     return hashes, {problem.hash: problem for problem in by_parameters.values()}
 
 
-def _controllers(spec: StudySpec, problems: Mapping, out: Path, client) -> dict:
+def _check_controller_files(out: Path, notes: list[str]) -> None:
+    """On resume, set aside every file in ``out/controllers`` that is no valid controller (damaged,
+    truncated, or not one at all); a needed one is solved again."""
+    from occtoolbox.errors import ControllerFileError
+    from occtoolbox.segment import SegmentController
+
+    for path in sorted((out / "controllers").iterdir()):
+        if path.name.startswith(".") and path.name.endswith(".part"):
+            path.unlink()  # our own half-written controller of a killed run
+            continue
+        try:
+            SegmentController.load(path)
+        except ControllerFileError as exc:
+            _set_aside(out, path, str(exc).removeprefix(f"{path}: ")[:160], notes)
+
+
+def _controllers(spec: StudySpec, problems: Mapping, out: Path, client, notes: list[str]) -> dict:
     """One future per distinct segment (by hash), solved once per study and kept in ``out``.
 
     Each is a task, not scattered data, so that Dask can compute it again if the worker holding it
     dies; the file in ``out/controllers`` makes that, and a resumed study, a read instead of a solve.
+    A file there solved for another problem than its name says is set aside and solved again.
     """
+    from occtoolbox.errors import ControllerFileError
+    from occtoolbox.segment import SegmentController
+
     futures = {}
     for problem in problems.values():
         path = out / "controllers" / f"{problem.hash[:16]}.npz"
+        if path.is_file():
+            try:
+                SegmentController.load(path, problem=problem)
+            except ControllerFileError as exc:
+                _set_aside(out, path, str(exc).removeprefix(f"{path}: ")[:160], notes)
         definition = json.loads(json.dumps(dict(problem.definition)))
-        future = client.submit(segment_controller, definition, str(spec.base.problem),
+        future = client.submit(_guarded, segment_controller, definition, str(spec.base.problem),
                                str(path.resolve()), key=f"segment-{problem.hash[:16]}")
         if not path.is_file():
-            future.result().save(path, overwrite=True)  # the study's own folder
+            _unguarded(future.result()).save(path, overwrite=True)  # the study's own folder
         futures[problem.hash] = future
     return futures
 
 
-def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping) -> StudyResult:
+def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping,
+            notes: list[str]) -> StudyResult:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    parts = sorted((out / "cells").glob("cell-*.parquet"))
+    # exactly the study's pieces: anything else in cells/ was set aside on resume, or is a stray
+    # file the study did not write and does not read
+    parts = [path for path in (_piece_file(out, piece) for piece in pieces(spec)) if path.is_file()]
     n_cells = len(spec.cells())
     tables = [pq.read_table(p) for p in parts]
     table = pa.concat_tables(tables, promote_options="default") if tables else pa.table({})
@@ -630,7 +870,7 @@ def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping) -> Stud
     ratios = draw_ratios(rows)
     summary = {
         "name": spec.name, "source": spec.source, "cells": n_cells, "rows": len(rows),
-        "complete": {p.name for p in parts} == {_piece_file(out, x).name for x in pieces(spec)},
+        "complete": len(parts) == len(pieces(spec)),
         "seconds": round(seconds, 2),
         "stages": {k: round(v, 2) for k, v in stages.items()},
         "draws": spec.draws, "runs": spec.runs, "seed": spec.seed,
@@ -638,6 +878,7 @@ def _finish(spec: StudySpec, out: Path, seconds: float, stages: Mapping) -> Stud
         "ratio": {"median": _q(ratios, 0.5), "q25": _q(ratios, 0.25), "q75": _q(ratios, 0.75)},
         "per_cell": _per_cell(spec, rows),
         "files": ["results.parquet", "summary.json", *FIGURES],
+        "resume_notes": notes,
     }
     write_atomic(out / "summary.json", dumps(summary, indent=2).encode(), overwrite=True)
     if rows:
