@@ -24,7 +24,7 @@ from .options import SolveOptions
 from .problem import SegmentProblem
 from .problem_file import problem_from_dict
 from .registry import get_solver
-from .result import SolveResult
+from .result import CONVERGED, SolveResult
 
 FORMAT = "occtoolbox-controller"
 #: Version 3 adds the a posteriori error estimate of U per state (NaN where the Kolmogorov backend
@@ -226,6 +226,9 @@ class SegmentController:
 
         U = self.time_grid
         bad = int(np.sum(~np.isfinite(U))), int(np.sum(U < 0))
+        if self.problem is not None and not self.problem.target_mask.any() and \
+                np.all(np.isposinf(U)):
+            bad = (0, 0)  # no target: U is infinite by definition (NO_TARGET_MESSAGE)
         if any(bad):
             # an exported file travels without the solve's messages: it must not carry such a U
             raise ArgumentError(f"U is NaN or infinite at {bad[0]:,} states and negative at {bad[1]:,}: "
@@ -282,7 +285,8 @@ class SegmentController:
             **{k: dict(v) for k, v in self.stages.items()},
             "U_max": U_max,
             "U_min": U_min,
-            "switch_bound": conservative_switch_bound(U_min, U_max, p) if U_min > 0 else None,
+            "switch_bound": (conservative_switch_bound(U_min, U_max, p)
+                             if 0 < U_min and np.isfinite(U_max) else None),
             "U_error": self.error_summary(),
         }
 
@@ -410,9 +414,8 @@ def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> Segment
     policy = arrays["policy"].astype(np.int64)
     if policy.size and (policy.min() < 0 or policy.max() >= controls.size):
         raise _bad(path, f"policy indices outside [0, {controls.size})")
-    for name in ("V", "U"):
-        if not np.all(np.isfinite(arrays[name])):
-            raise _bad(path, f"array {name} holds NaN or infinite values")
+    if not np.all(np.isfinite(arrays["V"])):
+        raise _bad(path, "array V holds NaN or infinite values")
     error = arrays.get("U_error")
     if error is not None and (np.any(error < 0) or np.any(np.isinf(error))):
         raise _bad(path, "array U_error holds negative or infinite estimates")
@@ -426,6 +429,9 @@ def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> Segment
         if problem.hash != meta["problem_hash"]:
             raise _bad(path, "its embedded problem definition does not match the problem it was "
                        "solved for (the definition was edited)")
+    no_target = problem is not None and not problem.target_mask.any()
+    if not (np.all(np.isfinite(arrays["U"])) or (no_target and np.all(np.isposinf(arrays["U"])))):
+        raise _bad(path, "array U holds NaN or infinite values")  # inf only without a target
     return cls(grid, controls, arrays["V"], policy, arrays["U"], meta["problem_hash"],
                meta["description"], problem, meta["stages"], error)
 
@@ -522,7 +528,11 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
                                             progress=progress)
     chain = chain if chain is not None else build_chain(problem)
     hjb_result = hjb.solve(problem, chain, options=options)
-    bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options)
+    if problem.target_mask.any():
+        bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options)
+    else:  # a discounted problem: U = inf solves the Kolmogorov equation with no target, exactly
+        bk_result = SolveResult(bk.name, np.full(problem.grid.size, np.inf), hjb_result.policy, 0,
+                                0.0, 0.0, CONVERGED, NO_TARGET_MESSAGE)
     controller = SegmentController(
         problem.grid, problem.controls, hjb_result.value, bk_result.policy, bk_result.value,
         problem.hash, problem.describe(), problem,
@@ -531,6 +541,10 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
     )
     return controller, hjb_result, bk_result
 
+
+#: The Kolmogorov stage of a problem without a target: there is no time to a target to expect.
+NO_TARGET_MESSAGE = ("no target: U is infinite everywhere (a discounted problem has V and a policy, "
+                     "and no expected time to a target)")
 
 #: A controller is refused when fewer than this fraction of its free states can expect to avoid the
 #: avoid set (V below the penalty M).
@@ -545,7 +559,10 @@ def unusable_reasons(controller: SegmentController, hjb: SolveResult, bk: SolveR
     """
     reasons = [f"the {stage} solve did not converge: {res.message}"
                for stage, res in (("HJB", hjb), ("Kolmogorov", bk)) if not res.success]
+    has_target = controller.problem is None or controller.problem.target_mask.any()
     for name, values in (("V", controller.value_grid), ("U", controller.time_grid)):
+        if name == "U" and not has_target:
+            continue  # U is infinite by definition (NO_TARGET_MESSAGE)
         if not np.all(np.isfinite(values)):
             reasons.append(f"{name} is NaN or infinite at {int((~np.isfinite(values)).sum()):,} states")
     problem = controller.problem

@@ -206,7 +206,11 @@ def controller_figure(controller, what: str = "U", slices: Mapping[str, float] |
         a, b = (grid.axes[d] for d in free)
         finite = data[np.isfinite(data)]
         if finite.size == 0:
-            raise ArgumentError(f"{what} is NaN or infinite everywhere on the slice {where}")
+            no_target = what == "U" and controller.problem is not None and \
+                not controller.problem.target_mask.any()
+            raise ArgumentError("the problem has no target, so U is infinite everywhere; plot V or "
+                                "the policy" if no_target else
+                                f"{what} is NaN or infinite everywhere on the slice {where}")
         vmin, vmax = float(finite.min()), float(finite.max())
         mesh = ax.pcolormesh(a.points / a.scale, b.points / b.scale, data.T, shading="nearest",
                              cmap=WHAT[what], vmin=vmin, vmax=vmax)

@@ -135,3 +135,32 @@ def test_reproduce_reports_the_ensemble_and_keeps_the_table(tmp_path, monkeypatc
     assert ens["draws"] == 20 and len(ens["ratios"]) == 20 and ens["uncaptured"] == 0
     assert ens["iqr"][0] <= ens["median_ratio"] <= ens["iqr"][1]
     assert ens["paper_ratio"] == pytest.approx(PAPER_RATIO)
+
+
+def test_a_discounted_problem_without_a_target_solves_to_v_and_a_policy(tmp_path, capsys):
+    """lqr_2d.toml has no target: solve saves V and the policy, with U infinite by definition (no
+    Kolmogorov solve), and V agrees with python-control's Riccati solution to first order in h."""
+    import numpy as np
+
+    control = pytest.importorskip("control")
+    from occtoolbox import SegmentController
+    from occtoolbox.problems import path
+
+    out = tmp_path / "lqr.npz"
+    assert main(["solve", str(path("lqr_2d.toml")), "--out", str(out), "--quiet", "--json"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["usable"] and payload["switch_bound"] is None
+    controller = SegmentController.load(out)
+    assert np.all(np.isposinf(controller.time_grid))
+    data = read_toml(path("lqr_2d.toml"))
+    beta, s = data["costs"]["discount"], data["parameters"]["s"]
+    A, B = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [1.0]])
+    P, _, _ = control.care(A - 0.5 * beta * np.eye(2), B, np.eye(2), np.eye(1))
+    probe = np.array(np.meshgrid(np.linspace(-0.5, 0.5, 5), np.linspace(-0.5, 0.5, 5))).reshape(2, -1)
+    exact = np.einsum("in,ij,jn->n", probe, P, probe) + s**2 * P[1, 1] / beta
+    h = float(controller.grid.steps[0])
+    assert np.abs(controller.grid.interpolate(controller.value_grid, probe) - exact).max() <= h
+    assert main(["plot", str(out), "--what", "U", "--out", str(tmp_path / "u.png")]) == 2
+    assert "no target" in capsys.readouterr().err
+    assert main(["check", str(out), "--sample", "2"]) == 2
+    assert "no target" in capsys.readouterr().err
