@@ -32,6 +32,8 @@ def is_own_file(path: str | Path) -> bool:
             return False
         with open(path, "rb") as fh:
             head = fh.read(_SNIFF)
+        if head.startswith(b"/* occtoolbox "):  # the generated C files (export --format c)
+            return True
         if head.startswith(b"\x89PNG\r\n\x1a\n"):
             return b"tEXtSoftware\x00occtoolbox" in head
         if head.startswith(b"\x89HDF\r\n\x1a\n"):

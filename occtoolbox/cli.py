@@ -431,10 +431,16 @@ def cmd_export(args) -> int:
     from .segment import SegmentController
 
     controller = SegmentController.load(args.controller)
-    written = export_controller(controller, args.out, args.format, overwrite=args.force)
+    written = export_controller(controller, args.out, args.format, overwrite=args.force,
+                                lookup=args.lookup)
     text = (f"wrote {written['file']} ({args.format}"
             + (f", {written['engine']} engine" if "engine" in written else "")
             + f"): {', '.join(written['variables'])} on axes {', '.join(controller.grid.names)}")
+    if "bytes" in written:
+        size = written["bytes"]
+        text += (f"\ntable        {size['total']:,} bytes ({size['index']:,} of control indices, "
+                 f"{size['values']:,} of control values); {size['total_float32']:,} with float "
+                 f"values\nlookup       occ_control is {written['lookup']}")
     _emit(args, written, text)
     return 0
 
@@ -606,8 +612,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = common(sub.add_parser("export", help="a saved controller as netCDF or zarr (xarray; "
                               "pip install 'occtoolbox[export]')"))
     p.add_argument("controller", help="controller file written by solve")
-    p.add_argument("--format", choices=("netcdf", "zarr"), default="netcdf")
-    p.add_argument("--out", required=True, help="file (.nc) or folder (zarr) to write")
+    p.add_argument("--format", choices=("netcdf", "zarr", "c"), default="netcdf",
+                   help="netcdf or zarr (the grids, through xarray), or c (C99 for an embedded "
+                        "target: occ_controller.h and occ_controller.c)")
+    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest",
+                   help="with --format c: the lookup occ_control calls (both are in the file)")
+    p.add_argument("--out", required=True, help="file (.nc), or folder (zarr, c) to write")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_export)
 

@@ -1,4 +1,5 @@
-"""Controllers out to the formats the PyData world reads: netCDF and zarr, through xarray.
+"""Controllers out of Python: netCDF and zarr through xarray, for the PyData world, and C99 for
+an embedded target (:mod:`occtoolbox.export_c`).
 
 Both go through :meth:`SegmentController.to_xarray`. Writes are atomic: the data goes to a temporary
 file (netCDF) or folder (zarr) beside the destination and is renamed into place, so an interrupted
@@ -17,13 +18,13 @@ from pathlib import Path
 
 from ._io import check_output_file
 from .errors import ArgumentError, MissingDependencyError, OutputExistsError, OutputPathError
+from .export_c import export_c
 from .segment import SegmentController
 
 #: netCDF engines in order of preference, with the modules each needs: netCDF-4 (HDF5) files
 #: first, then classic netCDF-3 through scipy, which every install has.
 NETCDF_ENGINES = ((("h5netcdf", "h5py"), "h5netcdf", "NETCDF4"), (("netCDF4",), "netcdf4", "NETCDF4"),
                   (("scipy",), "scipy", "NETCDF3_64BIT"))
-FORMATS = ("netcdf", "zarr")
 
 
 def _need(module: str, what: str) -> None:
@@ -60,18 +61,25 @@ def is_exported_zarr(path: Path) -> bool:
 
 
 def export_controller(controller: SegmentController, path: str | Path, format: str = "netcdf",
-                      overwrite: bool = False) -> dict:
-    """Write ``controller`` as netCDF (``.nc``) or zarr (a folder); returns what was written.
+                      overwrite: bool = False, lookup: str = "nearest") -> dict:
+    """Write ``controller`` as netCDF (``.nc``), zarr (a folder) or C99 (a folder of
+    ``occ_controller.h`` and ``occ_controller.c``, :mod:`occtoolbox.export_c`); returns what was
+    written.
+
+    Parameters
+    ----------
+    lookup : {"nearest", "linear"}
+        For ``format="c"``: the lookup ``occ_control`` calls (both are in the file).
 
     Returns
     -------
     dict
-        ``file``, ``format``, ``engine`` (netCDF) and ``variables``.
+        ``file``, ``format``, ``variables``; ``engine`` (netCDF); ``bytes`` (C).
 
     Raises
     ------
     OutputExistsError
-        If ``path`` exists and ``overwrite`` is False.
+        If ``path`` exists and ``overwrite`` is False, or it is not occtoolbox's own output.
     MissingDependencyError
         If xarray or the format's writer is not installed.
     """
@@ -79,29 +87,46 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
         raise ArgumentError(f"controller must be a SegmentController (SegmentController.load(path) "
                             f"reads a file), got {type(controller).__name__}")
     if format not in FORMATS:
-        raise ArgumentError(f"format must be one of {FORMATS}, got {format!r}")
+        raise ArgumentError(f"format must be one of {tuple(FORMATS)}, got {format!r}")
+    if not isinstance(path, str | Path):
+        raise ArgumentError(f"path must be a file or folder path, got {type(path).__name__}")
+    return FORMATS[format](controller, Path(path), overwrite, lookup)
+
+
+def _grid_data(format: str, lookup: str) -> None:
+    """netCDF and zarr hold the grids themselves; the lookup is the reader's."""
+    if lookup != "nearest":
+        raise ArgumentError(f"lookup is an option of format 'c' only; {format} holds the grids, and "
+                            "the reader chooses how to look them up")
     _need("xarray", f"export to {format}")
-    path = Path(path)
-    if format == "netcdf":
-        check_output_file(path, overwrite, hint="overwrite=True (CLI: --force)")
-        engine = next(((e, f) for m, e, f in NETCDF_ENGINES
-                       if all(importlib.util.find_spec(x) for x in m)), None)
-        if engine is None:
-            raise MissingDependencyError("netCDF export needs h5netcdf, netCDF4 or scipy; install "
-                                         "them with pip install 'occtoolbox[export]'")
-        dataset = controller.to_xarray()
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        os.close(fd)
-        try:
-            _write(lambda: dataset.to_netcdf(tmp, engine=engine[0], format=engine[1]), path)
-            if path.exists() and not overwrite:  # created meanwhile by someone else
-                raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force)")
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        return {"file": str(path), "format": "netcdf", "engine": engine[0],
-                "netcdf_format": engine[1], "variables": sorted(dataset.data_vars)}
+
+
+def _export_netcdf(controller: SegmentController, path: Path, overwrite: bool,
+                   lookup: str) -> dict:
+    _grid_data("netcdf", lookup)
+    check_output_file(path, overwrite, hint="overwrite=True (CLI: --force)")
+    engine = next(((e, f) for m, e, f in NETCDF_ENGINES
+                   if all(importlib.util.find_spec(x) for x in m)), None)
+    if engine is None:
+        raise MissingDependencyError("netCDF export needs h5netcdf, netCDF4 or scipy; install "
+                                     "them with pip install 'occtoolbox[export]'")
+    dataset = controller.to_xarray()
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        _write(lambda: dataset.to_netcdf(tmp, engine=engine[0], format=engine[1]), path)
+        if path.exists() and not overwrite:  # created meanwhile by someone else
+            raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force)")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return {"file": str(path), "format": "netcdf", "engine": engine[0],
+            "netcdf_format": engine[1], "variables": sorted(dataset.data_vars)}
+
+
+def _export_zarr(controller: SegmentController, path: Path, overwrite: bool, lookup: str) -> dict:
+    _grid_data("zarr", lookup)
     _need("zarr", "export to zarr")
     if path.exists() and not overwrite:
         raise OutputExistsError(f"{path} exists; pass overwrite=True (CLI: --force) to replace it")
@@ -130,3 +155,7 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
         if tmp.exists():
             shutil.rmtree(tmp)
     return {"file": str(path), "format": "zarr", "variables": sorted(dataset.data_vars)}
+
+
+#: Each format's writer, by the name ``--format`` takes.
+FORMATS = {"netcdf": _export_netcdf, "zarr": _export_zarr, "c": export_c}

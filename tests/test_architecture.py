@@ -26,7 +26,7 @@ LAYERS = [
     ("problem", {"problem", "problem_file", "problems"}),
     ("chain", {"chain", "semi_lagrangian", "edges"}),
     ("solvers", {"solvers"}),
-    ("controller", {"segment", "cache", "export", "views"}),
+    ("controller", {"segment", "cache", "export", "export_c", "views"}),
     ("analysis", {"closed_loop", "convergence", "validation", "plotting", "supervisor"}),
     ("application", {"intercept"}),
     ("interface", {"cli", "__main__"}),
