@@ -187,18 +187,24 @@ def _fsync_folder(folder: Path) -> None:
             os.close(fd)
 
 
-def save_figure(fig, path: str | Path) -> Path:
-    """Lay out a matplotlib figure, write it as PNG atomically and close it (the caller has already
-    checked whether an existing file may be replaced)."""
-    import matplotlib.pyplot as plt
+def new_figure(nrows: int = 1, ncols: int = 1, **kwargs):
+    """A matplotlib Figure and its axes, as ``pyplot.subplots`` gives them, made with the object
+    API: no pyplot state to leak in a long session, and no backend chosen for the caller (a
+    notebook keeps its inline backend; a PNG is written by ``savefig`` with any backend)."""
+    from matplotlib.figure import Figure
 
-    try:
-        fig.tight_layout()
-        buffer = io.BytesIO()
-        fig.savefig(buffer, format="png", dpi=110, metadata={"Software": SOFTWARE})
-        return write_atomic(path, buffer.getvalue(), overwrite=True)
-    finally:
-        plt.close(fig)
+    layout = {k: kwargs.pop(k) for k in ("sharex", "sharey", "squeeze") if k in kwargs}
+    fig = Figure(**kwargs)
+    return fig, fig.subplots(nrows, ncols, **layout)
+
+
+def save_figure(fig, path: str | Path) -> Path:
+    """Lay out a matplotlib figure and write it as PNG atomically (the caller has already checked
+    whether an existing file may be replaced)."""
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=110, metadata={"Software": SOFTWARE})
+    return write_atomic(path, buffer.getvalue(), overwrite=True)
 
 
 def strict_json(obj):

@@ -512,17 +512,13 @@ def sample_states(controller, count: int, seed_: int = 0) -> np.ndarray:
 
 def plot(result: ClosedLoopResult, path) -> None:
     """U against the Monte Carlo mean, with 95% CI bars and the 2% band."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ._io import save_figure
+    from ._io import new_figure, save_figure
 
     mc = np.array([s.mc_mean for s in result.states])
     U = np.array([s.U for s in result.states])
     half = np.array([0.5 * (s.ci95[1] - s.ci95[0]) for s in result.states])
-    fig, ax = plt.subplots(figsize=(5.5, 5))
+    fig, ax = new_figure(figsize=(5.5, 5))
     ok = np.array([s.within for s in result.states])
     ax.errorbar(mc[ok], U[ok], xerr=half[ok], fmt="o", color="tab:blue", ms=4, capsize=2,
                 label="within max(2%, CI95)")

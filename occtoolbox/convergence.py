@@ -252,14 +252,10 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
 def plot(study: ConvergenceStudy, path) -> None:
     """U against the relative step h per state, with the extrapolated value and its uncertainty at
     h = 0."""
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from ._io import new_figure, save_figure
 
-    from ._io import save_figure
-
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = new_figure(figsize=(6.4, 4.2))
     h = [lv.h for lv in study.levels]
     for s in study.states:
         label = ", ".join(f"{k}={v:.3g}" for k, v in s.state.items())

@@ -4,19 +4,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
-from ._io import save_figure
+from ._io import new_figure, save_figure
 
 
 def mintime_plot(problem, result, path: Path) -> Path:
     """State components and control of a minimum-time trajectory, against time."""
     tr = result.info["trajectory"]
     n = problem.grid.ndim
-    fig, axes = plt.subplots(n + 1, 1, figsize=(6, 1.8 * (n + 1)), sharex=True)
+    fig, axes = new_figure(n + 1, 1, figsize=(6, 1.8 * (n + 1)), sharex=True)
     for d, axis in enumerate(problem.grid.axes):
         axes[d].plot(tr["t"], tr["x"][d] / axis.scale, color="tab:blue")
         axes[d].set_ylabel(f"{axis.name}{' [' + axis.units + ']' if axis.units else ''}")

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ._io import save_figure
+from ._io import new_figure, save_figure
 from .problem_file import problem_from_dict, read_toml
 from .problems import path as shipped
 from .registry import get_solver
@@ -455,13 +455,9 @@ def run(quick: bool = False) -> Report:
 
 
 def plot_convergence(report: Report, path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     conv = report.convergence
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = new_figure(figsize=(6, 4))
     for c in conv.get("cases", []):
         ax.loglog(conv["states"], c["rel_error"], "o-",
                   label=f"(r, phi, alpha) = {c['state']}, T* = {c['T']:.1f}")

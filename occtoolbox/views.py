@@ -13,6 +13,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from ._io import new_figure
 from .errors import ArgumentError
 from .sets import Box, HalfSpace
 
@@ -188,15 +189,10 @@ def controller_figure(controller, what: str = "U", slices: Mapping[str, float] |
     matplotlib.figure.Figure
         Its first axes hold the picture; the colour bar's limits are the data's range on the slice.
     """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
     grid = controller.grid
     data, free, at, title = slice_data(controller, what, slices, control)
     where = ", ".join(f"{k} = {v:g}" for k, v in at.items())
-    fig, ax = plt.subplots(figsize=(6.4, 5.0))
+    fig, ax = new_figure(figsize=(6.4, 5.0))  # no backend chosen: a notebook shows it inline
     if len(free) == 1:
         axis = grid.axes[free[0]]
         ax.plot(axis.points / axis.scale, data, color="tab:blue")

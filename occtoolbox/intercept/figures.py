@@ -4,13 +4,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
-from occtoolbox._io import save_figure
+from occtoolbox._io import new_figure, save_figure
 from occtoolbox.bounds import conservative_switch_bound
 
 from .simulate import SimulationResult, histogram_ci
@@ -21,7 +17,7 @@ COLOURS = ["tab:red", "tab:green", "tab:cyan", "black", "tab:purple", "tab:orang
 def fig3_switch_bound(U_min: float, U_max: float, path: Path) -> Path:
     p = np.linspace(0.01, 0.5, 100)
     bound = [conservative_switch_bound(U_min, U_max, float(q)) for q in p]
-    fig, ax = plt.subplots(figsize=(5, 3.5))
+    fig, ax = new_figure(figsize=(5, 3.5))
     ax.plot(p, bound, color="tab:blue")
     b05 = conservative_switch_bound(U_min, U_max, 0.05)
     ax.plot([0.05], [b05], "o", color="tab:red")
@@ -36,7 +32,7 @@ def fig3_switch_bound(U_min: float, U_max: float, path: Path) -> Path:
 def fig4_trajectories(record: dict, path: Path) -> Path:
     pursuer = record["pursuer"]
     vehicles = record["vehicles"]  # (T, N, 2)
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig, ax = new_figure(figsize=(6, 6))
     ax.plot(pursuer[:, 0], pursuer[:, 1], color="tab:blue", lw=2, label="A (pursuer)")
     for i in range(vehicles.shape[1]):
         c = COLOURS[i % len(COLOURS)]
@@ -64,7 +60,7 @@ def _ending(record: dict) -> str:
 
 def fig5_expected_times(record: dict, path: Path) -> Path:
     t, active, U = record["t"], record["active"], record["U"]
-    fig, (a1, a2) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    fig, (a1, a2) = new_figure(2, 1, figsize=(7, 6), sharex=True)
     a1.step(t, active + 1, where="post", color="tab:blue")
     a1.set_ylabel("active segment i")
     a1.set_yticks(range(1, U.shape[1] + 1))
@@ -84,7 +80,7 @@ def fig5_expected_times(record: dict, path: Path) -> Path:
 def fig6_histogram(result: SimulationResult, path: Path) -> Path:
     counts = result.switch_histogram()
     n = int(result.captured.sum())
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = new_figure(figsize=(6, 3.5))
     ax.set_xlabel("number of switches")
     ax.set_ylabel("empirical probability")
     if n == 0:  # nothing to count: say so on the figure rather than fail

@@ -6,13 +6,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
-from occtoolbox._io import save_figure
+from occtoolbox._io import new_figure, save_figure
 
 #: The figures a study writes into its folder.
 FIGURES = ("ratio_ecdf.png", "benefit_vs_p.png", "switch_histograms.png")
@@ -36,7 +32,7 @@ def _label(cell: dict) -> str:
 def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
     cells = spec.cells()
     paths = []
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = new_figure(figsize=(6.5, 4.2))
     for i, cell in enumerate(cells):
         ratios = np.sort(draw_ratios(rows, i))
         if ratios.size:
@@ -52,7 +48,7 @@ def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
         ax.legend(fontsize=7)
     paths.append(save_figure(fig, out / FIGURES[0]))
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = new_figure(figsize=(6.5, 4.2))
     others = sorted({tuple((k, v) for k, v in c.items() if k != "p") for c in cells})
     for other in others:
         members = [(i, c) for i, c in enumerate(cells)
@@ -77,7 +73,7 @@ def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
     ax.legend(fontsize=7)
     paths.append(save_figure(fig, out / FIGURES[1]))
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = new_figure(figsize=(6.5, 4.2))
     width = 0.8 / max(1, len(cells))
     for i, cell in enumerate(cells):
         counts = [r["switch_counts"] for r in rows if r["cell"] == i and r["mode"] == "switching"]
