@@ -71,7 +71,7 @@ def stdout_to_stderr():
 
 
 def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force",
-                      example: str = "controller.npz") -> Path:
+                      example: str = "controller.npz", replace_any: bool = False) -> Path:
     """Check, before any work, that ``path`` can be written as a file (``example`` names such a
     file in the message for a folder).
 
@@ -80,7 +80,9 @@ def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force",
     OutputPathError
         If the path is a folder, its folder does not exist, or the folder is not writable.
     OutputExistsError
-        If the file exists and ``overwrite`` is false.
+        If the file exists and ``overwrite`` is false, or it is not a file occtoolbox wrote
+        (:func:`is_own_file`) and ``replace_any`` is false: the callers that face a user leave it
+        so; :func:`write_atomic` sets it, its callers having checked already.
     """
     path = Path(path)
     if path.is_dir():
@@ -94,7 +96,7 @@ def check_output_file(path: str | Path, overwrite: bool, hint: str = "--force",
         raise OutputPathError(f"{path}: the folder {parent} is not writable; choose another path")
     if path.exists() and not overwrite:
         raise OutputExistsError(f"{path} exists; pass {hint} to overwrite it or choose another file")
-    if path.exists():
+    if path.exists() and not replace_any:
         _refuse_foreign(path, hint)
     return path
 
@@ -143,8 +145,11 @@ def write_atomic(path: str | Path, data: bytes, overwrite: bool = False) -> Path
     which fails if the name exists: of two racing writers exactly one wins and the other gets
     :class:`OutputExistsError`. A user's own ``<name>.tmp`` is never touched.
     """
-    path = check_output_file(path, overwrite)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    path = check_output_file(path, overwrite, replace_any=True)  # the caller checked what it replaces
+    try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".part")
+    except OSError as exc:
+        raise _write_failed(path, exc) from None
     try:
         # mkstemp makes the file private (0600); a result file gets the mode any new file gets here
         os.chmod(tmp, 0o666 & ~_UMASK)
@@ -157,10 +162,21 @@ def write_atomic(path: str | Path, data: bytes, overwrite: bool = False) -> Path
         else:
             _link_exclusive(tmp, path)
         _fsync_folder(path.parent)
+    except OSError as exc:
+        if isinstance(exc, OutputExistsError):
+            raise
+        raise _write_failed(path, exc) from None
     finally:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
     return path
+
+
+def _write_failed(path: Path, exc: OSError) -> OutputPathError:
+    """A write that failed (disk full, quota, I/O error): one line, and the old file is intact."""
+    return OutputPathError(f"writing {path} failed ({exc.strerror or exc}); nothing was written "
+                           "and any file there before is unchanged: free space or choose another "
+                           "path")
 
 
 def _link_exclusive(tmp: str, path: Path) -> None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import signal
 import sys
 import threading
 import time
@@ -663,9 +664,20 @@ def _one_line_warning(command: str):
     return show
 
 
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread as Ctrl-C is, so that the same clean-up runs (a compiled
+    kernel in progress finishes its call first, as it does for Ctrl-C)."""
+
+
+def _terminate(signum, frame):
+    raise _Terminated
+
+
 def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    previous = (signal.signal(signal.SIGTERM, _terminate)
+                if threading.current_thread() is threading.main_thread() else None)
     try:
         with warnings.catch_warnings():
             warnings.showwarning = _one_line_warning(args.command)
@@ -675,10 +687,14 @@ def main(argv=None) -> int:
         if getattr(args, "json", False):  # a script reading stdout gets the failure as JSON too
             print(dumps({"error": str(exc), "type": type(exc).__name__, "command": args.command}))
         return 2
-    except KeyboardInterrupt:  # every write is atomic, so nothing is left half-written
-        print(f"\nocctoolbox {args.command}: interrupted; no output was written or changed "
-              "after the last complete file", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:  # every write is atomic, so nothing is left half-written
+        terminated = isinstance(exc, _Terminated)
+        print(f"\nocctoolbox {args.command}: {'terminated' if terminated else 'interrupted'}; no "
+              "output was written or changed after the last complete file", file=sys.stderr)
+        return 143 if terminated else 130  # 128 + the signal's number, as a shell reports it
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 if __name__ == "__main__":

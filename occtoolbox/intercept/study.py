@@ -477,6 +477,9 @@ def _write_rows(path: Path, rows: list[dict], digest: str, piece: tuple[int, int
         with open(tmp, "rb") as fh:
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:  # disk full: one line; the cells written so far stay, for --resume
+        raise OutputPathError(f"writing {path} failed ({exc.strerror or exc}); the cells written "
+                              "before it are kept: free space and rerun with --resume") from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
