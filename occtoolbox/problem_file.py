@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Mapping
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +50,12 @@ ACCURACY_PRESETS = {
     "fast": ({"name": "upwind"}, {"bk": "kolmogorov"}),
 }
 DEFAULT_ACCURACY = "accurate"
+#: The accurate preset's U backend, and the one it takes instead for a deterministic problem (no
+#: noise anywhere). With sigma = 0 the fine grid of kolmogorov-richardson flies the coarse grid's
+#: policy, which is not optimal there, so the extrapolation adds error: on a boat in a current
+#: (tests/test_deterministic.py) U was within 2% of the exact minimum time at 79% of random states
+#: extrapolated and 95% on one grid.
+DETERMINISTIC_BK = ("kolmogorov-richardson", "kolmogorov")
 
 
 def read_toml(path: Path) -> dict:
@@ -156,9 +163,10 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     if not isinstance(avoid_entries, list):
         raise ProblemFileError(path, "avoid", "expected [[avoid]] tables")
     avoid = tuple(_avoid(path, f"avoid[{i}]", e, grid) for i, e in enumerate(avoid_entries))
+    solver = _section(path, data, "solver", dict, required=False)
     scheme_table, solver_table = _with_accuracy(
-        path, _section(path, data, "scheme", dict, required=False),
-        _section(path, data, "solver", dict, required=False), has_target=target is not None)
+        path, _section(path, data, "scheme", dict, required=False), solver,
+        has_target=target is not None)
     settings = _settings(path, solver_table, grid)
     scheme = _scheme(path, scheme_table)
 
@@ -170,7 +178,12 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
         )
     except ArgumentError as exc:
         raise ProblemFileError(path, None, str(exc)) from None
-    _check_diffusion(path, problem, diffusion_table)
+    if _check_diffusion(path, problem, diffusion_table) and \
+            solver_table.get("bk") == DETERMINISTIC_BK[0] and "bk" not in (solver or {}):
+        # the accurate preset's two-grid U assumes an error expansion in h that a deterministic
+        # problem's U lacks: there one grid's U is the closer (DETERMINISTIC_BK)
+        problem = replace(problem, settings=_settings(
+            path, {**solver_table, "bk": DETERMINISTIC_BK[1]}, grid))
     if target is not None and (problem.target_mask | problem.avoid_mask).all():
         raise ProblemFileError(path, "avoid", "the avoid set covers every grid state outside the "
                                "target, so no state is left to control; shrink the [[avoid]] entries")
@@ -501,12 +514,15 @@ def _scheme(path, table: Mapping) -> Scheme:
         raise ProblemFileError(path, "scheme", str(exc)) from None
 
 
-def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> None:
-    """Diffusion coefficients must be >= 0 everywhere; find the first offending state."""
+def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> bool:
+    """Diffusion coefficients must be >= 0 everywhere; find the first offending state. Returns
+    whether they are all 0: a deterministic problem."""
     x = problem.coordinates
     memo: dict = {}  # the diffusion alone, its control-free parts once for all controls
+    deterministic = True
     for u in problem.controls.values:
         sigma = np.broadcast_to(problem.sde.diffusion(x, u, problem.sde.params, memo), x.shape)
+        deterministic = deterministic and not sigma.any()
         bad = ~(np.isfinite(sigma) & (sigma >= 0))
         if bad.any():
             d, s = np.argwhere(bad)[0]
@@ -518,3 +534,4 @@ def _check_diffusion(path, problem: SegmentProblem, table: Mapping) -> None:
                 f"u={u.tolist()}; "
                 "write the standard deviation sigma >= 0 (for example abs(...))",
             )
+    return deterministic

@@ -73,6 +73,29 @@ def brownian_exact(x, mu=0.5, u_max=0.5, sigma=1.0, length=2.0):
     return (length - x) / m - (np.exp(-k * x) - np.exp(-k * length)) / (m * k)
 
 
+def boat_current_time(x, current=(0.5, 0.0), half: float = 0.5, points: int = 4001) -> np.ndarray:
+    """Exact minimum time of a unit-speed boat with free heading, in a uniform current, from the
+    states ``x`` (shape ``(2, n)``) to the box ``[-half, half]^2`` (0 inside it).
+
+    Heading for the point p from x takes the t with ``|p - x - c t| = t``, the positive root of
+    ``(1 - |c|^2) t^2 + 2 (d.c) t - |d|^2 = 0`` with ``d = p - x``; the box is first reached on its
+    boundary, sampled here at ``points`` per side (a relative error below 1e-6 at these ranges).
+    """
+    c = np.asarray(current, dtype=float)
+    s = np.linspace(-half, half, points)
+    edge = np.full_like(s, half)
+    boundary = np.concatenate([np.stack([s, -edge]), np.stack([s, edge]),
+                               np.stack([-edge, s]), np.stack([edge, s])], axis=1)
+    a = 1.0 - c @ c
+    out = np.empty(x.shape[1])
+    for i in range(x.shape[1]):
+        d = boundary - x[:, i:i + 1]
+        dc = c @ d
+        out[i] = 0.0 if np.all(np.abs(x[:, i]) <= half) else \
+            float(np.min((-dc + np.sqrt(dc * dc + a * np.sum(d * d, axis=0))) / a))
+    return out
+
+
 def pure_drift(n: int = 51, speed: float = 0.8, length: float = 3.0) -> SegmentProblem:
     """dx = u dt, u in {0.4, 0.8}; the minimum time (L - x)/0.8 is exact on the chain."""
     return SegmentProblem(

@@ -15,7 +15,8 @@ from occtoolbox.problems import path
 
 from reference_problems import coarse_intercept
 
-SHIPPED = ["brownian_exit_1d.toml", "double_integrator_2d.toml", "dubins_point.toml", "lqr_2d.toml",
+SHIPPED = ["brownian_exit_1d.toml", "boat_current_2d.toml", "double_integrator_2d.toml",
+           "dubins_point.toml", "lqr_2d.toml",
            "multi_vehicle_intercept.toml", "multi_vehicle_intercept_accurate.toml",
            "intercept_slow_calm.toml", "intercept_fast_erratic.toml"]
 

@@ -1,0 +1,77 @@
+"""Deterministic problems against their exact minimum time (issue 23, item 3), and the accurate
+preset's choice of one-grid U for them."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from occtoolbox import closed_loop, load_problem, problem_from_dict, solve_segment
+from occtoolbox.problems import path
+
+from reference_problems import boat_current_time
+
+
+def test_the_boats_closed_form_gives_the_hand_worked_times():
+    # downstream to the face x = -0.5 at ground speed 1.5; upstream to x = 0.5 at 0.5; across the
+    # current to the corner (0.5, 0.5): (0.5 - 0.5 t)^2 + 2.5^2 = t^2
+    across = (-0.5 + np.sqrt(0.25 + 19.5)) / 1.5
+    x = np.array([[-3.0, 3.0, 0.0, 0.2], [0.0, 0.0, 3.0, 0.1]])
+    assert np.allclose(boat_current_time(x), [2.5 / 1.5, 2.5 / 0.5, across, 0.0], rtol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def boat():
+    problem = load_problem(path("boat_current_2d.toml"))
+    controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    return controller
+
+
+def _random_free_states(count: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-3.5, 3.5, (2, 4 * count))
+    return x[:, ~np.all(np.abs(x) <= 0.5, axis=0)][:, :count]
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_boats_v_and_u_are_within_2_percent_of_the_exact_time(boat, seed):
+    """The shipped file with the default (accurate) configuration: at >= 90% of 200 seeded random
+    states, V and U (linear lookup) are within 2% of T*."""
+    x = _random_free_states(200, seed)
+    exact = boat_current_time(x)
+    for values in (boat.value(x, "linear"), boat.expected_time(x, "linear")):
+        within = np.abs(values / exact - 1.0) <= 0.02
+        assert within.mean() >= 0.90, (within.mean(), np.median(values / exact - 1.0))
+
+
+@pytest.mark.parametrize("seed", [3, 4])
+def test_the_boats_u_is_what_the_controller_flies(boat, seed):
+    """As flown (the policy by nearest lookup; dt 0.002 places an arrival within 1.6% of the
+    shortest time sampled, 0.128, and within 0.1% of the median), a
+    deterministic closed loop takes U (linear lookup) to within 2% from at least 19 of 20 random
+    states (issue 23, item 2's target). Nearest lookup of U itself is off by up to half a cell's
+    crossing time, which near the box is far more than 2%: 15-17 of 20 here."""
+    x = _random_free_states(20, seed)
+    check = closed_loop(boat, x, runs=2, dt=0.002, seed=1)
+    flown = np.array([s.mc_mean for s in check.states])
+    U = boat.expected_time(x, "linear")
+    assert np.all(np.isfinite(flown))
+    assert np.sum(np.abs(U / flown - 1.0) <= 0.02) >= 19, np.round(U / flown - 1.0, 4)
+
+
+def _boat_dict(sigma: float, **solver) -> dict:
+    data = {"axis": [{"name": "x", "lo": -2.0, "hi": 2.0, "n": 21},
+                     {"name": "y", "lo": -2.0, "hi": 2.0, "n": 21}],
+            "control": [{"name": "h", "lo": -3.0, "hi": 3.0, "n": 8}],
+            "drift": {"x": "0.5 + cos(h)", "y": "sin(h)"},
+            "diffusion": {"x": sigma, "y": sigma},
+            "target": {"x": [-0.5, 0.5], "y": [-0.5, 0.5]}}
+    return {**data, **({"solver": solver} if solver else {})}
+
+
+def test_the_accurate_preset_takes_one_grid_u_for_a_deterministic_problem():
+    assert problem_from_dict(_boat_dict(0.0)).settings.bk_method == "kolmogorov"
+    assert problem_from_dict(_boat_dict(0.2)).settings.bk_method == "kolmogorov-richardson"
+    chosen = problem_from_dict(_boat_dict(0.0, bk="kolmogorov-richardson"))
+    assert chosen.settings.bk_method == "kolmogorov-richardson"  # the file's own key wins
