@@ -32,7 +32,7 @@ from .errors import ArgumentError, DynamicsError, ResourceError
 from .expressions import BINARY, CALL, CONST, NAME, UNARY, Expression
 from .progress import Progress
 from .sets import BGK, Box, HalfSpace
-from .table_kernels import grid_lookup, in_box
+from .table_kernels import angle_lookup, grid_lookup, in_box
 
 EDGES = ("free", "reflect")
 AVOID_MODES = ("pass", "stop")
@@ -95,7 +95,7 @@ def compile_step(problem):
     controls = problem.controls.names
     key = (tuple(e.source for e in sde.drift_expressions),
            tuple(e.source for e in sde.diffusion_expressions),
-           tuple(sorted(sde.params.items())), names, controls)
+           tuple(sorted(sde.params.items())), names, controls, problem.controls.periodic)
     if key in _KERNELS:
         return _KERNELS[key]
     ndim = len(names)
@@ -107,8 +107,9 @@ def compile_step(problem):
         lines.append(f"        v_{name} = X[{d}, i]")
     for name, value in sorted(sde.params.items()):
         lines.append(f"        v_{name} = {float(value)!r}")
-    for c, name in enumerate(controls):
-        lines.append(f"        v_{name} = grid_lookup(table[{c}], X, i, lo, step_, n, periodic, linear)")
+    for c, (name, angle) in enumerate(zip(controls, problem.controls.periodic, strict=True)):
+        lookup = "angle_lookup" if angle else "grid_lookup"  # a heading along the shorter arc
+        lines.append(f"        v_{name} = {lookup}(table[{c}], X, i, lo, step_, n, periodic, linear)")
     for d, (b, s) in enumerate(zip(sde.drift_expressions, sde.diffusion_expressions, strict=True)):
         lines.append(f"        b{d} = {expression_source(b)}")
         lines.append(f"        s{d} = {expression_source(s)}")
@@ -125,7 +126,8 @@ def compile_step(problem):
     lines.append("        _settle(X, i, lo, step_, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, "
                  "span, tol)")
     source = "\n".join(lines)
-    namespace = {"math": math, "prange": prange, "grid_lookup": grid_lookup, "_settle": _settle}
+    namespace = {"math": math, "prange": prange, "grid_lookup": grid_lookup,
+                 "angle_lookup": angle_lookup, "_settle": _settle}
     exec(compile(source, f"<closed-loop step of {problem.name}>", "exec"), namespace)
     kernel = njit(parallel=True, error_model="numpy", cache=False)(namespace["step"])
     _KERNELS[key] = kernel

@@ -22,12 +22,24 @@ from .expressions import Expression
 VectorField = Callable[[np.ndarray, np.ndarray, Mapping[str, float]], np.ndarray]
 
 
+def wrap_angle(a):
+    """An angle in radians into ``[-pi, pi)``: ``(a + pi) mod 2 pi - pi``, numpy's mod (the C
+    export and the compiled lookups take the same steps)."""
+    return np.mod(a + np.pi, 2 * np.pi) - np.pi
+
+
 @dataclass(frozen=True, repr=False)
 class ControlSet:
-    """A finite set of control vectors, shape ``(K, m)``, with names for each component."""
+    """A finite set of control vectors, shape ``(K, m)``, with names for each component.
+
+    ``periodic`` marks the components that are angles in radians (a heading): a linear lookup
+    interpolates them along the shorter arc (:func:`wrap_angle`), so that between headings near
+    -pi and near pi it gives a heading near pi, not one near 0. Empty: none is.
+    """
 
     names: tuple[str, ...]
     values: np.ndarray
+    periodic: tuple[bool, ...] = ()
 
     def __repr__(self) -> str:
         ranges = ", ".join(f"{n} in [{self.values[:, c].min():.4g}, {self.values[:, c].max():.4g}]"
@@ -49,11 +61,17 @@ class ControlSet:
         if values.shape[0] == 0 or not np.all(np.isfinite(values)):
             raise ArgumentError("a control set needs at least one finite control value")
         values.setflags(write=False)
+        periodic = tuple(self.periodic) or (False,) * len(self.names)
+        if len(periodic) != len(self.names) or not all(isinstance(f, bool) for f in periodic):
+            raise ArgumentError(f"periodic must hold one True or False per control component "
+                                f"{self.names}, got {self.periodic!r}")
         object.__setattr__(self, "names", tuple(self.names))
         object.__setattr__(self, "values", values)
+        object.__setattr__(self, "periodic", periodic)
 
     @classmethod
-    def from_bounds(cls, bounds: Mapping[str, tuple[float, float, int]]) -> ControlSet:
+    def from_bounds(cls, bounds: Mapping[str, tuple[float, float, int]],
+                    periodic: tuple[bool, ...] = ()) -> ControlSet:
         """Tensor grid of ``n`` evenly spaced values in ``[lo, hi]`` for each named component."""
         counts = []
         for name, (lo, hi, n) in bounds.items():
@@ -67,7 +85,7 @@ class ControlSet:
         axes = [np.linspace(float(lo), float(hi), int(n)) if n > 1 else np.array([0.5 * (lo + hi)])
                 for lo, hi, n in bounds.values()]
         mesh = np.meshgrid(*axes, indexing="ij")
-        return cls(tuple(bounds), np.stack([m.ravel() for m in mesh], axis=1))
+        return cls(tuple(bounds), np.stack([m.ravel() for m in mesh], axis=1), periodic)
 
     @property
     def size(self) -> int:

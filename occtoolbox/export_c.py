@@ -71,6 +71,9 @@ static const double occ_step[OCC_NDIM] = {{{step}}};
 static const double occ_span[OCC_NDIM] = {{{span}}};
 static const long occ_n[OCC_NDIM] = {{{n}}};
 static const int occ_periodic[OCC_NDIM] = {{{periodic}}};
+/* 1 for a control component that is an angle in radians, interpolated along the shorter arc */
+static const int occ_angle[OCC_NU] = {{{angle}}};
+static const double occ_pi = 3.141592653589793;
 
 /* control values, OCC_NU per control */
 static const double occ_values[OCC_NCONTROLS * OCC_NU] = {{
@@ -90,6 +93,12 @@ static double occ_mod(double a, double b)
         m += b;
     }}
     return m;
+}}
+
+/* an angle into [-pi, pi) */
+static double occ_wrap(double a)
+{{
+    return occ_mod(a + occ_pi, 2.0 * occ_pi) - occ_pi;
 }}
 
 /* round half to even (numpy's rint), from floor alone */
@@ -146,6 +155,7 @@ int occ_control_linear(const double *x, double *u)
 {{
     long lower[OCC_NDIM];
     double frac[OCC_NDIM];
+    double first[OCC_NU];
     long corner;
     int d, c;
     if (!occ_finite(x)) {{
@@ -170,6 +180,7 @@ int occ_control_linear(const double *x, double *u)
     }}
     for (c = 0; c < OCC_NU; ++c) {{
         u[c] = 0.0;
+        first[c] = 0.0; /* set at corner 0, before it is read */
     }}
     for (corner = 0; corner < (1L << OCC_NDIM); ++corner) {{
         double w = 1.0;
@@ -184,7 +195,16 @@ int occ_control_linear(const double *x, double *u)
             w = w * (bit ? frac[d] : 1.0 - frac[d]);
         }}
         for (c = 0; c < OCC_NU; ++c) {{
-            u[c] += w * occ_values[(long)occ_policy[flat] * OCC_NU + c];
+            double v = occ_values[(long)occ_policy[flat] * OCC_NU + c];
+            if (corner == 0) {{
+                first[c] = v;
+            }}
+            u[c] += w * (occ_angle[c] ? occ_wrap(v - first[c]) : v);
+        }}
+    }}
+    for (c = 0; c < OCC_NU; ++c) {{
+        if (occ_angle[c]) {{
+            u[c] = occ_wrap(first[c] + u[c]);
         }}
     }}
     return 0;
@@ -255,6 +275,7 @@ def export_c(controller, path: str | Path, overwrite: bool = False,
         "span": ", ".join(_double(a.hi - a.lo) for a in axes),
         "n": ", ".join(f"{a.n}L" for a in axes),
         "periodic": ", ".join("1" if a.periodic else "0" for a in axes),
+        "angle": ", ".join("1" if angle else "0" for angle in controls.periodic),
         "values": _numbers(values.ravel(), _double),
         "index_type": index_type,
         "policy": _numbers(np.asarray(controller.policy_grid, dtype=np.int64), str),

@@ -293,7 +293,10 @@ class SegmentProblem:
         return {
             "name": self.name,
             "grid": self.grid.to_dict(),
-            "controls": {"names": list(self.controls.names), "values": self.controls.values.tolist()},
+            "controls": {"names": list(self.controls.names), "values": self.controls.values.tolist(),
+                         # only where one is, so that earlier descriptions stay as they were
+                         **({"periodic": list(self.controls.periodic)}
+                            if any(self.controls.periodic) else {})},
             "dynamics": self.sde.describe(self.coordinates, self.controls),
             "target": None if self.target is None else self.target.to_dict(),
             "avoid": [r.to_dict() for r in self.avoid],

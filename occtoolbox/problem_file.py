@@ -31,7 +31,7 @@ TOP_KEYS = {
     "target", "avoid", "costs", "solver", "scheme",
 }
 AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
-CONTROL_KEYS = {"name", "lo", "hi", "n"}
+CONTROL_KEYS = {"name", "lo", "hi", "n", "periodic"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin"}
 SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision"}
@@ -302,7 +302,7 @@ def _grid(path, entries: list, params: Mapping) -> Grid:
 
 
 def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
-    bounds = {}
+    bounds, periodic = {}, []
     for i, entry in enumerate(entries):
         key = f"control[{i}]"
         if not isinstance(entry, dict):
@@ -322,6 +322,10 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         if hi < lo:
             raise ProblemFileError(path, f"{key}", f"bounds inverted (lo={lo:g} > hi={hi:g}); swap them")
         n = int(number(path, f"{key}.n", entry["n"], positive=True, integer=True))
+        if not isinstance(entry.get("periodic", False), bool):
+            raise ProblemFileError(path, f"{key}.periodic", "must be true or false (true: an angle "
+                                   "in radians, interpolated along the shorter arc)")
+        periodic.append(entry.get("periodic", False))
         bounds[name] = (lo, hi, n)
     if not bounds:
         raise ProblemFileError(path, "control", "at least one [[control]] is required")
@@ -332,7 +336,7 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         key = "axis" if grid.size * 3 >= count else "control"  # name the larger factor
         raise ProblemFileError(path, key, str(exc)) from None
     try:
-        return ControlSet.from_bounds(bounds)
+        return ControlSet.from_bounds(bounds, tuple(periodic))
     except OcctError as exc:
         raise ProblemFileError(path, "control", str(exc)) from None
 

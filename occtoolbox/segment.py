@@ -17,7 +17,7 @@ from ._io import check_output_file, write_atomic
 from .bounds import conservative_switch_bound
 from .chain import MarkovChain, build_chain
 from .checks import choice, require_memory
-from .dynamics import ControlSet
+from .dynamics import ControlSet, wrap_angle
 from .errors import ArgumentError, ControllerFileError, DimensionError, MissingDependencyError, OcctError
 from .grid import Axis, Grid
 from .options import SolveOptions
@@ -162,11 +162,13 @@ class SegmentController:
     def control(self, x, lookup: str = "nearest") -> np.ndarray:
         """Control at ``x``: shape ``(n,)`` for a scalar control, ``(n, m)`` otherwise."""
         values = self.controls.values
+        choice("lookup", lookup, LOOKUPS)
         if lookup == "nearest":
             out = values[self.policy_grid[self.grid.nearest_index(x)]]
         else:
-            out = np.stack([self._lookup(values[self.policy_grid, c], x, lookup)
-                            for c in range(values.shape[1])], axis=1)
+            index, weight = self.grid.corner_weights(x)
+            out = np.stack([_corner_sum(values[self.policy_grid, c], index, weight, angle)
+                            for c, angle in enumerate(self.controls.periodic)], axis=1)
         return out[:, 0] if values.shape[1] == 1 else out
 
     @property
@@ -366,6 +368,23 @@ class SegmentController:
                                       "again") from None
 
 
+def _corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
+    """Multilinear interpolation from the corner indices and weights of ``Grid.corner_weights``,
+    summed corner by corner as ``Grid.interpolate`` sums them. An angle is interpolated along the
+    shorter arc from the first corner's value, and wrapped into ``[-pi, pi)``."""
+    values = table[index]
+    if not angle:
+        out = np.zeros(index.shape[0])
+        for corner in range(index.shape[1]):
+            out += weight[:, corner] * values[:, corner]
+        return out
+    first = values[:, 0]
+    turn = np.zeros(index.shape[0])
+    for corner in range(index.shape[1]):
+        turn += weight[:, corner] * wrap_angle(values[:, corner] - first)
+    return wrap_angle(first + turn)
+
+
 def _bad(path, why: str) -> ControllerFileError:
     return ControllerFileError(f"{path}: {why}; solve the problem again to get a valid file")
 
@@ -487,7 +506,8 @@ def _check_meta(path, meta) -> tuple[Grid, ControlSet]:
         names, values = controls.get("names"), controls.get("values")
         if not (isinstance(names, list) and isinstance(values, list)):
             raise ArgumentError("control names and values must be lists")
-        control_set = ControlSet(tuple(names), np.array(values, dtype=float))
+        control_set = ControlSet(tuple(names), np.array(values, dtype=float),
+                                 tuple(controls.get("periodic", ())))
     except (OcctError, TypeError, ValueError) as exc:
         raise _bad(path, f"its problem description is invalid ({str(exc)[:200]})") from None
     return grid, control_set

@@ -48,6 +48,23 @@ def grid_lookup(values, X, i, lo, step, n, periodic, linear):
 
 
 @njit(cache=True, error_model="numpy")
+def angle_lookup(values, X, i, lo, step, n, periodic, linear):
+    """:func:`grid_lookup` of an angle table (radians, ``ControlSet.periodic``): linear lookups
+    interpolate along the shorter arc from the first corner's value and wrap into ``[-pi, pi)``,
+    as ``SegmentController.control`` does."""
+    ndim = X.shape[0]
+    if not linear:
+        return values[nearest_index(X, i, lo, step, n, periodic)]
+    first = values[corner_weight(X, i, lo, step, n, periodic, 0)[0]]
+    turn = 0.0
+    for corner in range(2 ** ndim):
+        flat, weight = corner_weight(X, i, lo, step, n, periodic, corner)
+        if weight != 0.0:
+            turn += weight * ((values[flat] - first + math.pi) % (2 * math.pi) - math.pi)
+    return (first + turn + math.pi) % (2 * math.pi) - math.pi
+
+
+@njit(cache=True, error_model="numpy")
 def corner_weight(X, i, lo, step, n, periodic, corner):
     """Flat index and multilinear weight of one of the ``2 ** ndim`` cell corners around ``X[:, i]``
     (bit ``d`` of ``corner`` picks the upper node on axis ``d``).

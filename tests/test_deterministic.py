@@ -75,3 +75,35 @@ def test_the_accurate_preset_takes_one_grid_u_for_a_deterministic_problem():
     assert problem_from_dict(_boat_dict(0.2)).settings.bk_method == "kolmogorov-richardson"
     chosen = problem_from_dict(_boat_dict(0.0, bk="kolmogorov-richardson"))
     assert chosen.settings.bk_method == "kolmogorov-richardson"  # the file's own key wins
+
+
+def test_a_heading_control_is_interpolated_along_the_shorter_arc():
+    """Between nodes whose headings are -pi and pi - pi/16 (one step apart across the seam), a
+    linear lookup halfway gives pi - pi/32, not their mean near 0; a control that is no angle still
+    gets the mean."""
+    from occtoolbox import SegmentController
+
+    for periodic, expected in ((True, np.pi - np.pi / 32), (False, -np.pi / 32)):
+        data = {"axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 2}],
+                "control": [{"name": "h", "lo": -np.pi, "hi": np.pi * 15 / 16, "n": 32,
+                             "periodic": periodic}],
+                "drift": {"x": "cos(h)"}, "target": {"x": [1.0, 1.0]}}
+        problem = problem_from_dict(data)
+        controller = SegmentController(problem.grid, problem.controls, np.zeros(2),
+                                       np.array([0, 31]), np.ones(2), problem.hash,
+                                       problem.describe())
+        assert np.isclose(controller.control(np.array([[0.5]]), "linear")[0], expected), periodic
+    with pytest.raises(Exception, match=r"control\[0\]\.periodic"):
+        problem_from_dict({**data, "control": [{**data["control"][0], "periodic": "yes"}]})
+
+
+def test_the_boat_flown_with_linear_lookups_arrives(boat):
+    """With the heading interpolated across its seam as an average, paths near the seam steered
+    away and never arrived (check --lookup linear: 15 of 20 within, NaN times); along the shorter
+    arc every path arrives, at U within 2% from at least 19 of 20 states."""
+    x = _random_free_states(20, seed=3)
+    check = closed_loop(boat, x, runs=2, dt=0.002, seed=1, lookup="linear")
+    flown = np.array([s.mc_mean for s in check.states])
+    assert np.all(np.isfinite(flown))
+    U = boat.expected_time(x, "linear")
+    assert np.sum(np.abs(U / flown - 1.0) <= 0.02) >= 19, np.round(U / flown - 1.0, 4)

@@ -53,6 +53,12 @@ HEADING = {"axis": [{"name": "s", "lo": -2.0, "hi": 2.0, "n": 17},
                        {"name": "w", "lo": -1.0, "hi": 1.0, "n": 3}],
            "drift": {"s": "v*cos(theta)", "theta": "w"}, "diffusion": {"theta": "0.2"},
            "target": {"s": [1.5, 2.0]}, "scheme": {"accuracy": "fast"}}
+#: A boat whose control is a heading (an angle, interpolated along the shorter arc).
+BOAT = {"axis": [{"name": "x", "lo": -2.0, "hi": 2.0, "n": 21},
+                 {"name": "y", "lo": -2.0, "hi": 2.0, "n": 21}],
+        "control": [{"name": "h", "lo": -np.pi, "hi": np.pi * 7 / 8, "n": 16, "periodic": True}],
+        "drift": {"x": "0.5 + cos(h)", "y": "sin(h)"}, "diffusion": {"x": "0.1", "y": "0.1"},
+        "target": {"x": [-0.3, 0.3], "y": [-0.3, 0.3]}, "scheme": {"accuracy": "fast"}}
 #: A Dubins car to a box, 3-D, with noise on the heading.
 DUBINS = {"parameters": {"v": 1.0},
           "axis": [{"name": "x", "lo": -6.0, "hi": 6.0, "n": 25},
@@ -65,10 +71,10 @@ DUBINS = {"parameters": {"v": 1.0},
           "target": {"x": [2.0, 3.0], "y": [-1.0, 1.0]}, "scheme": {"accuracy": "fast"}}
 
 
-@pytest.fixture(scope="module", params=["line", "heading", "dubins"])
+@pytest.fixture(scope="module", params=["line", "heading", "boat", "dubins"])
 def compiled(request, tmp_path_factory):
     """A solved controller, its generated C folder, and the shared library built from it."""
-    data = {"line": LINE, "heading": HEADING, "dubins": DUBINS}[request.param]
+    data = {"line": LINE, "heading": HEADING, "boat": BOAT, "dubins": DUBINS}[request.param]
     controller = solve_segment(problem_from_dict(data))[0]
     folder = tmp_path_factory.mktemp(f"c-{request.param}")
     written = export_controller(controller, folder / "src", "c")

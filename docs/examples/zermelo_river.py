@@ -39,7 +39,7 @@ def problem(quick: bool) -> occt.SegmentProblem:
         "axis": [{"name": "x", "lo": 0.0, "hi": WIDTH, "step": step},
                  {"name": "y", "lo": -6.0, "hi": 10.0, "step": step}],
         "control": [{"name": "theta", "lo": -180.0 * np.pi / 180, "hi": 157.5 * np.pi / 180,
-                     "n": 16}],
+                     "n": 16, "periodic": True}],
         "drift": {"x": "cos(theta)", "y": "4*c_max*x*(W - x)/W**2 + sin(theta)"},
         "diffusion": {"x": "sigma", "y": "sigma"},
         "target": {"x": [WIDTH - 0.5, WIDTH], "y": [-0.5, 0.5]},
@@ -51,7 +51,7 @@ def run(quick: bool = False, out=None) -> dict:
     prob = problem(quick)
     controller, hjb, bk = occt.solve_segment(prob)
     starts = np.array([[0.5, 0.0], [0.5, -4.0], [5.0, 3.0]]).T
-    # nearest lookup: a heading cannot be interpolated across its -180/180 seam
+    # nearest lookup, as the figures were made (a periodic heading may also be looked up linearly)
     rows = check_states(controller, starts, runs=1000 if quick else 4000, dt=0.01, edges="reflect",
                         lookup="nearest")
     if out:
