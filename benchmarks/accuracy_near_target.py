@@ -8,7 +8,12 @@ For each set it prints how many are within max(tol, CI95) (5% near the target, 2
 many the a posteriori error estimate covers, and the median bias; the solve's seconds and the
 closed loops' are printed too. About 5 minutes on 2 cores for the accurate file.
 
-    python benchmarks/accuracy_near_target.py [--problem FILE] [--runs 4000] [--dt 0.05] [--json]
+    python benchmarks/accuracy_near_target.py [--problem FILE] [--accuracy fast|accurate]
+        [--runs 4000] [--dt 0.05] [--lookup nearest|linear] [--edges free|reflect] [--json]
+
+``--accuracy`` solves the file with that preset instead of its own scheme and U keys (the "before"
+and "after" of docs/validation.md). The random seed-1 set is also flown at dt / 2: the median
+change of the Monte Carlo mean (``dt_bias``) says whether dt is small enough.
 """
 
 from __future__ import annotations
@@ -32,10 +37,13 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=4000)
     parser.add_argument("--dt", type=float, default=0.05)
     parser.add_argument("--cells", type=float, default=3.0)
+    parser.add_argument("--accuracy", choices=("fast", "accurate"))
+    parser.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
+    parser.add_argument("--edges", choices=("free", "reflect"), default="free")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
-    problem = occt.load_problem(args.problem)
+    problem = _problem(args.problem, args.accuracy)
     start = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", occt.AccuracyWarning)
@@ -44,31 +52,60 @@ def main() -> None:
     free = ~(problem.target_mask | problem.avoid_mask)
     cells = cells_outside(problem.target, problem.grid, problem.coordinates)
     near = np.flatnonzero(free & (cells <= args.cells + 1e-9))
-    sets = {"near": (problem.coordinates[:, np.sort(np.random.default_rng(23).choice(near, 20,
-                                                                                    replace=False))],
-                     0.05)}
+    chosen = np.random.default_rng(23).choice(near, min(20, near.size), replace=False)
+    sets = {"near": (problem.coordinates[:, np.sort(chosen)], 0.05)}  # fewer in 1-D
     for seed in (1, 2):
         sets[f"random_seed{seed}"] = (sample_states(controller, 20, seed), 0.02)
-    report = {"problem": args.problem, "states": problem.grid.size, "solve_seconds": solve_seconds,
-              "hjb": hjb.status, "bk": bk.status, "runs": args.runs, "dt": args.dt, "sets": {}}
+    report = {"problem": args.problem, "accuracy": args.accuracy or "as the file says",
+              "scheme": problem.scheme.name, "bk_method": problem.settings.bk_method,
+              "states": problem.grid.size, "solve_seconds": solve_seconds, "hjb": hjb.status,
+              "bk": bk.status, "runs": args.runs, "dt": args.dt, "lookup": args.lookup,
+              "edges": args.edges, "sets": {}}
+    fly = {"runs": args.runs, "seed": 23, "lookup": args.lookup, "edges": args.edges}
     for name, (states, tol) in sets.items():
-        result = closed_loop(controller, states, runs=args.runs, dt=args.dt, seed=23)
+        result = closed_loop(controller, states, dt=args.dt, **fly)
         rows = result.states
         within = sum(abs(s.U - s.mc_mean) <= max(tol * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
                      for s in rows)
         report["sets"][name] = {
-            "within": int(within), "tolerance": tol, "covered": result.covered,
+            "within": int(within), "of": len(rows), "tolerance": tol, "covered": result.covered,
             "median_bias": float(np.median([s.bias for s in rows])),
             "seconds": result.seconds}
+    coarse = closed_loop(controller, sets["random_seed1"][0], dt=args.dt, **fly)
+    fine = closed_loop(controller, sets["random_seed1"][0], dt=args.dt / 2, **fly)
+    report["dt_bias"] = float(np.median([abs(a.mc_mean / b.mc_mean - 1.0)
+                                         for a, b in zip(coarse.states, fine.states, strict=True)]))
+    # the two runs draw their own noise: a change below this is sampling, not the time step
+    report["dt_bias_noise"] = float(np.median([
+        np.hypot(a.ci95[1] - a.ci95[0], b.ci95[1] - b.ci95[0]) / 2 / b.mc_mean
+        for a, b in zip(coarse.states, fine.states, strict=True)]))
     if args.json:
         print(json.dumps(report))
         return
     print(f"{args.problem}: {problem.grid.size:,} states, solved in {solve_seconds:.1f} s "
           f"(HJB {hjb.status}, Kolmogorov {bk.status})")
+    print(f"time-step bias at dt = {args.dt:g}: median |MC(dt) / MC(dt/2) - 1| = "
+          f"{100 * report['dt_bias']:.2f}% (random seed 1; sampling alone: "
+          f"{100 * report['dt_bias_noise']:.2f}%)")
     for name, r in report["sets"].items():
-        print(f"{name:14s} within max({r['tolerance']:.0%}, CI95): {r['within']:2d} / 20, estimate "
-              f"covers: {r['covered']} / 20, median bias {100 * r['median_bias']:+.2f}% "
+        print(f"{name:14s} within max({r['tolerance']:.0%}, CI95): {r['within']:2d} / {r['of']}, "
+              f"estimate covers: {r['covered']} / {r['of']}, median bias "
+              f"{100 * r['median_bias']:+.2f}% "
               f"({r['seconds']:.0f} s)")
+
+
+def _problem(path_: str, accuracy: str | None):
+    """The file's problem, or with ``accuracy``'s preset in place of its scheme and U keys."""
+    from occtoolbox.problem_file import _extended, problem_from_dict, read_toml
+
+    if accuracy is None:
+        return occt.load_problem(path_)
+    data = _extended(read_toml(path_), path_)
+    data["scheme"] = {k: v for k, v in data.get("scheme", {}).items() if k == "precision"}
+    data["scheme"]["accuracy"] = accuracy
+    data["solver"] = {k: v for k, v in data.get("solver", {}).items()
+                      if k not in ("bk", "bk_margin")}
+    return problem_from_dict(data, path_)
 
 
 if __name__ == "__main__":

@@ -418,7 +418,7 @@ def _costs(path, table: Mapping, names: set[str]) -> Costs:
         if running < 0:
             raise ProblemFileError(path, "costs.running", "running cost must be >= 0")
     penalty = number(path, "costs.penalty", table.get("penalty", 1000.0))
-    discount = number(path, "costs.discount", table.get("discount", 0.0))
+    discount = number(path, "costs.discount", table.get("discount", 0.0), nonnegative=True)
     if isinstance(running, float) and running == 0 and discount <= 0:
         raise ProblemFileError(path, "costs.running", "a running cost of 0 with no discount makes "
                                "every policy cost 0; use running = 1 for minimum time")

@@ -23,7 +23,7 @@ LAYERS = [
                     "expressions", "options", "bounds", "registry", "table_kernels",
                     "chain_kernels"}),
     ("model", {"grid", "sets", "dynamics", "scheme"}),
-    ("problem", {"problem", "problem_file", "problems"}),
+    ("problem", {"problem", "problem_file", "schema", "problems"}),
     ("chain", {"chain", "semi_lagrangian", "edges"}),
     ("solvers", {"solvers"}),
     ("controller", {"segment", "cache", "export", "export_c", "views"}),
