@@ -237,6 +237,10 @@ def cmd_validate(args) -> int:
 
 
 # --------------------------------------------------------------------------- check
+#: Closed-loop paths per state that ``check`` flies unless --runs says otherwise.
+DEFAULT_CHECK_RUNS = 4000
+
+
 def cmd_check(args) -> int:
     import numpy as np
 
@@ -254,7 +258,9 @@ def cmd_check(args) -> int:
         states += list(sample_states(controller, args.sample, args.seed).T)
     if not states:
         raise OcctError("give at least one --state or --sample N")
-    result = closed_loop(controller, np.stack(states, axis=1), runs=args.runs, dt=args.dt,
+    # without noise every run of a state flies the same path: two give the time, not 4000
+    runs = args.runs or (2 if controller.problem.deterministic else DEFAULT_CHECK_RUNS)
+    result = closed_loop(controller, np.stack(states, axis=1), runs=runs, dt=args.dt,
                          lookup=args.lookup, seed=args.seed, max_time=args.max_time,
                          edges=args.edges, avoid=args.avoid, progress=not args.quiet)
     if args.plot:
@@ -266,9 +272,10 @@ def cmd_check(args) -> int:
         rows.append(f"{state[:34]:34s} {s.U:9.2f} {s.mc_mean:9.2f} [{s.ci95[0]:8.2f}, {s.ci95[1]:8.2f}]"
                     f" {100 * s.bias:7.2f}% {s.reached:8.3f} {s.avoided:8.3f} {s.timeouts:8.3f}"
                     f" {s.U_error:8.2f}{'' if s.within else '  *'}{'' if s.covered is not False else '  !'}")
+    same = " (no noise: every run is the same)" if runs == 2 and not args.runs else ""
     rows.append(f"{sum(s.within for s in result.states)} of {len(result.states)} states within "
                 f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup, "
-                f"{args.runs} runs per state, seed {result.seed}, {result.seconds:.1f} s")
+                f"{runs} runs per state{same}, seed {result.seed}, {result.seconds:.1f} s")
     covered = result.covered
     if covered is not None:
         rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "
@@ -529,7 +536,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "r=100,phi=0,alpha=180 (repeat for more)")
     p.add_argument("--sample", type=_bounded_int(1, 100_000), help="also N random grid states "
                    "outside the target and avoid set")
-    p.add_argument("--runs", type=_bounded_int(2, 10**7), default=4000, help="paths per state")
+    p.add_argument("--runs", type=_bounded_int(2, 10**7),
+                   help=f"paths per state (default {DEFAULT_CHECK_RUNS}; 2 for a problem without "
+                        "noise, whose runs are all the same)")
     p.add_argument("--dt", type=_positive_float, help="Euler-Maruyama step (default: a quarter of "
                    "the median time to cross a cell)")
     p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")

@@ -255,6 +255,13 @@ class SegmentProblem:
         return self.grid.coordinates()
 
     @cached_property
+    def deterministic(self) -> bool:
+        """Whether the diffusion is 0 at every grid state and control: no noise anywhere."""
+        x, memo = self.coordinates, {}
+        return not any(np.any(self.sde.diffusion(x, u, self.sde.params, memo))
+                       for u in self.controls.values)
+
+    @cached_property
     def target_mask(self) -> np.ndarray:
         if self.target is None:
             return np.zeros(self.grid.size, dtype=bool)

@@ -107,3 +107,12 @@ def test_the_boat_flown_with_linear_lookups_arrives(boat):
     assert np.all(np.isfinite(flown))
     U = boat.expected_time(x, "linear")
     assert np.sum(np.abs(U / flown - 1.0) <= 0.02) >= 19, np.round(U / flown - 1.0, 4)
+
+
+def test_check_flies_two_runs_of_a_problem_without_noise(boat, tmp_path, capsys):
+    from occtoolbox.cli import main
+
+    saved = boat.save(tmp_path / "boat.npz")
+    assert boat.problem.deterministic
+    assert main(["check", str(saved), "--sample", "3", "--dt", "0.01"]) == 0
+    assert "2 runs per state (no noise: every run is the same)" in capsys.readouterr().out
