@@ -355,10 +355,9 @@ def cmd_converge(args) -> int:
 SCHEDULER_TIMEOUT = 30
 
 
-def _scheduler_client(address: str, timeout: float):
-    """A client of the scheduler at ``address``; a malformed address or one that does not answer
-    within ``timeout`` seconds is one line naming --scheduler."""
-    from distributed import Client
+def check_scheduler_address(address: str) -> None:
+    """Refuse, before connecting, an address that names no Dask scheduler (one line naming
+    --scheduler)."""
     from distributed.comm import parse_address
     from distributed.comm.addressing import parse_host_port
     from distributed.comm.registry import get_backend
@@ -371,6 +370,14 @@ def _scheduler_client(address: str, timeout: float):
     except (ValueError, TypeError) as exc:
         raise ArgumentError(f"--scheduler {address!r} is not a Dask scheduler address ({exc}); give "
                             "one such as tcp://host:8786") from None
+
+
+def _scheduler_client(address: str, timeout: float):
+    """A client of the scheduler at ``address``; a malformed address or one that does not answer
+    within ``timeout`` seconds is one line naming --scheduler."""
+    from distributed import Client
+
+    check_scheduler_address(address)
     # Client's own timeout covers the TCP connection, not the handshake after it: a port that
     # accepts and never answers would hold it for minutes, so the wait is bounded here, in a daemon
     # thread that the process may leave behind

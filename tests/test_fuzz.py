@@ -1,11 +1,13 @@
-"""Property-based fuzzing: generated expressions, states, problem and scenario files and controller
-metadata either work or raise an occtoolbox.errors type, never anything else.
+"""Property-based fuzzing: generated expressions, states, problem, scenario, fleet and study files,
+controller metadata, and the options of check, converge, export and study either work or raise an
+occtoolbox.errors type (or, on the command line, exit 2 with one line), never anything else.
 
-The default suite runs 520 examples in all; ``-m slow`` runs the same properties with 10,500.
+The default suite runs 700 examples in all; ``-m slow`` runs the same properties with 13,500.
 """
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import json
 import math
@@ -248,6 +250,204 @@ def _meta_documents():
     return json.loads(_SAVED["arrays"]["meta"].tobytes())
 
 
+# ---------------------------------------------------------------- fleets, studies and options
+FLEET = """
+problem = "q1.toml"
+[pursuer]
+x = 0.0
+y = 0.0
+heading_deg = 0.0
+[[vehicle]]
+x = 50.0
+y = 0.0
+heading_deg = 90.0
+problem = "q2.toml"
+[[vehicle]]
+x = -80.0
+y = 30.0
+heading_deg = 0.0
+[switching]
+p = 0.05
+[simulation]
+dt = 1.0
+runs = 10
+seed = 1
+"""
+FLEET_BASE = tomllib.loads(FLEET)
+
+STUDY = """
+name = "fuzz"
+base = "s.toml"
+draws = 2
+runs = 20
+seed = 3
+[axes]
+p = [0.05, 0.2]
+"parameters.v_G" = [0.4, 0.5]
+[scenario]
+vehicles = 2
+r = { uniform = [205.0, 400.0] }
+bearing_deg = { uniform = [-180.0, 180.0] }
+heading_deg = { uniform = [-180.0, 180.0] }
+conditions = ["one_inside_rmax"]
+[[scenario.vehicle]]
+r = { uniform = [30.0, 204.0] }
+"""
+STUDY_BASE = tomllib.loads(STUDY)
+
+
+def _intercept_files(folder: Path) -> None:
+    from reference_problems import coarse_intercept_text
+
+    text = coarse_intercept_text()
+    (folder / "q1.toml").write_text(text)
+    (folder / "q2.toml").write_text(text.replace("v_G = 0.5", "v_G = 0.6"))
+    (folder / "s.toml").write_text(FLEET.replace('problem = "q2.toml"\n', ""))
+
+
+def fleet_property(doc):
+    """A scenario whose vehicles name their own problems: read, and its fleet checked."""
+    from occtoolbox.intercept import check_fleet
+
+    with tempfile.TemporaryDirectory() as folder:
+        _intercept_files(Path(folder))
+        f = Path(folder) / "fleet.toml"
+        f.write_text(to_toml(doc))
+        try:
+            scenario = load_scenario(f)
+            check_fleet([load_problem(p) for p in scenario.problems])
+        except OcctError:
+            pass
+
+
+def study_property(doc):
+    """A study file: read, and everything run_study checks before a cluster starts."""
+    pytest.importorskip("pyarrow")
+    from occtoolbox.intercept.study import load_study, prepare_study
+
+    with tempfile.TemporaryDirectory() as folder:
+        _intercept_files(Path(folder))
+        f = Path(folder) / "study.toml"
+        f.write_text(to_toml(doc))
+        try:
+            prepare_study(load_study(f), Path(folder) / "out")
+        except OcctError:
+            pass
+
+
+NUMBERS = ["-1", "0", "1", "2", "3", "0.5", "1e-300", "1e300", "nan", "inf", "-inf", "abc", "",
+           "10000000000000", "1e3", "0x10", "20"]
+STATES = ["x=1,th=0", "x=0.5,th=90", "x=1.9,th=-90", "x=0,th=180", "x=-50,th=0", "x=1000,th=0",
+          "x=nan,th=0", "x=1", "th=1", "x=1,x=2", "y=1", "x=", "x=1,th=1e400", "garbage", ""]
+#: Options every generated command line starts with, so that most examples get past argparse and
+#: into the command; the generated ones follow and override them (argparse keeps the last).
+BASELINE = {"check": ["--sample", "2", "--runs", "20", "--dt", "0.05"],
+            "converge": ["--levels", "2", "--coarsest", "1"],
+            "export": ["--out", "{tmp}/out.nc"], "study": ["--draws", "1", "--runs", "2",
+                                                          "--out", "{tmp}/o"]}
+def _values(*plausible: str) -> list[str]:
+    """An option's values: its plausible ones, twice as likely as each hostile one."""
+    return [*plausible, *plausible, *NUMBERS]
+
+
+OPTIONS = {
+    "check": {"--state": STATES, "--sample": _values("1", "2", "3"),
+              "--runs": _values("2", "10", "50"), "--dt": _values("0.01", "0.05", "0.1"),
+              "--max-time": _values("1", "5", "20"), "--seed": _values("0", "1", "7"),
+              "--lookup": ["nearest", "linear", "cubic"], "--edges": ["free", "reflect", "wrap"],
+              "--avoid": ["pass", "stop", "x"]},
+    "converge": {"--state": STATES, "--levels": _values("2", "3"),
+                 "--coarsest": _values("1", "2"), "--method": ["mca-pi", "mca-vi", "nope", ""]},
+    "export": {"--format": ["netcdf", "zarr", "c", "pdf"], "--lookup": ["nearest", "linear", "x"],
+               "--out": ["{tmp}/out.nc", "{tmp}/store", "{tmp}", "{tmp}/missing/x.nc", "", "{tmp}/c"]},
+    "study": {"--draws": _values("1", "2"), "--runs": _values("2", "5"),
+              "--workers": _values("1", "2"),
+              "--scheduler": ["garbage", "tcp://host:notaport", "http://x:1", "tcp://:", "inproc://",
+                              "tls://[::1", "", "tcp://127.0.0.1:8786"],
+              "--connect-timeout": _values("1", "0.5"),
+              "--out": ["{tmp}/o", "{tmp}/c.npz", "", "{tmp}"]},
+}
+FLAGS = {"check": ["--json", "--quiet"], "converge": ["--json", "--quiet"],
+         "export": ["--json", "--force"], "study": ["--resume", "--force", "--json"]}
+
+
+@st.composite
+def command_lines(draw):
+    command = draw(st.sampled_from(sorted(OPTIONS)))
+    options = draw(st.lists(st.sampled_from(sorted(OPTIONS[command])), max_size=4, unique=True))
+    argv = [command, *BASELINE[command]]
+    for option in options:
+        argv += [option, draw(st.sampled_from(OPTIONS[command][option]))]
+    argv += draw(st.lists(st.sampled_from(FLAGS[command]), max_size=2, unique=True))
+    return argv
+
+
+def _fuzz_files() -> dict:
+    """A tiny problem, its controller and a study beside them, made once."""
+    if "files" not in _SAVED:
+        folder = Path(tempfile.mkdtemp(prefix="occtoolbox-fuzz-"))
+        (folder / "p.toml").write_text(PROBLEM)
+        (folder / "c.npz").write_bytes(_saved_controller())
+        _intercept_files(folder)
+        (folder / "study.toml").write_text(STUDY)
+        _SAVED["files"] = folder
+    return _SAVED["files"]
+
+
+def option_property(argv):
+    """The command line with generated options: exit 0 or 2, one line on stderr for 2, and never an
+    exception. A study stops before its cluster would start; its checks are the driver's."""
+    import contextlib
+    import io
+
+    from occtoolbox import cli
+    from occtoolbox.intercept import study
+
+    folder = _fuzz_files()
+    with tempfile.TemporaryDirectory() as tmp:
+        argv = [a.format(tmp=tmp) for a in argv]
+        target = {"check": "c.npz", "converge": "p.toml", "export": "c.npz", "study": "study.toml"}
+        argv.insert(1, str(folder / target[argv[0]]))
+        if argv[0] == "converge" and "--state" not in argv:
+            argv += ["--state", "x=1,th=0"]
+        err = io.StringIO()
+        with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), \
+                _no_cluster(study, cli):
+            try:
+                code = cli.main(argv)
+            except SystemExit as exit_:  # argparse refuses a value: usage and one error line
+                code = exit_.code
+            except _ClusterReachedError:
+                return
+        assert code in (0, 2), (argv, code, err.getvalue()[-300:])
+        if code == 2 and not err.getvalue().startswith("usage"):
+            lines = [line for line in err.getvalue().splitlines() if line.strip()]
+            assert len(lines) == 1, (argv, err.getvalue()[-500:])
+
+
+class _ClusterReachedError(Exception):
+    """Raised where a study would start its cluster: what comes before is the property's."""
+
+
+@contextlib.contextmanager
+def _no_cluster(study, cli):
+    real_prepare, real_client = study.prepare_study, cli._scheduler_client
+
+    def prepare_then_stop(*args, **kwargs):
+        real_prepare(*args, **kwargs)
+        raise _ClusterReachedError
+
+    def address_then_stop(address, timeout):
+        cli.check_scheduler_address(address)
+        raise _ClusterReachedError
+
+    study.prepare_study, cli._scheduler_client = prepare_then_stop, address_then_stop
+    try:
+        yield
+    finally:
+        study.prepare_study, cli._scheduler_client = real_prepare, real_client
+
+
 # ---------------------------------------------------------------- the same properties, two sizes
 FAST = dict(deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 
@@ -270,13 +470,18 @@ def _cases(examples: dict):
         "problem files": (given(mutated(BASE)), problem_text_property, examples["files"]),
         "scenario files": (given(mutated(SCENARIO_BASE)), scenario_property, examples["files"]),
         "controller metadata": (None, metadata_property, examples["metadata"], meta_strategy),
+        "fleet files": (given(mutated(FLEET_BASE)), fleet_property, examples["fleets"]),
+        "study files": (given(mutated(STUDY_BASE)), study_property, examples["studies"]),
+        "command options": (given(command_lines()), option_property, examples["options"]),
     }
 
 
-DEFAULT = {"expressions": 150, "states": 120, "problems": 100, "files": 50, "metadata": 50}
-SLOW = {"expressions": 3000, "states": 2500, "problems": 2000, "files": 1000, "metadata": 1000}
-assert sum(DEFAULT.values()) + DEFAULT["files"] == 520
-assert sum(SLOW.values()) + SLOW["files"] == 10_500
+DEFAULT = {"expressions": 150, "states": 120, "problems": 100, "files": 50, "metadata": 50,
+           "fleets": 40, "studies": 60, "options": 80}
+SLOW = {"expressions": 3000, "states": 2500, "problems": 2000, "files": 1000, "metadata": 1000,
+        "fleets": 700, "studies": 1300, "options": 1000}
+assert sum(DEFAULT.values()) + DEFAULT["files"] == 700
+assert sum(SLOW.values()) + SLOW["files"] == 13_500
 
 
 def _run(name: str, examples: dict) -> None:
@@ -299,7 +504,7 @@ def _run(name: str, examples: dict) -> None:
 
 
 NAMES = ["expressions", "states", "problem dicts", "problem files", "scenario files",
-         "controller metadata"]
+         "controller metadata", "fleet files", "study files", "command options"]
 
 
 @pytest.mark.parametrize("name", NAMES)

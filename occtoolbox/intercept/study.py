@@ -620,25 +620,12 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
     overwrite : bool
         Start again in a non-empty ``out`` that holds a study.
     """
-    if not isinstance(spec, StudySpec):
-        raise ArgumentError(f"spec must be a StudySpec (load_study(path) reads a study file), got "
-                            f"{type(spec).__name__}")
-    if workers is not None:
-        workers = integer("workers", workers, minimum=1, maximum=1024)
-    if not isinstance(out, str | Path):
-        raise ArgumentError(f"out must be a folder path, got {type(out).__name__}")
-    _need_study_extra()
+    plan = prepare_study(spec, out, resume, overwrite, workers)
     import dask
     from distributed import Client, LocalCluster, as_completed
 
-    out = Path(out)
-    cells = spec.cells()
-    _check_sizes(spec, cells)
-    hashes, problems = _segments(spec, dict(enumerate(cells)))  # every swept value checked first
-    notes: list[str] = []
-    done = _prepare_out(out, spec, resume, overwrite, notes)
-    if resume:
-        _check_controller_files(out, notes)
+    out, cells, hashes, problems, done, notes = (plan[k] for k in (
+        "out", "cells", "hashes", "problems", "done", "notes"))
     start = time.perf_counter()
     stages = {}
     own = client is None
@@ -719,6 +706,35 @@ def _check_sizes(spec: StudySpec, cells: list[dict]) -> None:
     for cell in cells:
         options = replace(base.simulation, dt=float(cell.get("dt", base.simulation.dt)))
         check_size(spec.runs, int(cell.get("vehicles", default_vehicles)), options.steps)
+
+
+def prepare_study(spec: StudySpec, out: str | Path, resume: bool = False, overwrite: bool = False,
+                  workers: int | None = None) -> dict:
+    """Everything :func:`run_study` checks and prepares before it starts a cluster: the arguments,
+    every cell's sizes and swept values, and the output folder (made, or checked and resumed).
+
+    Returns ``out``, ``cells``, ``hashes`` (each cell's segment), ``problems`` (by hash), ``done``
+    (the finished pieces' files) and ``notes`` (what a resume set aside). Every refusal is an
+    occtoolbox error, raised before any folder is made (tests/test_fuzz.py tries its arguments).
+    """
+    if not isinstance(spec, StudySpec):
+        raise ArgumentError(f"spec must be a StudySpec (load_study(path) reads a study file), got "
+                            f"{type(spec).__name__}")
+    if workers is not None:
+        workers = integer("workers", workers, minimum=1, maximum=1024)
+    if not isinstance(out, str | Path):
+        raise ArgumentError(f"out must be a folder path, got {type(out).__name__}")
+    _need_study_extra()
+    out = Path(out)
+    cells = spec.cells()
+    _check_sizes(spec, cells)
+    hashes, problems = _segments(spec, dict(enumerate(cells)))  # every swept value checked first
+    notes: list[str] = []
+    done = _prepare_out(out, spec, resume, overwrite, notes)
+    if resume:
+        _check_controller_files(out, notes)
+    return {"out": out, "cells": cells, "hashes": hashes, "problems": problems, "done": done,
+            "notes": notes}
 
 
 def _local_workers(workers: int | None) -> int:
