@@ -372,9 +372,35 @@ def check_scheduler_address(address: str) -> None:
                             "one such as tcp://host:8786") from None
 
 
-def _scheduler_client(address: str, timeout: float):
+TLS_OPTIONS = ("tls_ca_file", "tls_cert", "tls_key")
+
+
+def _security(args):
+    """dask's ``Security`` for a ``tls://`` scheduler, from --tls-ca-file, --tls-cert and --tls-key
+    (mutual TLS: the client proves itself with its certificate too), or None for ``tcp://``."""
+    given = {name: getattr(args, name) for name in TLS_OPTIONS if getattr(args, name)}
+    tls = bool(args.scheduler) and args.scheduler.startswith("tls://")
+    flags = ", ".join("--" + name.replace("_", "-") for name in TLS_OPTIONS)
+    if given and not tls:
+        raise ArgumentError(f"{flags} secure a tls:// scheduler; give --scheduler tls://host:port")
+    if not tls:
+        return None
+    if len(given) != len(TLS_OPTIONS):
+        raise ArgumentError(f"--scheduler {args.scheduler} needs {flags}: the CA that signed the "
+                            "scheduler's certificate, and this client's certificate and key")
+    for name, value in given.items():
+        if not Path(value).is_file():
+            raise ArgumentError(f"--{name.replace('_', '-')} {value}: no such file")
+    from distributed.security import Security
+
+    return Security(tls_ca_file=given["tls_ca_file"], tls_client_cert=given["tls_cert"],
+                    tls_client_key=given["tls_key"], require_encryption=True)
+
+
+def _scheduler_client(address: str, timeout: float, security=None):
     """A client of the scheduler at ``address``; a malformed address or one that does not answer
-    within ``timeout`` seconds is one line naming --scheduler."""
+    within ``timeout`` seconds (a TLS handshake that fails included) is one line naming
+    --scheduler."""
     from distributed import Client
 
     check_scheduler_address(address)
@@ -385,7 +411,7 @@ def _scheduler_client(address: str, timeout: float):
 
     def connect() -> None:
         try:
-            outcome["client"] = Client(address, timeout=timeout)
+            outcome["client"] = Client(address, timeout=timeout, security=security)
         except Exception as exc:  # handed to the main thread, which raises or reports it
             outcome["error"] = exc
 
@@ -408,8 +434,10 @@ def cmd_study(args) -> int:
 
     spec = load_study(args.study).with_sizes(runs=args.runs, draws=args.draws)
     client = None
+    security = _security(args)
     if args.scheduler:
-        client = _scheduler_client(args.scheduler, args.connect_timeout or SCHEDULER_TIMEOUT)
+        client = _scheduler_client(args.scheduler, args.connect_timeout or SCHEDULER_TIMEOUT,
+                                   security)
     try:
         result = run_study(spec, client=client, out=args.out or f"occtoolbox-study-{spec.name}",
                            resume=args.resume, overwrite=args.force, workers=args.workers,
@@ -616,6 +644,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "e.g. tcp://host:8786")
     p.add_argument("--connect-timeout", type=_positive_float, metavar="SECONDS",
                    help=f"how long to wait for --scheduler (default {SCHEDULER_TIMEOUT} s)")
+    p.add_argument("--tls-ca-file", metavar="PEM", help="with --scheduler tls://...: the CA that "
+                   "signed the scheduler's certificate")
+    p.add_argument("--tls-cert", metavar="PEM", help="this client's certificate (mutual TLS)")
+    p.add_argument("--tls-key", metavar="PEM", help="this client's private key")
     p.add_argument("--out", help="folder for results.parquet, summary.json and figures "
                    "(default: occtoolbox-study-NAME)")
     p.add_argument("--resume", action="store_true", help="compute only the cells --out is missing")

@@ -437,7 +437,7 @@ def _no_cluster(study, cli):
         real_prepare(*args, **kwargs)
         raise _ClusterReachedError
 
-    def address_then_stop(address, timeout):
+    def address_then_stop(address, timeout, security=None):
         cli.check_scheduler_address(address)
         raise _ClusterReachedError
 

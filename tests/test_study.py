@@ -379,3 +379,86 @@ def test_a_swept_parameter_is_blamed_for_its_own_values_and_may_be_unquoted(stud
     with pytest.raises(ProblemFileError, match=r"bad\.toml, key 'axes\.parameters\.v_G'.*'fast'"):
         run_study(load_study(tmp_path / "bad.toml"), out=tmp_path / "o", workers=1)
     assert not (tmp_path / "o").exists()  # refused before the folder was made
+
+
+def _tls_files(folder: Path, name: str) -> dict:
+    """A CA made here, and one certificate and key it signed for 127.0.0.1 (scheduler, workers
+    and client alike), as PEM files."""
+    import datetime
+    import ipaddress
+
+    x509 = pytest.importorskip("cryptography.x509", reason="the TLS test needs cryptography")
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import NameOID
+
+    def pem_key(key):
+        return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                 serialization.NoEncryption())
+
+    now = datetime.datetime.now(datetime.UTC)
+    ca_key, key = ec.generate_private_key(ec.SECP256R1()), ec.generate_private_key(ec.SECP256R1())
+    ca_name = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, f"occtoolbox test CA {name}")])
+    ca = (x509.CertificateBuilder().subject_name(ca_name).issuer_name(ca_name)
+          .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+          .not_valid_before(now - datetime.timedelta(minutes=5))
+          .not_valid_after(now + datetime.timedelta(days=1))
+          .add_extension(x509.BasicConstraints(ca=True, path_length=None), critical=True)
+          .sign(ca_key, hashes.SHA256()))
+    cert = (x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, "127.0.0.1")]))
+            .issuer_name(ca_name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number())
+            .not_valid_before(now - datetime.timedelta(minutes=5))
+            .not_valid_after(now + datetime.timedelta(days=1))
+            .add_extension(x509.SubjectAlternativeName([
+                x509.IPAddress(ipaddress.ip_address("127.0.0.1")), x509.DNSName("localhost")]),
+                critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    files = {"ca": folder / f"{name}-ca.pem", "cert": folder / f"{name}-cert.pem",
+             "key": folder / f"{name}-key.pem"}
+    files["ca"].write_bytes(ca.public_bytes(serialization.Encoding.PEM))
+    files["cert"].write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+    files["key"].write_bytes(pem_key(key))
+    return files
+
+
+def test_a_tls_scheduler_with_mutual_certificates_gives_the_same_table(study_dir, reference,
+                                                                        tmp_path, capsys):
+    """--scheduler tls://... with --tls-ca-file, --tls-cert and --tls-key, on loopback with a CA
+    made in the test; without the files, or with another CA's, one line and no run."""
+    from distributed import LocalCluster
+    from distributed.security import Security
+
+    from occtoolbox import cli
+
+    good, other = _tls_files(tmp_path, "good"), _tls_files(tmp_path, "other")
+    security = Security(tls_ca_file=str(good["ca"]), tls_scheduler_cert=str(good["cert"]),
+                        tls_scheduler_key=str(good["key"]), tls_worker_cert=str(good["cert"]),
+                        tls_worker_key=str(good["key"]), tls_client_cert=str(good["cert"]),
+                        tls_client_key=str(good["key"]), require_encryption=True)
+    study = str(study_dir / "study.toml")
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, protocol="tls://",
+                      host="127.0.0.1", security=security, dashboard_address=None) as cluster:
+        address = cluster.scheduler_address
+        assert address.startswith("tls://")
+        tls = ["--tls-ca-file", str(good["ca"]), "--tls-cert", str(good["cert"]),
+               "--tls-key", str(good["key"])]
+        assert cli.main(["study", study, "--out", str(tmp_path / "o"), "--scheduler", address,
+                         "--quiet", *tls]) == 0
+        assert rows(load_result(tmp_path / "o")) == rows(reference)
+        capsys.readouterr()
+        assert cli.main(["study", study, "--out", str(tmp_path / "o2"), "--scheduler", address,
+                         "--quiet"]) == 2
+        assert "needs --tls-ca-file" in capsys.readouterr().err
+        wrong = ["--tls-ca-file", str(other["ca"]), "--tls-cert", str(other["cert"]),
+                 "--tls-key", str(other["key"])]
+        assert cli.main(["study", study, "--out", str(tmp_path / "o3"), "--scheduler", address,
+                         "--connect-timeout", "3", "--quiet", *wrong]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "cannot reach the Dask scheduler" in err[0], err
+    assert not (tmp_path / "o2").exists() and not (tmp_path / "o3").exists()
+
+
+def load_result(out: Path):
+    return study_module.StudyResult(out, {})
