@@ -119,6 +119,31 @@ REFERENCES = [
 ]
 
 
+#: A study of the coarse intercept: 2 x 2 cells, a drawn scenario with one vehicle inside R_max
+#: (tests/test_study.py runs it; tests/test_fuzz.py mutates it).
+TINY_STUDY = """
+name = "tiny"
+base = "scenario.toml"
+draws = 3
+runs = 150
+seed = 11
+
+[axes]
+p = [0.05, 0.2]
+"parameters.v_G" = [0.4, 0.5]
+
+[scenario]
+vehicles = 3
+r = { uniform = [205.0, 400.0] }
+bearing_deg = { uniform = [-180.0, 180.0] }
+heading_deg = { uniform = [-180.0, 180.0] }
+conditions = ["one_inside_rmax", "first_outside_rmax"]
+
+[[scenario.vehicle]]
+r = { uniform = [30.0, 204.0] }
+"""
+
+
 def coarse_intercept_text() -> str:
     """The shipped paper problem file's text on a 20 x 24 x 24 grid, target widened to keep nodes."""
     from occtoolbox.problems import path

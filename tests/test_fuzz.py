@@ -26,6 +26,8 @@ from occtoolbox.grid import Axis, Grid
 from occtoolbox.intercept import load_scenario
 from occtoolbox.segment import _digest
 
+from reference_problems import TINY_STUDY
+
 PROBLEM = """
 name = "b"
 [parameters]
@@ -251,48 +253,12 @@ def _meta_documents():
 
 
 # ---------------------------------------------------------------- fleets, studies and options
-FLEET = """
-problem = "q1.toml"
-[pursuer]
-x = 0.0
-y = 0.0
-heading_deg = 0.0
-[[vehicle]]
-x = 50.0
-y = 0.0
-heading_deg = 90.0
-problem = "q2.toml"
-[[vehicle]]
-x = -80.0
-y = 30.0
-heading_deg = 0.0
-[switching]
-p = 0.05
-[simulation]
-dt = 1.0
-runs = 10
-seed = 1
-"""
+#: The scenario with a second vehicle, and problems of their own: q1.toml shared, q2.toml the first's.
+FLEET = SCENARIO.replace('problem = "p.toml"', 'problem = "q1.toml"').replace(
+    "heading_deg = 90.0\n", 'heading_deg = 90.0\nproblem = "q2.toml"\n'
+    "[[vehicle]]\nx = -80.0\ny = 30.0\nheading_deg = 0.0\n")
 FLEET_BASE = tomllib.loads(FLEET)
-
-STUDY = """
-name = "fuzz"
-base = "s.toml"
-draws = 2
-runs = 20
-seed = 3
-[axes]
-p = [0.05, 0.2]
-"parameters.v_G" = [0.4, 0.5]
-[scenario]
-vehicles = 2
-r = { uniform = [205.0, 400.0] }
-bearing_deg = { uniform = [-180.0, 180.0] }
-heading_deg = { uniform = [-180.0, 180.0] }
-conditions = ["one_inside_rmax"]
-[[scenario.vehicle]]
-r = { uniform = [30.0, 204.0] }
-"""
+STUDY = TINY_STUDY.replace('base = "scenario.toml"', 'base = "s.toml"')
 STUDY_BASE = tomllib.loads(STUDY)
 
 

@@ -22,29 +22,9 @@ from occtoolbox.errors import ArgumentError, OutputExistsError
 from occtoolbox.intercept import study as study_module
 from occtoolbox.intercept.study import load_study, run_study
 
-from reference_problems import coarse_intercept_text
+from reference_problems import TINY_STUDY, coarse_intercept_text
 
-STUDY = """
-name = "tiny"
-base = "scenario.toml"
-draws = 3
-runs = 150
-seed = 11
-
-[axes]
-p = [0.05, 0.2]
-"parameters.v_G" = [0.4, 0.5]
-
-[scenario]
-vehicles = 3
-r = { uniform = [205.0, 400.0] }
-bearing_deg = { uniform = [-180.0, 180.0] }
-heading_deg = { uniform = [-180.0, 180.0] }
-conditions = ["one_inside_rmax", "first_outside_rmax"]
-
-[[scenario.vehicle]]
-r = { uniform = [30.0, 204.0] }
-"""
+STUDY = TINY_STUDY
 
 
 @pytest.fixture(scope="module")
