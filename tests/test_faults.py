@@ -106,7 +106,8 @@ def test_a_signal_mid_solve_exits_with_its_code_and_writes_nothing(tmp_path, sig
     env = {**os.environ, "OCCTOOLBOX_CACHE": str(tmp_path / "cache")}
     proc = subprocess.Popen([sys.executable, "-m", "occtoolbox", "solve",
                              str(path("multi_vehicle_intercept.toml")), "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            cwd=tmp_path)  # not the checkout, whose occtoolbox/ is not the install
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         time.sleep(0.1)
@@ -137,7 +138,8 @@ def test_two_processes_solving_into_one_cache_leave_one_valid_entry(tmp_path):
     problem_file.write_text(LINE_TOML.replace("n = 21", "n = 2001"))
     env = {**os.environ, "OCCTOOLBOX_CACHE": str(tmp_path / "cache")}
     procs = [subprocess.Popen([sys.executable, "-c", _SOLVE_INTO_CACHE, str(problem_file)],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                              cwd=tmp_path)
              for _ in range(2)]
     outs = [p.communicate(timeout=300) for p in procs]
     assert all(p.returncode == 0 for p in procs), [o[1][-500:] for o in outs]

@@ -92,7 +92,7 @@ def test_resume_after_kill_9_of_the_process_group(study_dir, reference):
     command = [sys.executable, "-m", "occtoolbox", "study", str(study_dir / "study.toml"),
                "--out", str(out), "--workers", "1", "--quiet"]
     proc = subprocess.Popen(command, start_new_session=True, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL)
+                            stderr=subprocess.DEVNULL, cwd=study_dir)  # not the checkout's occtoolbox/
     deadline = time.time() + 240
     cells = out / "cells"
     while time.time() < deadline and not (cells.is_dir() and list(cells.glob("cell-*.parquet"))):
