@@ -139,7 +139,21 @@ def available_memory() -> int:
         return 8 * 2**30
 
 
+def format_count(n: int) -> str:
+    """A count with thousands separators, or in scientific notation past 10^15 (a grid sized from
+    a step of 1e-300 has a thousand digits)."""
+    if n < 10**15:
+        return f"{n:,}"
+    return f"{float(n):.3g}" if n < 10**308 else "more than 1e308"
+
+
 def format_bytes(n: float) -> str:
+    try:
+        n = float(n)  # a size counted in Python ints can pass any float (a step of 1e-300)
+    except OverflowError:
+        n = math.inf
+    if not math.isfinite(n):
+        return "more than 1e308 B"
     for unit in ("B", "KB", "MB", "GB", "TB"):
         if abs(n) < 1024 or unit == "TB":
             return f"{n:.3g} {unit}" if unit != "B" else f"{int(n)} B"

@@ -12,7 +12,7 @@ from types import MappingProxyType
 import numpy as np
 
 from ._html import html_table
-from .checks import format_bytes, integer, real, require_memory
+from .checks import format_bytes, format_count, integer, real, require_memory
 from .dynamics import SDE, ControlSet
 from .errors import ArgumentError
 from .expressions import Expression
@@ -43,7 +43,7 @@ def check_resources(grid: Grid, n_controls: int) -> None:
     """Refuse, before any allocation, a problem whose solve would not fit in memory."""
     needed = solve_bytes(grid.size, grid.ndim, n_controls)
     require_memory(
-        f"a grid of {grid.size:,} states x {n_controls:,} controls "
+        f"a grid of {format_count(grid.size)} states x {n_controls:,} controls "
         f"(chain {format_bytes(grid.size * n_controls * (2 * grid.ndim + 2) * 8)})", needed,
         "use fewer grid points (n or a larger step) or fewer control values")
 

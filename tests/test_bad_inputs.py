@@ -834,3 +834,11 @@ def test_a_cache_that_cannot_be_written_costs_a_note_not_the_solve(tmp_path, mon
     err = capsys.readouterr().err
     assert not hit and controller.time_grid.max() > 0
     assert "could not cache" in err and os.strerror(code) in err and "OCCTOOLBOX_CACHE" in err
+
+
+def test_sizes_beyond_any_float_are_reported_not_overflowed(tmp_path, capsys):
+    """converge --coarsest 1e-300 sized a grid past the float range: the memory message raised
+    OverflowError (found by the slow fuzz suite); it is one line."""
+    err = one_line_error(capsys, ["converge", str(_brownian_file(tmp_path)), "--state", "x=1",
+                                  "--levels", "2", "--coarsest", "1e-300"])
+    assert "more than 1e308" in err and "--coarsest" in err
