@@ -839,6 +839,10 @@ def test_a_cache_that_cannot_be_written_costs_a_note_not_the_solve(tmp_path, mon
 def test_sizes_beyond_any_float_are_reported_not_overflowed(tmp_path, capsys):
     """converge --coarsest 1e-300 sized a grid past the float range: the memory message raised
     OverflowError (found by the slow fuzz suite); it is one line."""
+    from occtoolbox.checks import format_bytes, format_count
+
     err = one_line_error(capsys, ["converge", str(_brownian_file(tmp_path)), "--state", "x=1",
                                   "--levels", "2", "--coarsest", "1e-300"])
-    assert "more than 1e308" in err and "--coarsest" in err
+    assert "e+301 states" in err and "--coarsest" in err
+    assert format_count(10**400) == "more than 1e308" and format_count(12345) == "12,345"
+    assert format_bytes(10**400) == "more than 1e308 B" and format_bytes(2048) == "2 KB"
