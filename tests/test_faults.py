@@ -96,6 +96,13 @@ def test_a_full_disk_while_writing_a_study_cell_keeps_the_cells_before_it(tmp_pa
     assert [p.name for p in (tmp_path / "cells").iterdir()] == [done.name]
 
 
+def _default_sigint() -> None:
+    """A job started in the background by a shell ignores SIGINT, and so would the solve it starts
+    (Python keeps an inherited SIG_IGN); the default disposition survives exec, and Python then
+    turns SIGINT into KeyboardInterrupt as it does in a terminal."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 @pytest.mark.parametrize("signum, code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_mid_solve_exits_with_its_code_and_writes_nothing(tmp_path, signum, code):
     """The paper file's solve takes seconds; a signal during it ends the process with 128 + the
@@ -107,7 +114,8 @@ def test_a_signal_mid_solve_exits_with_its_code_and_writes_nothing(tmp_path, sig
     proc = subprocess.Popen([sys.executable, "-m", "occtoolbox", "solve",
                              str(path("multi_vehicle_intercept.toml")), "--out", str(out)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
-                            cwd=tmp_path)  # not the checkout, whose occtoolbox/ is not the install
+                            cwd=tmp_path,  # not the checkout, whose occtoolbox/ is not the install
+                            preexec_fn=_default_sigint)
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
         time.sleep(0.1)
