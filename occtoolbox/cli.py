@@ -79,7 +79,7 @@ def cmd_solve(args) -> int:
         f"HJB          {hjb.method}: {hjb.iterations} iterations, residual {hjb.residual:.3g}, "
         f"error bound {_number(hjb.error_bound)}, {hjb.seconds:.2f} s [{hjb.status}]",
         f"Kolmogorov   {bk.method}: {bk.iterations} iterations, residual {bk.residual:.3g}, "
-        f"{bk.seconds:.2f} s [{bk.status}]" if problem.target_mask.any() else
+        f"{bk.seconds:.2f} s [{bk.status}]" if problem.target is not None else
         f"Kolmogorov   {bk.message}",
         *([f"edges        {bk.info['edges']}"] if "edges" in bk.info else []),
         f"U_max        {summary['U_max']:.4g}",

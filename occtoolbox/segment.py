@@ -228,9 +228,8 @@ class SegmentController:
 
         U = self.time_grid
         bad = int(np.sum(~np.isfinite(U))), int(np.sum(U < 0))
-        if self.problem is not None and not self.problem.target_mask.any() and \
-                np.all(np.isposinf(U)):
-            bad = (0, 0)  # no target: U is infinite by definition (NO_TARGET_MESSAGE)
+        if infinite_u_allowed(self.problem, U):
+            bad = (0, 0)
         if any(bad):
             # an exported file travels without the solve's messages: it must not carry such a U
             raise ArgumentError(f"U is NaN or infinite at {bad[0]:,} states and negative at {bad[1]:,}: "
@@ -448,9 +447,8 @@ def _read_controller(cls, path: Path, problem: SegmentProblem | None) -> Segment
         if problem.hash != meta["problem_hash"]:
             raise _bad(path, "its embedded problem definition does not match the problem it was "
                        "solved for (the definition was edited)")
-    no_target = problem is not None and not problem.target_mask.any()
-    if not (np.all(np.isfinite(arrays["U"])) or (no_target and np.all(np.isposinf(arrays["U"])))):
-        raise _bad(path, "array U holds NaN or infinite values")  # inf only without a target
+    if not (np.all(np.isfinite(arrays["U"])) or infinite_u_allowed(problem, arrays["U"])):
+        raise _bad(path, "array U holds NaN or infinite values")
     return cls(grid, controls, arrays["V"], policy, arrays["U"], meta["problem_hash"],
                meta["description"], problem, meta["stages"], error)
 
@@ -548,7 +546,7 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
                                             progress=progress)
     chain = chain if chain is not None else build_chain(problem)
     hjb_result = hjb.solve(problem, chain, options=options)
-    if problem.target_mask.any():
+    if problem.target is not None:
         bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options)
     else:  # a discounted problem: U = inf solves the Kolmogorov equation with no target, exactly
         bk_result = SolveResult(bk.name, np.full(problem.grid.size, np.inf), hjb_result.policy, 0,
@@ -566,6 +564,12 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
 NO_TARGET_MESSAGE = ("no target: U is infinite everywhere (a discounted problem has V and a policy, "
                      "and no expected time to a target)")
 
+def infinite_u_allowed(problem, U) -> bool:
+    """Whether U may be +inf everywhere: only for a problem without a target (NO_TARGET_MESSAGE),
+    never as the sign of a solve that went wrong."""
+    return problem is not None and problem.target is None and bool(np.all(np.isposinf(U)))
+
+
 #: A controller is refused when fewer than this fraction of its free states can expect to avoid the
 #: avoid set (V below the penalty M).
 MIN_REACHING_FRACTION = 0.5
@@ -579,10 +583,9 @@ def unusable_reasons(controller: SegmentController, hjb: SolveResult, bk: SolveR
     """
     reasons = [f"the {stage} solve did not converge: {res.message}"
                for stage, res in (("HJB", hjb), ("Kolmogorov", bk)) if not res.success]
-    has_target = controller.problem is None or controller.problem.target_mask.any()
     for name, values in (("V", controller.value_grid), ("U", controller.time_grid)):
-        if name == "U" and not has_target:
-            continue  # U is infinite by definition (NO_TARGET_MESSAGE)
+        if name == "U" and infinite_u_allowed(controller.problem, values):
+            continue
         if not np.all(np.isfinite(values)):
             reasons.append(f"{name} is NaN or infinite at {int((~np.isfinite(values)).sum()):,} states")
     problem = controller.problem

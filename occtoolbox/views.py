@@ -203,7 +203,7 @@ def controller_figure(controller, what: str = "U", slices: Mapping[str, float] |
         finite = data[np.isfinite(data)]
         if finite.size == 0:
             no_target = what == "U" and controller.problem is not None and \
-                not controller.problem.target_mask.any()
+                controller.problem.target is None
             raise ArgumentError("the problem has no target, so U is infinite everywhere; plot V or "
                                 "the policy" if no_target else
                                 f"{what} is NaN or infinite everywhere on the slice {where}")
