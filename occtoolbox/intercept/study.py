@@ -21,6 +21,7 @@ import json
 import math
 import os
 import re
+import signal
 import tempfile
 import time
 from collections.abc import Mapping
@@ -363,7 +364,7 @@ def run_cell(spec: StudySpec, index: int, cell: Mapping, controller, threads: in
     fault = os.environ.get(FAULT_ONCE_ENV)
     if fault and not os.path.exists(fault):
         Path(fault).write_text(str(os.getpid()))
-        os._exit(137)  # a worker dying mid-task, as kill -9 would leave it
+        os.kill(os.getpid(), signal.SIGKILL)  # a worker dying mid-task, as kill -9 leaves it
     return _cell_rows(spec, index, cell, controller, threads, draws)
 
 
