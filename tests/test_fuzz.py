@@ -363,7 +363,6 @@ def _fuzz_files() -> dict:
 def option_property(argv):
     """The command line with generated options: exit 0 or 2, one line on stderr for 2, and never an
     exception. A study stops before its cluster would start; its checks are the driver's."""
-    import contextlib
     import io
 
     from occtoolbox import cli
@@ -377,8 +376,9 @@ def option_property(argv):
         if argv[0] == "converge" and "--state" not in argv:
             argv += ["--state", "x=1,th=0"]
         err = io.StringIO()
+        # in the temporary folder: an empty --out means the default folder, in the working one
         with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()), \
-                _no_cluster(study, cli):
+                contextlib.chdir(tmp), _no_cluster(study, cli):
             try:
                 code = cli.main(argv)
             except SystemExit as exit_:  # argparse refuses a value: usage and one error line
