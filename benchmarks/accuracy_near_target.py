@@ -26,9 +26,9 @@ import warnings
 import numpy as np
 
 import occtoolbox as occt
-from occtoolbox.closed_loop import closed_loop, sample_states
+from occtoolbox.definition.sets import cells_outside
 from occtoolbox.problems import path
-from occtoolbox.sets import cells_outside
+from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
 
 def main() -> None:
@@ -96,7 +96,7 @@ def main() -> None:
 
 def _problem(path_: str, accuracy: str | None):
     """The file's problem, or with ``accuracy``'s preset in place of its scheme and U keys."""
-    from occtoolbox.problem_file import _extended, problem_from_dict, read_toml
+    from occtoolbox.definition.problem_file import _extended, problem_from_dict, read_toml
 
     if accuracy is None:
         return occt.load_problem(path_)

@@ -30,7 +30,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from occtoolbox import SolveOptions, build_chain, get_solver, load_problem, problem_from_dict
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path as shipped
 from occtoolbox.solvers import kernels
 from occtoolbox.solvers.common import sweep_orders
@@ -164,7 +164,7 @@ def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
 
 def deterministic_problem(n_r: int, step: float, scheme: str = "upwind"):
     """The paper segment with a stationary vehicle (v_G = 0, sigma = 0): its minimum time T* is a
-    Dubins shortest path, which OMPL computes exactly (occtoolbox.validation). ``scheme`` is the
+    Dubins shortest path, which OMPL computes exactly (occtoolbox.verification.validation). ``scheme`` is the
     chain: the paper's upwind one, or the semi-Lagrangian one of the accurate file."""
     data = paper_data(n_r, step, "multi_vehicle_intercept.toml" if scheme == "upwind" else
                       "multi_vehicle_intercept_accurate.toml")
@@ -174,7 +174,7 @@ def deterministic_problem(n_r: int, step: float, scheme: str = "upwind"):
 
 def _reference_times(problem, count: int) -> tuple[list, np.ndarray]:
     """Seeded random starts whose OMPL shortest path stays clear of the avoid set, and their T*."""
-    from occtoolbox.validation import dubins_intercept_states, ompl_intercept_time
+    from occtoolbox.verification.validation import dubins_intercept_states, ompl_intercept_time
 
     target = [(lo, hi) for _, lo, hi in problem.target.bounds]
     v_a, u_max = float(problem.sde.params["v_A"]), float(problem.controls.upper[0])

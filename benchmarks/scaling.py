@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
 from occtoolbox import SolveOptions, build_chain, get_solver, problem_from_dict
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path as shipped
 
 from _machine import machine, peak_rss_mb

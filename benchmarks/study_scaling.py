@@ -17,9 +17,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from occtoolbox.cache import cached_controller
 from occtoolbox.intercept.study import cell_problem, load_study, run_cell, run_study
 from occtoolbox.problems import path as shipped
+from occtoolbox.solving.cache import cached_controller
 
 from _machine import machine, peak_rss_mb
 

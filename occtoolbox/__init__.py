@@ -6,11 +6,13 @@ many such controllers with the Markov-inequality rule of Theorem 1.
 """
 
 from ._version import __version__
-from .bounds import conservative_switch_bound, switch_bound
-from .chain import MarkovChain, build_chain
-from .closed_loop import closed_loop, closed_loop_paths
-from .convergence import grid_convergence
-from .dynamics import SDE, ControlSet
+from .chains.chain import MarkovChain, build_chain
+from .definition.dynamics import SDE, ControlSet
+from .definition.grid import Axis, Grid
+from .definition.problem import Costs, SegmentProblem, SolverSettings
+from .definition.problem_file import load_problem, problem_from_dict
+from .definition.scheme import Scheme
+from .definition.sets import Box, HalfSpace
 from .errors import (
     AccuracyWarning,
     ArgumentError,
@@ -28,12 +30,9 @@ from .errors import (
     SolverNotFoundError,
     UnusableResultError,
 )
-from .grid import Axis, Grid
 from .intercept import Pose, Scenario, SimulationOptions, check_fleet, load_fleet, load_scenario, simulate
-from .options import MinTimeOptions, SolveOptions
-from .problem import Costs, SegmentProblem, SolverSettings
-from .problem_file import load_problem, problem_from_dict
-from .registry import (
+from .solving.options import MinTimeOptions, SolveOptions
+from .solving.registry import (
     HJBSolver,
     MinTimeSolver,
     PolicySolver,
@@ -42,11 +41,12 @@ from .registry import (
     get_solver,
     register,
 )
-from .result import SolveResult
-from .scheme import Scheme
-from .segment import SegmentController, solve_segment
-from .sets import Box, HalfSpace
-from .supervisor import SwitchingSupervisor
+from .solving.result import SolveResult
+from .solving.segment import SegmentController, solve_segment
+from .supervision.bounds import conservative_switch_bound, switch_bound
+from .supervision.supervisor import SwitchingSupervisor
+from .verification.closed_loop import closed_loop, closed_loop_paths
+from .verification.convergence import grid_convergence
 
 __all__ = [
     "SDE",

@@ -20,9 +20,9 @@ import warnings
 from dataclasses import replace
 from pathlib import Path
 
-from ._io import check_output_file, dumps
 from ._version import __version__
-from .checks import MAX_SEED
+from .core._io import check_output_file, dumps
+from .core.checks import MAX_SEED
 from .errors import ArgumentError, ConvergenceWarning, OcctError, UnusableResultError
 
 
@@ -34,9 +34,9 @@ def _emit(args, payload: dict, text: str) -> None:
 
 # --------------------------------------------------------------------------- solve
 def cmd_solve(args) -> int:
-    from .chain import build_chain
-    from .problem_file import load_problem
-    from .segment import solve_segment, unusable_reasons
+    from .chains.chain import build_chain
+    from .definition.problem_file import load_problem
+    from .solving.segment import solve_segment, unusable_reasons
 
     started = time.perf_counter()
     problem = load_problem(args.problem)
@@ -111,7 +111,7 @@ def _number(x) -> str:
 def cmd_query(args) -> int:
     import numpy as np
 
-    from .segment import SegmentController
+    from .solving.segment import SegmentController
 
     controller = SegmentController.load(args.file)
     x = controller.parse_state(args.state)
@@ -176,9 +176,9 @@ def cmd_reproduce(args) -> int:
 
 # --------------------------------------------------------------------------- mintime
 def cmd_mintime(args) -> int:
-    from .options import MinTimeOptions
-    from .problem_file import load_problem
-    from .registry import get_solver
+    from .definition.problem_file import load_problem
+    from .solving.options import MinTimeOptions
+    from .solving.registry import get_solver
 
     problem = load_problem(args.problem)
     if args.plot:
@@ -198,7 +198,7 @@ def cmd_mintime(args) -> int:
             point.update({name: float(v) for name, v in zip(problem.controls.names, u, strict=True)})
             trajectory.append(point)
         if args.plot:
-            from .plotting import mintime_plot
+            from .plots.trajectories import mintime_plot
 
             mintime_plot(problem, result, args.plot)
     info = result.info
@@ -222,7 +222,7 @@ def cmd_mintime(args) -> int:
 
 # --------------------------------------------------------------------------- validate
 def cmd_validate(args) -> int:
-    from . import validation
+    from .verification import validation
 
     if args.plot:
         check_output_file(args.plot, args.force, example="plot.png")
@@ -244,8 +244,8 @@ DEFAULT_CHECK_RUNS = 4000
 def cmd_check(args) -> int:
     import numpy as np
 
-    from .closed_loop import closed_loop, plot, sample_states
-    from .segment import SegmentController
+    from .solving.segment import SegmentController
+    from .verification.closed_loop import closed_loop, plot, sample_states
 
     if args.plot:
         check_output_file(args.plot, args.force, example="plot.png")
@@ -296,9 +296,9 @@ def _slice(text: str) -> tuple[str, str]:
 def cmd_plot(args) -> int:
     import numpy as np
 
-    from ._io import save_figure
-    from .segment import SegmentController
-    from .views import slice_data
+    from .core._io import save_figure
+    from .plots.slices import slice_data
+    from .solving.segment import SegmentController
 
     check_output_file(args.out, args.force, example="plot.png")  # before any work
     controller = SegmentController.load(args.controller)
@@ -308,7 +308,7 @@ def cmd_plot(args) -> int:
     data, _, at, _ = slice_data(controller, args.what, slices, args.control)
     paths = None
     if args.paths:
-        from .closed_loop import closed_loop_paths
+        from .verification.closed_loop import closed_loop_paths
 
         if controller.problem is None:
             raise OcctError(f"{args.controller} carries no problem definition, so its paths cannot "
@@ -334,8 +334,8 @@ def cmd_plot(args) -> int:
 def cmd_converge(args) -> int:
     import numpy as np
 
-    from .convergence import grid_convergence, plot
-    from .problem_file import load_problem
+    from .definition.problem_file import load_problem
+    from .verification.convergence import grid_convergence, plot
 
     if args.plot:
         check_output_file(args.plot, args.force, example="plot.png")
@@ -470,8 +470,8 @@ def cmd_study(args) -> int:
 
 # --------------------------------------------------------------------------- export
 def cmd_export(args) -> int:
-    from .export import export_controller
-    from .segment import SegmentController
+    from .export.formats import export_controller
+    from .solving.segment import SegmentController
 
     controller = SegmentController.load(args.controller)
     written = export_controller(controller, args.out, args.format, overwrite=args.force,

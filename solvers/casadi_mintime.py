@@ -34,12 +34,12 @@ from dataclasses import replace
 
 import numpy as np
 
-from occtoolbox.checks import finite_points
+from occtoolbox.core.checks import finite_points
+from occtoolbox.definition.sets import Box, HalfSpace, union_contains
 from occtoolbox.errors import ArgumentError, DimensionError
-from occtoolbox.options import MinTimeOptions
-from occtoolbox.registry import MinTimeSolver, register
-from occtoolbox.result import CONVERGED, FAILED, UNCERTAIN, SolveResult
-from occtoolbox.sets import Box, HalfSpace, union_contains
+from occtoolbox.solving.options import MinTimeOptions
+from occtoolbox.solving.registry import MinTimeSolver, register
+from occtoolbox.solving.result import CONVERGED, FAILED, UNCERTAIN, SolveResult
 
 SUCCESS = ("Solve_Succeeded", "Solved_To_Acceptable_Level")
 TWO_PI = 2.0 * math.pi
@@ -135,10 +135,10 @@ def coarse_deterministic(problem, states: int):
     multigrid solvers coarsen well. An axis keeps a step no wider than the target's extent along it
     (so the target holds grid nodes). Returns ``None`` if the coarse target holds no grid state.
     """
-    from occtoolbox.dynamics import SDE
-    from occtoolbox.expressions import parse
-    from occtoolbox.grid import Grid
-    from occtoolbox.scheme import Scheme
+    from occtoolbox.definition.dynamics import SDE
+    from occtoolbox.definition.expressions import parse
+    from occtoolbox.definition.grid import Grid
+    from occtoolbox.definition.scheme import Scheme
 
     grid = problem.grid
     widths = {name: hi - lo for name, lo, hi in problem.target.bounds}
@@ -182,8 +182,8 @@ def rollout_policy(problem, states: int):
 
     Cached per (problem, states). Returns ``(None, note)`` when no such policy can be built.
     """
-    from occtoolbox.options import SolveOptions
-    from occtoolbox.registry import get_solver
+    from occtoolbox.solving.options import SolveOptions
+    from occtoolbox.solving.registry import get_solver
 
     key = (problem.hash, states)
     if key in _ROLLOUTS:

@@ -9,10 +9,10 @@ import math
 
 import numpy as np
 
-from occtoolbox.chain import TARGET, MarkovChain, build_chain
+from occtoolbox.chains.chain import TARGET, MarkovChain, build_chain
 from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning, warn_caller
-from occtoolbox.options import SolveOptions
-from occtoolbox.result import CONVERGED, SolveResult
+from occtoolbox.solving.options import SolveOptions
+from occtoolbox.solving.result import CONVERGED, SolveResult
 
 from . import kernels
 

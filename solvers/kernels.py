@@ -1,5 +1,5 @@
 """Numba kernels shared by the MCA solvers. They read the chain arrays of
-:class:`occtoolbox.chain.MarkovChain` directly; no Python loop over states runs outside them.
+:class:`occtoolbox.chains.chain.MarkovChain` directly; no Python loop over states runs outside them.
 
 Kernels are grouped so that a faster implementation (parallel, float32, GPU) can replace one
 without touching the solvers that call it.
@@ -95,7 +95,7 @@ def bellman_residual(V, prob, nbr, dt, cost_dt, beta, free, policy_out, rate_out
 @njit(cache=True, parallel=True, nogil=True)
 def policy_system(policy, prob, nbr, dt, cost_dt, beta, free, boundary, weights, diag, rhs):
     """Scaled linear system of a fixed policy, ``diag*x - sum(weights*x[nbr_pi]) = rhs`` on free
-    states, where ``nbr_pi`` is :meth:`occtoolbox.chain.MarkovChain.policy_neighbours`.
+    states, where ``nbr_pi`` is :meth:`occtoolbox.chains.chain.MarkovChain.policy_neighbours`.
 
     Rows are divided by the holding time, so the residual is in cost per unit time: the generator
     form ``(beta - L) x = c``. Couplings to fixed (non-free) states move to ``rhs``; non-free rows are

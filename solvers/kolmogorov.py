@@ -15,15 +15,15 @@ from dataclasses import replace
 
 import numpy as np
 
-from occtoolbox.chain import TARGET, policy_chain
-from occtoolbox.edges import derive_margins
+from occtoolbox.chains.chain import TARGET, policy_chain
+from occtoolbox.chains.edges import derive_margins
+from occtoolbox.core.progress import Progress
+from occtoolbox.definition.expressions import Expression
+from occtoolbox.definition.problem import AUTO_MARGIN
+from occtoolbox.definition.sets import Box, cells_outside
 from occtoolbox.errors import AccuracyWarning, ArgumentError, warn_caller
-from occtoolbox.expressions import Expression
-from occtoolbox.options import SolveOptions
-from occtoolbox.problem import AUTO_MARGIN
-from occtoolbox.progress import Progress
-from occtoolbox.registry import PolicySolver, register
-from occtoolbox.sets import Box, cells_outside
+from occtoolbox.solving.options import SolveOptions
+from occtoolbox.solving.registry import PolicySolver, register
 
 from .common import chain_for, finish
 from .linear import PolicySystem, hierarchy_for
@@ -68,7 +68,7 @@ def _evaluation(problem, policy, name: str) -> tuple:
     """The grid U is computed on, and what was found about its edges (for ``info``).
 
     That is the problem's grid, extended by the margins set by hand (``settings.bk_margin``), or
-    by those derived from the policy where it is ``"auto"`` (:func:`occtoolbox.edges.derive_margins`).
+    by those derived from the policy where it is ``"auto"`` (:func:`occtoolbox.chains.edges.derive_margins`).
     """
     margins = problem.settings.bk_margin
     info: dict = {}
@@ -216,7 +216,7 @@ class RichardsonKolmogorov(PolicySolver):
 
     With ``settings.bk_margin`` both grids are extended beyond the named edges, as
     :class:`Kolmogorov` does. The refined grid holds one control per state
-    (:func:`occtoolbox.chain.policy_chain`), so it costs about ``2^ndim / K`` times the problem's
+    (:func:`occtoolbox.chains.chain.policy_chain`), so it costs about ``2^ndim / K`` times the problem's
     chain. ``info`` reports the largest relative correction ``max |U_{h/2} - U_h| / max U``, an
     estimate of the error of ``U_h`` itself, and ``info["error_estimate"]``, the a posteriori
     estimate of the error of U per state, ``max(|U_{h/2} - U_h|, |U - U_{h/2}|)`` (the controller

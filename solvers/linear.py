@@ -30,9 +30,9 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
-from occtoolbox.chain import MarkovChain
-from occtoolbox.progress import NO_PROGRESS, Progress
-from occtoolbox.threads import adaptive_threads
+from occtoolbox.chains.chain import MarkovChain
+from occtoolbox.core.progress import NO_PROGRESS, Progress
+from occtoolbox.core.threads import adaptive_threads
 
 from . import kernels
 
@@ -372,7 +372,7 @@ class PolicySystem:
               progress: Progress = NO_PROGRESS, restart: int = 30) -> tuple[np.ndarray, LinearSolveInfo]:
         """Solve to ``max |residual| <= tol`` (cost per unit time). Returns the solution with the fixed
         values put back, and the solve info. Before each restart cycle the thread count follows the
-        free cores (:mod:`occtoolbox.threads`)."""
+        free cores (:mod:`occtoolbox.core.threads`)."""
         with adaptive_threads() as adapt_threads:
             return self._solve(x0, tol, maxiter, progress, restart, adapt_threads)
 

@@ -12,10 +12,10 @@ import time
 import numpy as np
 import scipy.sparse as sp
 
-from occtoolbox._io import stdout_to_stderr
+from occtoolbox.core._io import stdout_to_stderr
 from occtoolbox.errors import ArgumentError
-from occtoolbox.options import SolveOptions
-from occtoolbox.registry import HJBSolver, register
+from occtoolbox.solving.options import SolveOptions
+from occtoolbox.solving.registry import HJBSolver, register
 
 from .common import chain_for, error_bound, finish, greedy_residual
 

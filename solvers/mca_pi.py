@@ -7,13 +7,13 @@ from dataclasses import replace
 
 import numpy as np
 
-from occtoolbox.chain import build_chain
+from occtoolbox.chains.chain import build_chain
+from occtoolbox.core.progress import NO_PROGRESS, Progress
+from occtoolbox.core.threads import adaptive_threads
+from occtoolbox.definition.grid import Axis, Grid
 from occtoolbox.errors import DynamicsError
-from occtoolbox.grid import Axis, Grid
-from occtoolbox.options import SolveOptions
-from occtoolbox.progress import NO_PROGRESS, Progress
-from occtoolbox.registry import HJBSolver, register
-from occtoolbox.threads import adaptive_threads
+from occtoolbox.solving.options import SolveOptions
+from occtoolbox.solving.registry import HJBSolver, register
 
 from . import kernels
 from .common import chain_for, error_bound, finish, greedy_residual, initial_value, sweep_orders

@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 
-from occtoolbox.options import SolveOptions
-from occtoolbox.progress import Progress
-from occtoolbox.registry import HJBSolver, register
-from occtoolbox.threads import adaptive_threads
+from occtoolbox.core.progress import Progress
+from occtoolbox.core.threads import adaptive_threads
+from occtoolbox.solving.options import SolveOptions
+from occtoolbox.solving.registry import HJBSolver, register
 
 from . import kernels
 from .common import chain_for, error_bound, finish, greedy_residual, initial_value, sweep_orders

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, SegmentProblem
-from occtoolbox.scheme import Scheme
+from occtoolbox.definition.scheme import Scheme
 
 
 @dataclass(frozen=True)
@@ -159,7 +159,7 @@ def coarse_intercept(n_r: int, name: str, step: float = 15, **parameters) -> Seg
     the target widened to two angle steps so that it still holds grid points. Keyword arguments
     replace entries of ``[parameters]`` (``v_G``, ``sigma``, ...)."""
     from occtoolbox import problem_from_dict
-    from occtoolbox.problem_file import read_toml
+    from occtoolbox.definition.problem_file import read_toml
     from occtoolbox.problems import path
 
     data = read_toml(path("multi_vehicle_intercept.toml"))
@@ -178,7 +178,7 @@ def coarse_speed_intercept(n_r: int = 12, step: float = 30, n_v: int = 3,
     ranges, ``step`` degrees in both angles, ``n_v`` speeds in [0.6, 1.4], target widened to keep
     grid points as in :func:`coarse_intercept`; ``precision`` replaces the file's."""
     from occtoolbox import problem_from_dict
-    from occtoolbox.problem_file import read_toml
+    from occtoolbox.definition.problem_file import read_toml
     from occtoolbox.problems import path
 
     data = read_toml(path("intercept_speed_4d.toml"))

@@ -1,5 +1,6 @@
-"""Dependencies point one way (issue 12): problem file -> problem -> chain -> solvers -> controller ->
-supervisor and simulator -> CLI.
+"""Dependencies point one way (issue 12), and the package's folders are its layers (issue 24), lowest
+first: core -> definition -> chains -> plots, supervision -> solving -> solvers (the backends) ->
+export -> verification -> intercept (the paper's application) -> CLI.
 
 Every import in the package, lazy ones inside functions included, is read from the source and must
 go to a module of the same or a lower layer, with no cycle inside a layer. The one exception is the
@@ -17,22 +18,25 @@ import occtoolbox
 import occtoolbox.problems
 import occtoolbox.solvers
 
-#: Lowest first. A module may import its own layer or lower ones only.
+#: Lowest first: each folder of the package is one layer, and a module may import its own layer or
+#: lower ones only. The few modules left at the top are the errors and version every layer uses,
+#: and the interface.
 LAYERS = [
-    ("foundation", {"errors", "_version", "checks", "_io", "_html", "progress", "threads", "result",
-                    "expressions", "options", "bounds", "registry", "table_kernels",
-                    "chain_kernels"}),
-    ("model", {"grid", "sets", "dynamics", "scheme"}),
-    ("problem", {"problem", "problem_file", "schema", "problems"}),
-    ("chain", {"chain", "semi_lagrangian", "edges"}),
+    ("core", {"errors", "_version", "core"}),
+    ("definition", {"definition", "problems"}),
+    ("chains", {"chains"}),
+    # pictures and Theorem 1's switching read arrays only: nothing of the solving layer
+    ("plots", {"plots"}),
+    ("supervision", {"supervision"}),
+    ("solving", {"solving"}),
     ("solvers", {"solvers"}),
-    ("controller", {"segment", "cache", "export", "export_c", "views"}),
-    ("analysis", {"closed_loop", "convergence", "validation", "plotting", "supervisor"}),
+    ("export", {"export"}),
+    ("verification", {"verification"}),
     ("application", {"intercept"}),
     ("interface", {"cli", "__main__"}),
 ]
 LAYER_OF = {name: i for i, (_, names) in enumerate(LAYERS) for name in names}
-ALLOWED_DYNAMIC = {("registry", "occtoolbox.solvers")}
+ALLOWED_DYNAMIC = {("solving.registry", "occtoolbox.solvers")}
 
 
 def _sources() -> dict[str, Path]:
@@ -55,8 +59,8 @@ def _sources() -> dict[str, Path]:
 
 
 def _top(name: str) -> str:
-    """The layer key of a module name: 'solvers.mca_pi' -> 'solvers', 'intercept.scenario' ->
-    'intercept'."""
+    """The layer key of a module name, its folder: 'solvers.mca_pi' -> 'solvers',
+    'solving.segment' -> 'solving'; a module at the top is its own key ('errors', 'cli')."""
     return name.split(".")[0]
 
 
@@ -143,9 +147,9 @@ def test_no_cycles():
 def test_the_checker_sees_a_backward_import(tmp_path):
     """The walk above is not vacuous: a core module importing the CLI is caught."""
     bad = tmp_path / "problem.py"
-    bad.write_text("def f():\n    from .cli import main\n")
-    targets = [t for t, _ in _imports("problem", bad)]
-    assert targets == ["cli"] and LAYER_OF[_top(targets[0])] > LAYER_OF["problem"]
+    bad.write_text("def f():\n    from ..cli import main\n")
+    targets = [t for t, _ in _imports("definition.problem", bad)]
+    assert targets == ["cli"] and LAYER_OF[_top(targets[0])] > LAYER_OF["definition"]
 
 
 @pytest.mark.parametrize("name", sorted(n for n in SOURCES if _top(n) != "solvers"))

@@ -34,7 +34,7 @@ from occtoolbox import (
     switch_bound,
 )
 from occtoolbox.cli import main
-from occtoolbox.segment import _digest
+from occtoolbox.solving.segment import _digest
 
 BROWNIAN = """
 name = "b"
@@ -139,7 +139,7 @@ def test_wrong_state_shape_is_a_dimension_error(brownian):
 @pytest.mark.parametrize("name", ["../../../../somewhere/else/evil", "/tmp/absolute/evil", "..", "",
                                   "a/../../b", "ünïcødé name", "x" * 500])
 def test_cache_names_stay_inside_the_cache(tmp_path, monkeypatch, name):
-    from occtoolbox.cache import cache_dir, cache_path
+    from occtoolbox.solving.cache import cache_dir, cache_path
 
     monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
     problem = load_problem(_brownian_file(tmp_path))
@@ -276,7 +276,7 @@ def test_extra_member_and_pickled_array_are_refused(tmp_path, brownian):
 
 
 def test_a_bad_cache_entry_is_solved_again(tmp_path, monkeypatch, capsys):
-    from occtoolbox.cache import cache_path, cached_controller
+    from occtoolbox.solving.cache import cache_path, cached_controller
 
     monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
     problem = load_problem(_brownian_file(tmp_path))
@@ -425,11 +425,11 @@ def test_bad_arguments(small_files, capsys, problems_dir, argv, fragment):
 
 
 def test_output_paths_are_checked_before_the_solve(tmp_path, capsys, monkeypatch):
-    import occtoolbox.segment
+    import occtoolbox.solving.segment
 
     def no_solve(*args, **kwargs):
         raise AssertionError("the solve ran before the output path was checked")
-    monkeypatch.setattr(occtoolbox.segment, "solve_segment", no_solve)
+    monkeypatch.setattr(occtoolbox.solving.segment, "solve_segment", no_solve)
     f = _brownian_file(tmp_path)
     err = one_line_error(capsys, ["solve", str(f), "--out", str(tmp_path / "nodir" / "x.npz")])
     assert "does not exist" in err
@@ -464,11 +464,11 @@ def test_reproduce_with_no_captured_run_writes_every_output(small_files, tmp_pat
 
 
 def test_ctrl_c_exits_130_with_one_line(tmp_path, monkeypatch, capsys):
-    import occtoolbox.segment
+    import occtoolbox.solving.segment
 
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
-    monkeypatch.setattr(occtoolbox.segment, "solve_segment", interrupted)
+    monkeypatch.setattr(occtoolbox.solving.segment, "solve_segment", interrupted)
     f = _brownian_file(tmp_path)
     assert main(["solve", str(f), "--out", str(tmp_path / "x.npz")]) == 130
     err = capsys.readouterr().err.strip()
@@ -551,7 +551,7 @@ def test_json_has_no_nan_or_infinity(small_files, capsys, tmp_path, monkeypatch)
 
 
 def test_strict_json_helper():
-    from occtoolbox._io import dumps
+    from occtoolbox.core._io import dumps
 
     text = dumps({"a": math.nan, "b": [math.inf, -math.inf, 1.5], "c": np.float64("nan"),
                   "d": np.array([1.0, np.nan]), "e": np.int64(3)})
@@ -654,8 +654,8 @@ def test_output_errors_are_typed(tmp_path, brownian):
 
 # ---------------------------------------------------------------- 11. library types
 def _line_controller():
-    from occtoolbox.problem_file import problem_from_dict
-    from occtoolbox.segment import solve_segment
+    from occtoolbox.definition.problem_file import problem_from_dict
+    from occtoolbox.solving.segment import solve_segment
 
     data = {"axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 11}],
             "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}],
@@ -667,10 +667,10 @@ def _line_controller():
 def test_library_entry_points_refuse_the_wrong_types_with_occtoolbox_errors(tmp_path, problems_dir):
     import dataclasses
 
-    from occtoolbox.closed_loop import closed_loop
     from occtoolbox.errors import ArgumentError
-    from occtoolbox.export import export_controller
+    from occtoolbox.export.formats import export_controller
     from occtoolbox.intercept.study import load_study, run_study
+    from occtoolbox.verification.closed_loop import closed_loop
 
     spec = load_study(problems_dir / "studies" / "p_sweep.toml")
     controller = _line_controller()
@@ -712,8 +712,8 @@ def test_a_leftover_solvers_folder_is_named_not_reported_as_no_solvers(monkeypat
     empty namespace package and shadows an editable install; the registry says so."""
     import types
 
-    from occtoolbox import registry
     from occtoolbox.errors import SolverNotFoundError
+    from occtoolbox.solving import registry
 
     ghost = types.ModuleType("occtoolbox.solvers")
     ghost.__path__ = [str(tmp_path / "occtoolbox" / "solvers")]
@@ -730,8 +730,8 @@ def test_a_leftover_solvers_folder_is_named_not_reported_as_no_solvers(monkeypat
     (["check", "{npz}", "--sample", "2", "--plot", "{dir}"], "such as {dir}/plot.png"),
 ])
 def test_a_folder_where_a_file_belongs_is_called_a_folder(tmp_path, capsys, argv, says):
-    from occtoolbox.problem_file import problem_from_dict
-    from occtoolbox.segment import solve_segment
+    from occtoolbox.definition.problem_file import problem_from_dict
+    from occtoolbox.solving.segment import solve_segment
 
     folder = tmp_path / "results"
     folder.mkdir()
@@ -807,7 +807,7 @@ def test_force_never_replaces_a_file_occtoolbox_did_not_write(brownian, tmp_path
 
 
 def test_force_does_replace_the_toolboxs_own_files(brownian, tmp_path, capsys):
-    from occtoolbox._io import is_own_file
+    from occtoolbox.core._io import is_own_file
 
     problem = brownian[0]
     out, picture = tmp_path / "c.npz", tmp_path / "v.png"
@@ -821,7 +821,7 @@ def test_force_does_replace_the_toolboxs_own_files(brownian, tmp_path, capsys):
 @pytest.mark.parametrize("code", [errno.EROFS, errno.ENOSPC, errno.EACCES])
 def test_a_cache_that_cannot_be_written_costs_a_note_not_the_solve(tmp_path, monkeypatch, capsys,
                                                                    code):
-    from occtoolbox.cache import cached_controller
+    from occtoolbox.solving.cache import cached_controller
 
     monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
 
@@ -839,7 +839,7 @@ def test_a_cache_that_cannot_be_written_costs_a_note_not_the_solve(tmp_path, mon
 def test_sizes_beyond_any_float_are_reported_not_overflowed(tmp_path, capsys):
     """converge --coarsest 1e-300 sized a grid past the float range: the memory message raised
     OverflowError (found by the slow fuzz suite); it is one line."""
-    from occtoolbox.checks import format_bytes, format_count
+    from occtoolbox.core.checks import format_bytes, format_count
 
     err = one_line_error(capsys, ["converge", str(_brownian_file(tmp_path)), "--state", "x=1",
                                   "--levels", "2", "--coarsest", "1e-300"])

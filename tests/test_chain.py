@@ -74,8 +74,8 @@ def test_bad_grid_arguments():
                                   "double_integrator_2d.toml", "dubins_point.toml", "lqr_2d.toml"])
 def test_numba_build_is_identical_to_numpy(name):
     """Bit for bit: the kernels do the numpy build's arithmetic in its order."""
-    from occtoolbox.chain import evaluate_fields, upwind_transitions
-    from occtoolbox.problem_file import load_problem
+    from occtoolbox.chains.chain import evaluate_fields, upwind_transitions
+    from occtoolbox.definition.problem_file import load_problem
     from occtoolbox.problems import path
 
     problem = load_problem(path(name))
@@ -87,7 +87,7 @@ def test_numba_build_is_identical_to_numpy(name):
 
 def test_numba_build_handles_two_point_periodic_axes_and_still_states():
     """Periodic axes of 2 points (+h and -h are the same neighbour) and states that cannot move."""
-    from occtoolbox.chain import evaluate_fields, upwind_transitions
+    from occtoolbox.chains.chain import evaluate_fields, upwind_transitions
 
     grid = Grid((Axis("x", 0.0, 1.0, 5), Axis("t", 0.0, 2.0, 2, periodic=True)))
     problem = SegmentProblem(
@@ -107,8 +107,8 @@ def test_consistency_check_catches_bad_probabilities(threshold, monkeypatch):
     row that does not sum to 1 (only on moving rows)."""
     from dataclasses import replace
 
-    from occtoolbox import chain as chain_module
-    from occtoolbox.chain import check_consistency
+    from occtoolbox.chains import chain as chain_module
+    from occtoolbox.chains.chain import check_consistency
 
     monkeypatch.setattr(chain_module, "KERNEL_BUILD_MIN", threshold)
     problem = make(lambda x, u, q: np.full_like(x, 0.3), lambda x, u, q: np.full_like(x, 0.2),

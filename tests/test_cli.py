@@ -9,7 +9,7 @@ import sys
 import pytest
 
 from occtoolbox.cli import main
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.problem_file import read_toml
 
 
 def run_json(capsys, argv):

@@ -11,8 +11,8 @@ import pytest
 
 from occtoolbox import ArgumentError, load_problem, solve_segment
 from occtoolbox.cli import main
-from occtoolbox.closed_loop import BGK, closed_loop, sample_states
 from occtoolbox.problems import path as shipped
+from occtoolbox.verification.closed_loop import BGK, closed_loop, sample_states
 
 STATES = np.array([[0.0, 0.5, 1.0, 1.5]])
 
@@ -79,7 +79,7 @@ def test_results_depend_on_the_seed_only(brownian):
 @pytest.mark.filterwarnings("ignore::occtoolbox.errors.AccuracyWarning")
 def test_every_shipped_problem_can_be_checked(name, states, sizes, lookup):
     from occtoolbox import problem_from_dict
-    from occtoolbox.problem_file import read_toml
+    from occtoolbox.definition.problem_file import read_toml
 
     data = read_toml(shipped(name))
     for key, value in (sizes or {}).items():

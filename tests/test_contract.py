@@ -1,4 +1,4 @@
-"""The backend contract (occtoolbox/registry.py): one ``solve`` signature per kind, capability checks
+"""The backend contract (occtoolbox/solving/registry.py): one ``solve`` signature per kind, capability checks
 in ``get_solver``, and every registered backend run through that signature on the shared reference
 problems, with the chain built once and handed over."""
 
@@ -19,8 +19,8 @@ from occtoolbox import (
     get_solver,
     problem_from_dict,
 )
-from occtoolbox.registry import _REGISTRY, CONTRACTS, KINDS
-from occtoolbox.result import SolveResult
+from occtoolbox.solving.registry import _REGISTRY, CONTRACTS, KINDS
+from occtoolbox.solving.result import SolveResult
 
 from reference_problems import REFERENCES, brownian_exit
 
@@ -43,7 +43,7 @@ def test_each_backend_has_its_kinds_signature(name):
 
 
 def test_registering_a_backend_of_the_wrong_base_is_refused():
-    from occtoolbox.registry import PolicySolver, Solver, register
+    from occtoolbox.solving.registry import PolicySolver, Solver, register
 
     class Loose(Solver):
         name, kind = "loose", "hjb"

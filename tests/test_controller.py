@@ -15,7 +15,7 @@ from occtoolbox import (
     OutputExistsError,
     SegmentController,
 )
-from occtoolbox.segment import _digest
+from occtoolbox.solving.segment import _digest
 
 
 def test_nearest_and_linear_lookups(small_intercept_controller):
@@ -148,7 +148,7 @@ def test_embedded_definition_reloads_whatever_the_key_order(tmp_path, problems_d
     f.write_text(shuffled)
     a, b = load_problem(problems_dir / "multi_vehicle_intercept.toml"), load_problem(f)
     assert a.hash == b.hash
-    from occtoolbox.segment import _jsonable
+    from occtoolbox.solving.segment import _jsonable
 
     canonical = json.loads(json.dumps(_jsonable(b.definition), sort_keys=True))
     assert problem_from_dict(canonical).hash == a.hash

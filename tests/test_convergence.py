@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from occtoolbox.cli import main
-from occtoolbox.convergence import extrapolate, grid_convergence, observed_order, scaled_problem
+from occtoolbox.definition.problem import SolverSettings
+from occtoolbox.definition.scheme import Scheme
 from occtoolbox.errors import ArgumentError, ResourceError
-from occtoolbox.problem import SolverSettings
-from occtoolbox.scheme import Scheme
+from occtoolbox.verification.convergence import extrapolate, grid_convergence, observed_order, scaled_problem
 
 from reference_problems import brownian_exact, brownian_exit
 

@@ -1,4 +1,4 @@
-"""Open edges and their derived margins (occtoolbox.edges), and the accuracy presets of a problem file.
+"""Open edges and their derived margins (occtoolbox.chains.edges), and the accuracy presets of a problem file.
 
 The excursion of a Dubins car that leaves a bounded edge turning at a fixed rate has a closed form;
 the margins derived from it must make U agree with the closed loop as flown beyond the edge, where
@@ -13,12 +13,12 @@ import warnings
 import numpy as np
 import pytest
 
-from occtoolbox.closed_loop import closed_loop
-from occtoolbox.edges import EXTRA_CELLS, derive_margins
+from occtoolbox.chains.edges import EXTRA_CELLS, derive_margins
+from occtoolbox.definition.problem import AUTO_MARGIN
+from occtoolbox.definition.problem_file import problem_from_dict
 from occtoolbox.errors import AccuracyWarning, ProblemFileError
-from occtoolbox.problem import AUTO_MARGIN
-from occtoolbox.problem_file import problem_from_dict
-from occtoolbox.segment import solve_segment
+from occtoolbox.solving.segment import solve_segment
+from occtoolbox.verification.closed_loop import closed_loop
 
 RHO = 2.0  # turning radius: speed 1, turn rate 0.5
 
@@ -160,7 +160,7 @@ def test_bad_accuracy_keys_are_refused_by_name(scheme, solver, key):
 
 
 def test_the_shipped_paper_files_keep_the_papers_chain(problems_dir):
-    from occtoolbox.problem_file import load_problem
+    from occtoolbox.definition.problem_file import load_problem
 
     for name in ("multi_vehicle_intercept", "intercept_fast_erratic", "intercept_slow_calm"):
         problem = load_problem(problems_dir / f"{name}.toml")

@@ -11,10 +11,10 @@ import pytest
 
 from occtoolbox import SegmentController, problem_from_dict, solve_segment
 from occtoolbox.cli import main
-from occtoolbox.closed_loop import closed_loop
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
-from occtoolbox.segment import FORMAT_VERSION
+from occtoolbox.solving.segment import FORMAT_VERSION
+from occtoolbox.verification.closed_loop import closed_loop
 
 from reference_problems import brownian_exact
 
@@ -106,7 +106,7 @@ def test_estimate_survives_the_file_and_reaches_the_commands(tmp_path, capsys):
 def test_version_2_files_still_load(tmp_path, small_intercept_controller):
     """A file written before the estimate existed (format v2: no U_error member, the digest over
     V, policy and U) loads, with no estimate."""
-    from occtoolbox import segment
+    from occtoolbox.solving import segment
 
     target = tmp_path / "v2.npz"
     c = small_intercept_controller
@@ -128,8 +128,8 @@ def test_bad_error_estimates_are_refused(tmp_path, small_intercept_controller):
     was edited to hold one is refused on load with one ControllerFileError naming the array."""
     from dataclasses import replace
 
-    from occtoolbox import segment
     from occtoolbox.errors import ArgumentError, ControllerFileError
+    from occtoolbox.solving import segment
 
     c = small_intercept_controller
     with pytest.raises(ArgumentError, match="error_grid"):

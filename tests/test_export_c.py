@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from occtoolbox.cli import main
+from occtoolbox.definition.problem_file import problem_from_dict
 from occtoolbox.errors import ArgumentError, OutputExistsError
-from occtoolbox.export import export_controller
-from occtoolbox.export_c import HEADER, SOURCE
-from occtoolbox.problem_file import problem_from_dict
-from occtoolbox.segment import solve_segment
+from occtoolbox.export.c import HEADER, SOURCE
+from occtoolbox.export.formats import export_controller
+from occtoolbox.solving.segment import solve_segment
 
 #: Strict ISO C99, every warning an error, and no contraction into fused multiply-adds, so that
 #: linear lookups round as Python's do.

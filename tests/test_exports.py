@@ -111,7 +111,7 @@ def test_export_without_xarray_says_which_extra(controller, monkeypatch, tmp_pat
 
 
 def test_export_refuses_an_existing_file(controller, tmp_path):
-    from occtoolbox.export import export_controller
+    from occtoolbox.export.formats import export_controller
 
     target = tmp_path / "mine.nc"
     target.write_text("a user's file")
@@ -148,7 +148,7 @@ def test_packaging_files_are_shipped():
 def test_cache_folder_comes_from_platformdirs(monkeypatch, tmp_path):
     import platformdirs
 
-    from occtoolbox.cache import cache_dir
+    from occtoolbox.solving.cache import cache_dir
 
     monkeypatch.delenv("OCCTOOLBOX_CACHE", raising=False)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))

@@ -17,9 +17,9 @@ import pytest
 
 from occtoolbox import SegmentController
 from occtoolbox.cli import main
+from occtoolbox.definition.problem_file import load_problem, problem_from_dict
 from occtoolbox.errors import OutputPathError
-from occtoolbox.problem_file import load_problem, problem_from_dict
-from occtoolbox.segment import solve_segment
+from occtoolbox.solving.segment import solve_segment
 
 LINE = {"name": "line", "axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 21}],
         "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}],
@@ -48,7 +48,7 @@ accuracy = "fast"
 
 
 def _disk_full(monkeypatch):
-    import occtoolbox._io as io_module
+    import occtoolbox.core._io as io_module
 
     def full(fd):
         raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
@@ -134,8 +134,8 @@ def test_a_signal_mid_solve_exits_with_its_code_and_writes_nothing(tmp_path, sig
 
 _SOLVE_INTO_CACHE = """
 import sys
-from occtoolbox.cache import cached_controller
-from occtoolbox.problem_file import load_problem
+from occtoolbox.solving.cache import cached_controller
+from occtoolbox.definition.problem_file import load_problem
 controller, hit, path = cached_controller(load_problem(sys.argv[1]))
 print(hit, path)
 """

@@ -21,10 +21,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from occtoolbox import OcctError, SegmentController, load_problem, problem_from_dict, solve_segment
-from occtoolbox.expressions import FUNCTIONS, parse
-from occtoolbox.grid import Axis, Grid
+from occtoolbox.definition.expressions import FUNCTIONS, parse
+from occtoolbox.definition.grid import Axis, Grid
 from occtoolbox.intercept import load_scenario
-from occtoolbox.segment import _digest
+from occtoolbox.solving.segment import _digest
 
 from reference_problems import TINY_STUDY
 

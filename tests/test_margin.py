@@ -24,9 +24,9 @@ from occtoolbox import (
     problem_from_dict,
     solve_segment,
 )
-from occtoolbox.closed_loop import closed_loop
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
+from occtoolbox.verification.closed_loop import closed_loop
 
 L, M, K = 2.0, 1.0, 2.0  # target x = L; drift m = mu + u_max = 1; k = 2 m / sigma^2
 

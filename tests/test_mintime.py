@@ -15,7 +15,7 @@ import pytest
 
 from occtoolbox import get_solver, problem_from_dict
 from occtoolbox.cli import main
-from occtoolbox.result import CONVERGED, UNCERTAIN
+from occtoolbox.solving.result import CONVERGED, UNCERTAIN
 
 needs_casadi = pytest.mark.skipif(importlib.util.find_spec("casadi") is None, reason="casadi missing")
 
@@ -37,8 +37,8 @@ TAUT_STRING = math.sqrt(5) + 2 + math.hypot(1.9, 0.9)
 @pytest.mark.slow  # about 60 s on 2 cores: the default suite keeps to 10 minutes
 @needs_casadi
 def test_box_avoid_set_matches_the_taut_string():
-    from occtoolbox.options import MinTimeOptions
     from occtoolbox.solvers.casadi_mintime import resimulate
+    from occtoolbox.solving.options import MinTimeOptions
 
     problem = problem_from_dict(AROUND_A_BOX)
     solver = get_solver("casadi-mintime")
@@ -60,7 +60,7 @@ def test_stationary_vehicle_intercept_against_ompl():
     """Three random states of the paper's intercept with v_G = 0 against OMPL's Dubins shortest
     path to the tail sector: never below it, and within 0.5% unless the status is "uncertain" (the
     first of these states is a miss the solver flags; the 30-state run is the slow test below)."""
-    from occtoolbox import validation as val
+    from occtoolbox.verification import validation as val
 
     checks = val.dubins_intercept_case(quick=True)
     assert len(checks) == 3 and all(c.passed for c in checks), [(c.quantity, c.note) for c in checks]
@@ -71,7 +71,7 @@ def test_stationary_vehicle_intercept_against_ompl():
 @needs_casadi
 @pytest.mark.slow
 def test_thirty_stationary_vehicle_intercepts_against_ompl():
-    from occtoolbox import validation as val
+    from occtoolbox.verification import validation as val
 
     checks = val.dubins_intercept_case(quick=False)
     assert len(checks) == 30
@@ -101,8 +101,8 @@ def test_local_optima_group_and_sort():
     ((253.9, 253.9), 118.56, UNCERTAIN, "missed the global one"),   # two guesses, but the
 ])                                                                  # rollout is faster
 def test_status_is_converged_only_when_confirmed(values, rollout, status, says):
-    from occtoolbox.options import MinTimeOptions
     from occtoolbox.solvers.casadi_mintime import _confirm, local_optima
+    from occtoolbox.solving.options import MinTimeOptions
 
     optima = local_optima(_attempts(*values), 1e-4)
     got, message = _confirm(optima[0]["T"], optima, rollout, MinTimeOptions())
@@ -162,7 +162,7 @@ def test_mintime_cli_reports_local_optima(problems_dir, capsys):
 ])
 def test_bad_mintime_options_are_refused(field, value, says):
     from occtoolbox import ArgumentError
-    from occtoolbox.options import MinTimeOptions
+    from occtoolbox.solving.options import MinTimeOptions
 
     with pytest.raises(ArgumentError) as info:
         MinTimeOptions(**{field: value})

@@ -1,4 +1,4 @@
-"""Pictures of a controller (occtoolbox.views, ``occtoolbox plot``): the PNG shows the data's range on
+"""Pictures of a controller (occtoolbox.plots.slices, ``occtoolbox plot``): the PNG shows the data's range on
 the slice, with the colour map's ends where the data's extremes are, and a path that starts at the
 state it was given."""
 
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from occtoolbox.cli import main
-from occtoolbox.closed_loop import closed_loop_paths
+from occtoolbox.definition.problem_file import problem_from_dict
 from occtoolbox.errors import ArgumentError
-from occtoolbox.problem_file import problem_from_dict
-from occtoolbox.segment import SegmentController, solve_segment
-from occtoolbox.views import WHAT, slice_data
+from occtoolbox.plots.slices import WHAT, slice_data
+from occtoolbox.solving.segment import SegmentController, solve_segment
+from occtoolbox.verification.closed_loop import closed_loop_paths
 
 DPI = 100
 
@@ -172,7 +172,7 @@ def test_result_files_get_the_mode_of_any_new_file(tmp_path):
     mode any new file gets (0666 less the umask), not mkstemp's 0600."""
     import os
 
-    from occtoolbox._io import write_atomic
+    from occtoolbox.core._io import write_atomic
 
     mask = os.umask(0)
     os.umask(mask)
@@ -185,7 +185,7 @@ def test_result_files_get_the_mode_of_any_new_file(tmp_path):
 def test_notebook_reprs_are_small_escaped_tables(boat):
     """SegmentProblem, SegmentController, SolveResult and ClosedLoopResult show one small table in a
     notebook, and a name with markup in it is shown, not run."""
-    from occtoolbox.closed_loop import closed_loop
+    from occtoolbox.verification.closed_loop import closed_loop
 
     data = _boat()
     data["name"] = "<b>boat</b>"
@@ -202,7 +202,7 @@ def test_notebook_reprs_are_small_escaped_tables(boat):
 
 
 def test_bad_library_plot_arguments_raise_occtoolbox_errors(boat):
-    from occtoolbox.closed_loop import closed_loop
+    from occtoolbox.verification.closed_loop import closed_loop
 
     controller, _ = boat
     state = controller.parse_state("x=-1.5,y=1.2,w=0.5")

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from occtoolbox import DynamicsError, ProblemFileError, build_chain, load_problem
-from occtoolbox.expressions import ExpressionError, parse
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.expressions import ExpressionError, parse
+from occtoolbox.definition.problem_file import read_toml
 
 BASE = """
 name = "t"

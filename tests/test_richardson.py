@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from occtoolbox import ArgumentError, DimensionError, SolveOptions, build_chain, get_solver, problem_from_dict
-from occtoolbox.chain import policy_chain
-from occtoolbox.problem_file import read_toml
+from occtoolbox.chains.chain import policy_chain
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
 
 from reference_problems import SEMI_LAGRANGIAN, brownian_exit, coarse_intercept

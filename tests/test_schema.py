@@ -8,10 +8,10 @@ import tomllib
 
 import pytest
 
+from occtoolbox.definition.problem_file import problem_from_dict
+from occtoolbox.definition.schema import problem_schema
 from occtoolbox.errors import ProblemFileError
-from occtoolbox.problem_file import problem_from_dict
 from occtoolbox.problems import path
-from occtoolbox.schema import problem_schema
 
 jsonschema = pytest.importorskip("jsonschema", reason="the schema tests need jsonschema (test extra)")
 
@@ -28,7 +28,7 @@ def validator():
 
 def test_the_shipped_schema_is_the_generated_one():
     assert json.loads(SHIPPED_SCHEMA.read_text()) == problem_schema(), \
-        "regenerate: python -m occtoolbox.schema > problems/problem.schema.json"
+        "regenerate: python -m occtoolbox.definition.schema > problems/problem.schema.json"
 
 
 @pytest.mark.parametrize("name", PROBLEMS)

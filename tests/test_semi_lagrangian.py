@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, ProblemFileError, SegmentProblem, SolveOptions
-from occtoolbox.chain import build_chain
+from occtoolbox.chains.chain import build_chain
+from occtoolbox.chains.semi_lagrangian import bridge_hit
+from occtoolbox.definition.problem_file import load_problem, problem_from_dict, read_toml
+from occtoolbox.definition.scheme import Scheme
 from occtoolbox.errors import ArgumentError
-from occtoolbox.problem_file import load_problem, problem_from_dict, read_toml
 from occtoolbox.problems import path
-from occtoolbox.scheme import Scheme
-from occtoolbox.segment import solve_segment
-from occtoolbox.semi_lagrangian import bridge_hit
+from occtoolbox.solving.segment import solve_segment
 
 from reference_problems import brownian_exact, brownian_exit
 
@@ -155,7 +155,7 @@ def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
     """On the paper grid the accurate file's U (semi-Lagrangian, extrapolated over the policy's
     grids) is much nearer the closed-loop Monte Carlo mean than the upwind U (measured at 20 random
     states: median -0.7% against +19%)."""
-    from occtoolbox.closed_loop import closed_loop
+    from occtoolbox.verification.closed_loop import closed_loop
 
     states = np.array([[100, 0, np.pi], [60, 0.5, 2.0], [30, -1.0, 0.3], [150, 2.5, -2.0],
                        [80, -2.0, 1.0]]).T
@@ -187,7 +187,7 @@ def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed, measured)
     as flown (free edges: r beyond R_max is clipped for the lookup only, which bk_margin models):
     |U - MC| <= max(2% of MC, CI95) at >= 18 of 20 (measured since the target-face fix, with the
     closed loop seeded 23: 15 and 11 on two samples; 19 and 18 before it)."""
-    from occtoolbox.closed_loop import closed_loop, sample_states
+    from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
     controller, hjb, bk = _accurate()
     assert hjb.success and bk.success and bk.method == "kolmogorov-richardson"
@@ -201,7 +201,7 @@ def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed, measured)
 def test_accurate_file_error_estimate_covers_the_closed_loop(sample_seed):
     """The a posteriori estimate covers the error as flown, |U - MC| <= U_error + CI95, at >= 18 of
     20 random states (measured: 20 of 20 on both samples, with the MC seeded 23)."""
-    from occtoolbox.closed_loop import closed_loop, sample_states
+    from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
     controller, hjb, bk = _accurate()
     assert hjb.success and bk.success and controller.error_grid is not None
@@ -216,7 +216,7 @@ def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
     is far from the closed loop: at >= 4 of 6 of them (seeded) |U - MC| > 10% of MC (measured:
     9 of 10 with 16,000 runs, -56% to +20%), where the 40 unflagged states checked are within 1.4%
     but one."""
-    from occtoolbox.closed_loop import closed_loop
+    from occtoolbox.verification.closed_loop import closed_loop
 
     controller, hjb, bk = _accurate()
     assert hjb.success and bk.success

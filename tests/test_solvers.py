@@ -15,7 +15,7 @@ from occtoolbox import (
     get_solver,
     load_problem,
 )
-from occtoolbox.scheme import Scheme
+from occtoolbox.definition.scheme import Scheme
 
 from reference_problems import REFERENCES, Axis, brownian_exact, brownian_exit
 
@@ -185,7 +185,7 @@ def test_fast_solver_matches_reference_on_medium_grid():
     U depends on the policy, and near-tied controls (value gaps of 1e-4 exist here) may trade time
     against avoid risk, so both solvers are asked for 1e-6, which leaves no gap ambiguous."""
     from occtoolbox import problem_from_dict
-    from occtoolbox.problem_file import read_toml
+    from occtoolbox.definition.problem_file import read_toml
     from occtoolbox.problems import path
 
     data = read_toml(path("multi_vehicle_intercept.toml"))
@@ -255,7 +255,7 @@ def test_policy_iteration_stops_where_policies_never_reach_the_target():
     iteration used to cycle on them with an infinite bound, silently, for hours. It now stops with a
     message naming mca-vi, and value iteration solves the same problem (its bound is the check)."""
     from occtoolbox import problem_from_dict
-    from occtoolbox.problem_file import read_toml
+    from occtoolbox.definition.problem_file import read_toml
     from occtoolbox.problems import path
 
     data = read_toml(path("multi_vehicle_intercept.toml"))

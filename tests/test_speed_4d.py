@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from occtoolbox import SolveOptions, build_chain, get_solver, load_problem, solve_segment
-from occtoolbox.chain import ControlFields
+from occtoolbox.chains.chain import ControlFields
 from occtoolbox.problems import path
 
 from reference_problems import coarse_speed_intercept
@@ -152,7 +152,7 @@ def test_compiled_loop_equals_the_python_loop_with_speed(speed_controller, looku
     from dataclasses import replace
 
     from occtoolbox.intercept import SimulationOptions, load_scenario, simulate
-    from occtoolbox.supervisor import SwitchingSupervisor
+    from occtoolbox.supervision.supervisor import SwitchingSupervisor
 
     scenario = load_scenario(path("five_vehicle_speed_scenario.toml"))
     scenario = replace(scenario, vehicles=tuple(replace(v, x=v.x / 3, y=v.y / 3)

@@ -139,8 +139,8 @@ def test_rows_are_the_simulators_own_numbers(study_dir, reference):
     Dask, gives the study's mean time, CI and switch counts."""
     from dataclasses import replace
 
-    from occtoolbox.cache import cached_controller
     from occtoolbox.intercept.simulate import simulate
+    from occtoolbox.solving.cache import cached_controller
 
     spec = load_study(study_dir / "study.toml")
     cell = spec.cells()[3]

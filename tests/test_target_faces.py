@@ -17,8 +17,8 @@ import numpy as np
 import pytest
 
 from occtoolbox import problem_from_dict, solve_segment
-from occtoolbox.closed_loop import closed_loop, sample_states
-from occtoolbox.sets import face_sources
+from occtoolbox.definition.sets import face_sources
+from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
 
 def _line() -> dict:
@@ -148,7 +148,7 @@ def test_outside_lookups_never_read_a_placeholder():
 def test_face_sources_of_a_periodic_box():
     """On a periodic axis the box's faces wrap: a box across the seam has sources on both sides,
     and a box touching a bounded edge has no face (and no source) beyond that edge."""
-    from occtoolbox.grid import Axis, Grid
+    from occtoolbox.definition.grid import Axis, Grid
 
     grid = Grid((Axis("a", 0.0, 1.0, 10, periodic=True), Axis("b", 0.0, 1.0, 5)))
     inside = np.zeros(grid.shape, dtype=bool)

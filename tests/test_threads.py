@@ -5,7 +5,7 @@ from __future__ import annotations
 import numba
 import pytest
 
-from occtoolbox import threads
+from occtoolbox.core import threads
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="needs 2 threads")

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from occtoolbox import ArgumentError, SolverNotFoundError, get_solver, load_problem, problem_from_dict
-from occtoolbox import validation as val
 from occtoolbox.cli import main
+from occtoolbox.verification import validation as val
 
 needs_casadi = pytest.mark.skipif(importlib.util.find_spec("casadi") is None, reason="casadi missing")
 
@@ -72,7 +72,7 @@ def test_intercept_quick_case():
 
 @needs_casadi
 def test_casadi_failure_is_a_status_not_a_number(problems_dir):
-    from occtoolbox.problem_file import read_toml
+    from occtoolbox.definition.problem_file import read_toml
 
     data = read_toml(problems_dir / "dubins_point.toml")
     data["control"][0].update(lo=0.0, hi=0.0)  # cannot turn: a point behind is unreachable

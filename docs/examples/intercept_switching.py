@@ -24,7 +24,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 import occtoolbox as occt
-from occtoolbox.problem_file import read_toml
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path as shipped
 
 if __package__ in (None, ""):

@@ -6,8 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
-from occtoolbox._io import new_figure, save_figure
-from occtoolbox.bounds import conservative_switch_bound
+from occtoolbox.core._io import new_figure, save_figure
+from occtoolbox.supervision.bounds import conservative_switch_bound
 
 from .simulate import SimulationResult, histogram_ci
 

@@ -5,9 +5,9 @@ Two forms share the same per-vehicle arithmetic (the inlined helpers below):
 - :func:`observe` and :func:`advance`, one step at a time, for a simulation driven from Python
   (any supervisor object);
 - :func:`run_steps`, many steps in one call with rule (8) of Theorem 1 compiled in, for the
-  library's own :class:`~occtoolbox.supervisor.SwitchingSupervisor`. It draws the heading noise from
-  the same ``numpy.random.Generator`` in the same order, so both forms give the same numbers bit for
-  bit (tests/test_intercept.py holds them to that).
+  library's own :class:`~occtoolbox.supervision.supervisor.SwitchingSupervisor`. It draws the
+  heading noise from the same ``numpy.random.Generator`` in the same order, so both forms give the
+  same numbers bit for bit (tests/test_intercept.py holds them to that).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from occtoolbox.table_kernels import corner_weight, grid_lookup, in_box, nearest_index
+from occtoolbox.core.table_kernels import corner_weight, grid_lookup, in_box, nearest_index
 
 TWO_PI = 2.0 * math.pi
 

@@ -13,10 +13,10 @@ from pathlib import Path
 
 import numpy as np
 
-from occtoolbox._io import check_output_folder, dumps, write_atomic
 from occtoolbox._version import __version__
-from occtoolbox.bounds import conservative_switch_bound, switch_bound
+from occtoolbox.core._io import check_output_folder, dumps, write_atomic
 from occtoolbox.errors import OutputPathError
+from occtoolbox.supervision.bounds import conservative_switch_bound, switch_bound
 
 from .scenario import Scenario, load_scenario
 from .simulate import load_fleet, simulate
@@ -131,8 +131,8 @@ def _seed_spread(controllers, scenario, options, first: dict, seeds: int) -> dic
 
 def _ensemble(draws: int, runs: int | None, progress: bool) -> dict:
     """The paper-conditioned ensemble (problems/studies/paper_ensemble.toml), in this process."""
-    from occtoolbox.cache import cached_controller
     from occtoolbox.problems import path as shipped
+    from occtoolbox.solving.cache import cached_controller
 
     from .study import cell_problem, draw_ratios, load_study, run_cell
 

@@ -8,10 +8,10 @@ import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from occtoolbox.checks import boolean, choice, integer, probability, real, seed
+from occtoolbox.core.checks import boolean, choice, integer, probability, real, seed
+from occtoolbox.definition.problem_file import check_keys, number, read_toml
 from occtoolbox.errors import ArgumentError, ProblemFileError, ResourceError
-from occtoolbox.problem_file import check_keys, number, read_toml
-from occtoolbox.segment import LOOKUPS
+from occtoolbox.solving.segment import LOOKUPS
 
 
 @dataclass(frozen=True)

@@ -14,13 +14,13 @@ from pathlib import Path
 
 import numpy as np
 
-from occtoolbox.checks import require_memory
+from occtoolbox.core.checks import require_memory
+from occtoolbox.core.progress import Progress
+from occtoolbox.definition.problem import SegmentProblem
+from occtoolbox.definition.sets import BOUNDARY_TOLERANCE
 from occtoolbox.errors import ArgumentError, ResourceError
-from occtoolbox.problem import SegmentProblem
-from occtoolbox.progress import Progress
-from occtoolbox.segment import SegmentController
-from occtoolbox.sets import BOUNDARY_TOLERANCE
-from occtoolbox.supervisor import BAD_TIMES_MESSAGE, SwitchingSupervisor, SwitchLog
+from occtoolbox.solving.segment import SegmentController
+from occtoolbox.supervision.supervisor import BAD_TIMES_MESSAGE, SwitchingSupervisor, SwitchLog
 
 from .kernels import BAD_TIMES, DONE, advance, observe, run_steps
 from .scenario import MAX_WORK, Scenario, SimulationOptions
@@ -247,8 +247,8 @@ def load_fleet(scenario: Scenario, progress: bool = False) -> tuple[list[Segment
     solved : list of dict
         Per distinct problem: ``problem`` (file), ``cache`` (file) and ``hit`` (from the cache).
     """
-    from occtoolbox.cache import cached_controller
-    from occtoolbox.problem_file import load_problem
+    from occtoolbox.definition.problem_file import load_problem
+    from occtoolbox.solving.cache import cached_controller
 
     by_path: dict[Path, SegmentProblem] = {}
     for path in scenario.problems:

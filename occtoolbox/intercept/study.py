@@ -30,8 +30,10 @@ from pathlib import Path
 
 import numpy as np
 
-from occtoolbox._io import dumps, write_atomic
-from occtoolbox.checks import integer
+from occtoolbox.core._io import dumps, write_atomic
+from occtoolbox.core.checks import integer
+from occtoolbox.core.progress import Progress
+from occtoolbox.definition.problem_file import check_keys, number, problem_from_dict, read_toml
 from occtoolbox.errors import (
     ArgumentError,
     MissingDependencyError,
@@ -41,8 +43,6 @@ from occtoolbox.errors import (
     ProblemFileError,
     warn_caller,
 )
-from occtoolbox.problem_file import check_keys, number, problem_from_dict, read_toml
-from occtoolbox.progress import Progress
 
 from .scenario import MIN_STEPS, Pose, Scenario, load_scenario
 from .study_figures import FIGURES, draw_all, draw_ratios
@@ -416,9 +416,9 @@ def segment_controller(definition: Mapping, source: str, path: str):
     study, or a recomputation after a worker was lost), else from the user's controller cache of
     the worker's machine, solved and cached there if it is missing (so a segment is solved once,
     not once per study)."""
-    from occtoolbox.cache import cached_controller
     from occtoolbox.errors import ControllerFileError
-    from occtoolbox.segment import SegmentController
+    from occtoolbox.solving.cache import cached_controller
+    from occtoolbox.solving.segment import SegmentController
 
     problem = problem_from_dict(definition, source)
     if os.path.isfile(path):
@@ -830,7 +830,7 @@ def _check_controller_files(out: Path, notes: list[str]) -> None:
     """On resume, set aside every file in ``out/controllers`` that is no valid controller (damaged,
     truncated, or not one at all); a needed one is solved again."""
     from occtoolbox.errors import ControllerFileError
-    from occtoolbox.segment import SegmentController
+    from occtoolbox.solving.segment import SegmentController
 
     for path in sorted((out / "controllers").iterdir()):
         if path.name.startswith(".") and path.name.endswith(".part"):
@@ -850,7 +850,7 @@ def _controllers(spec: StudySpec, problems: Mapping, out: Path, client, notes: l
     A file there solved for another problem than its name says is set aside and solved again.
     """
     from occtoolbox.errors import ControllerFileError
-    from occtoolbox.segment import SegmentController
+    from occtoolbox.solving.segment import SegmentController
 
     futures = {}
     for problem in problems.values():

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from occtoolbox._io import new_figure, save_figure
+from occtoolbox.core._io import new_figure, save_figure
 
 #: The figures a study writes into its folder.
 FIGURES = ("ratio_ecdf.png", "benefit_vs_p.png", "switch_histograms.png")

@@ -1,0 +1,306 @@
+"""Transitions of the semi-Lagrangian chain (Camilli and Falcone, 1995; Debrabant and Jakobsen, 2013).
+
+From grid state ``x`` under control ``u`` the chain
+
+1. follows the drift for a step ``tau``, by ``substeps`` midpoint-rule steps. The step is the time in
+   which the drift crosses ``courant`` cells on its fastest axis, shortened where the noise would
+   jump too far (:func:`step_length`); it shrinks like h, so the interpolation diffusion
+   ``h^2 / tau`` vanishes with h. The path stops, and ``tau`` ends, where it enters the avoid set or
+   enters or leaves the target on the axes without noise;
+2. splits the noise into ``2 m`` points ``y +- sigma_d sqrt(2 c m tau) e_d``, one pair per noisy axis
+   ``d`` (``m`` of them), each of probability ``1 / (2 m)``: mean ``b tau``, covariance
+   ``2 c sigma^2 tau``, as local consistency needs (``c = 1/2`` for the Ito generator);
+3. interpolates each point multilinearly to its ``2^ndim`` surrounding grid nodes. A point inside the
+   target goes to the target whole. A point outside it may still have touched the target on the way:
+   the noise path, conditioned on its end points, is a Brownian bridge, and :func:`bridge_hit` sends
+   the probability that it crossed a target face to the target. Testing the end point alone would
+   make the target look smaller by about ``0.58 sigma sqrt(tau)`` per face (Broadie, Glasserman and
+   Kou, 1997), a bias that on the paper problem put U 6-45% above the closed loop.
+
+At a bounded edge the drift's path is stopped (clipped) and noise points are mirrored, the discrete
+image of a reflected diffusion; the upwind scheme reflects by dropping the outward rate. The result
+is a chain with non-negative probabilities that sum to one, on ``2 m 2^ndim + 1`` neighbours per
+state and control, so every solver runs on it unchanged.
+"""
+
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from typing import NamedTuple
+
+import numba
+import numpy as np
+from scipy.special import log_ndtr, ndtr
+
+from occtoolbox.core.checks import require_memory
+from occtoolbox.definition.sets import Box, union_contains
+from occtoolbox.errors import DynamicsError
+
+
+def _clip(grid, y: np.ndarray) -> np.ndarray:
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            np.clip(y[d], axis.lo, axis.hi, out=y[d])
+    return y
+
+
+def _mirror(grid, z: np.ndarray) -> np.ndarray:
+    """Reflect noise points at bounded edges (the image of a reflected diffusion), then clip."""
+    for d, axis in enumerate(grid.axes):
+        if not axis.periodic:
+            z[d] = axis.lo + np.abs(z[d] - axis.lo)
+            z[d] = axis.hi - np.abs(axis.hi - z[d])
+    return _clip(grid, z)
+
+
+def noisy_axes(fields) -> list[int]:
+    """Axes with diffusion somewhere, for some control."""
+    ndim = fields[0][1].shape[0]
+    return [d for d in range(ndim) if any(np.any(sigma[d] > 0) for _, sigma, _ in fields)]
+
+
+#: The noise of one step moves at most ``sqrt(courant h span / NOISE_SPAN)`` along an axis of length
+#: ``span``: a jump that shrinks like sqrt(h), so that the chain stays consistent as h -> 0 (the
+#: interpolation diffusion h^2 / tau vanishes only if tau shrinks more slowly than h^2).
+NOISE_SPAN = 8.0
+
+
+def step_length(problem, b: np.ndarray, sigma: np.ndarray, m: int) -> np.ndarray:
+    """``tau`` per state: the time the drift takes to cross ``courant`` cells on its fastest axis,
+    shortened where the noise would jump further than :data:`NOISE_SPAN` allows, and capped."""
+    scheme = problem.scheme
+    grid = problem.grid
+    h = grid.steps[:, None]
+    span = np.array([a.hi - a.lo for a in grid.axes])[:, None]
+    spread = 2.0 * problem.diffusion_factor * max(m, 1)
+    with np.errstate(divide="ignore"):
+        by_drift = np.where(np.abs(b) > 0, scheme.courant * h / np.abs(b), np.inf)
+        by_noise = np.where(sigma > 0, scheme.courant * h * span / (NOISE_SPAN * spread * sigma**2),
+                            np.inf)
+    tau = np.minimum(by_drift.min(axis=0), by_noise.min(axis=0))
+    return np.minimum(tau, scheme.step_cap())
+
+
+def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid: np.ndarray,
+                 watch: Box | None, what: str):
+    """Midpoint-rule path of ``drift`` (a function of the states) over ``tau``, stopped where it
+    enters the avoid set or enters or leaves ``watch`` (the target on the axes without noise).
+
+    Returns the foot, the time taken and the time from which the path has been inside ``watch`` up
+    to the foot (``inf`` if it is outside at the foot; 0 throughout for ``watch = None``).
+    """
+    grid = problem.grid
+    substeps = problem.scheme.substeps
+    y = x.copy()
+    n = x.shape[1]
+    taken = np.zeros(n)
+    stopped = ~np.isfinite(tau)
+    started_inside = watch.contains(grid, x) if watch is not None else np.ones(n, dtype=bool)
+    since = np.where(started_inside, 0.0, np.inf)
+    h = np.where(stopped, 0.0, tau / substeps)
+    for _ in range(substeps):
+        b1 = drift(y)
+        mid = _clip(grid, y + 0.5 * h * b1)
+        b2 = drift(mid)
+        _check_finite(problem, x, what, b1, b2)
+        y = np.where(stopped, y, _clip(grid, y + h * b2))
+        taken = np.where(stopped, taken, taken + h)
+        if watch is not None:
+            inside = watch.contains(grid, y)
+            changed = ~stopped & (inside != started_inside)
+            # entered during this substep: inside, on average, for its second half
+            since = np.where(changed, np.where(inside, taken - 0.5 * h, np.inf), since)
+            stopped = stopped | changed
+        if problem.avoid:
+            stopped |= ~start_in_avoid & union_contains(problem.avoid, grid, y)
+    return y, taken, since
+
+
+def _check_finite(problem, x, what: str, *drifts) -> None:
+    for b in drifts:
+        bad = ~np.isfinite(b)
+        if bad.any():
+            d, s = np.argwhere(bad)[0]
+            state = ", ".join(f"{n}={v:.6g}" for n, v in zip(problem.grid.names, x[:, s],
+                                                              strict=True))
+            raise DynamicsError(
+                f"drift on axis {problem.grid.names[d]} is {b[d, s]} on the semi-Lagrangian path "
+                f"from state {state} {what}; the drift must be finite over the "
+                "whole grid box: fix the dynamics, shrink the grid or lower the scheme's courant")
+
+
+def _log_normal_expectation(kappa, centre, mean, var):
+    """log E[exp(-kappa (centre - y)) 1{y < centre}] for y ~ N(mean, var), var > 0."""
+    sd = np.sqrt(var)
+    return -kappa * (centre - mean) + 0.5 * kappa**2 * var + log_ndtr((centre - mean - kappa * var) / sd)
+
+
+def bridge_hit(problem, d: int, start: np.ndarray, end: np.ndarray, tau: np.ndarray,
+               since: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """Probability that the path touched the target within one step, through noise along axis ``d``.
+
+    Conditioned on its end points ``start`` and ``end``, the path along a noisy axis is a Brownian
+    bridge of variance rate ``rate`` (a constant drift does not change that). The other axes are inside
+    the target from time ``since`` to the end of the step (on the drift's path). The probability that
+    the bridge lies in the target interval at some time in ``[since, tau]`` is: the chance that it is
+    inside at ``since``, plus, from either side, the expected chance that the bridge from there crosses
+    the face, ``exp(-2 (c - y)(c - z) / (rate (tau - since)))``, which integrates in closed form
+    against the Gaussian position ``y`` at ``since``. Testing the end point alone would make the target
+    look smaller by about ``0.58 sqrt(rate tau)`` per face (Broadie, Glasserman and Kou, 1997).
+    """
+    grid = problem.grid
+    n = start.shape[1]
+    bounds = {name: (lo, hi) for name, lo, hi in problem.target.bounds}
+    others = _restricted(problem.target, [grid.names[d]])
+    if others is not None:  # the other noisy axes stand still in this branch: test them at its end
+        since = np.where(others.contains(grid, end), since, np.inf)
+    name = grid.names[d]
+    if name not in bounds:
+        return np.zeros(n)
+    lo, hi = bounds[name]
+    centre, half = 0.5 * (lo + hi), 0.5 * (hi - lo)
+    # measured from the window's centre, on the branch the step starts on
+    a = grid.axes[d].offset(start[d], centre)
+    z = a + (end[d] - start[d])
+    ok = np.isfinite(since) & (since < tau) & (tau > 0)
+    t1 = np.where(ok, since, 0.0)
+    left = np.where(ok, tau - t1, 1.0)
+    mean = a + (z - a) * t1 / np.where(ok, tau, 1.0)
+    var = np.maximum(rate * t1 * left / np.where(ok, tau, 1.0), 1e-300)
+    sd = np.sqrt(var)
+    with np.errstate(over="ignore", divide="ignore", invalid="ignore"):
+        inside = ndtr((half - mean) / sd) - ndtr((-half - mean) / sd)
+        # from below the interval: cross -half (certain if the bridge ends above it)
+        k_low = 2.0 * np.maximum(-half - z, 0.0) / (rate * left)
+        from_below = np.where(z >= -half, ndtr((-half - mean) / sd),
+                              np.exp(_log_normal_expectation(k_low, -half, mean, var)))
+        # from above: mirror the axis
+        k_high = 2.0 * np.maximum(z - half, 0.0) / (rate * left)
+        from_above = np.where(z <= half, ndtr((mean - half) / sd),
+                              np.exp(_log_normal_expectation(k_high, -half, -mean, var)))
+    p = np.clip(np.nan_to_num(inside + from_below + from_above, nan=0.0), 0.0, 1.0)
+    return np.where(ok, p, 0.0)
+
+
+def _restricted(target: Box, drop: list[str]) -> Box | None:
+    """The target box on the axes not in ``drop`` (None if none is left)."""
+    rest = tuple(b for b in target.bounds if b[0] not in drop)
+    return Box(rest) if rest else None
+
+
+#: States per block of the build: each block's work arrays (about 60 ndim doubles a state) stay
+#: small, and the blocks run in threads.
+BLOCK = 1 << 17
+
+
+class _Setup(NamedTuple):
+    """What every control's step shares: computed once per chain."""
+
+    axes: list[int]  # noisy axes
+    jumps: int  # 2 m 2^ndim + 1
+    target_node: int  # where the target branch points (-1: no target)
+    in_avoid: np.ndarray  # grid states inside the avoid set
+    watch: Box | None  # the target on the axes without noise, watched along the drift
+
+
+def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
+    """One step's jumps from the grid states ``x`` under ``drift``: probabilities ``(n, J)``,
+    neighbours ``(n, J)`` and holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at
+    those states, ``in_avoid`` whether each lies in the avoid set. Every state's jumps depend on
+    that state alone, so any block of states gives the rows of the whole grid's step."""
+    grid = problem.grid
+    n = x.shape[1]
+    axes, watch = setup.axes, setup.watch
+    m = len(axes)
+    branches = max(2 * m, 1)
+    corners_per = 2 ** grid.ndim
+    prob = np.zeros((n, setup.jumps))
+    nbr = np.empty((n, setup.jumps), dtype=np.int32)
+    has_target = setup.target_node >= 0
+    spread = 2.0 * problem.diffusion_factor
+    tau = step_length(problem, b, sigma, m)
+    moving = np.isfinite(tau) & ((np.abs(b) > 0).any(axis=0) | (sigma > 0).any(axis=0))
+    foot, taken, since = follow_drift(problem, x, drift, np.where(moving, tau, np.inf),
+                                      in_avoid, watch, what)
+    moving &= taken > 0
+    branch_points = [(None, foot)] if m == 0 else []
+    for d in axes:
+        amplitude = sigma[d] * np.sqrt(spread * m * taken)
+        for sign in (1.0, -1.0):
+            z = foot.copy()
+            z[d] = z[d] + sign * amplitude
+            branch_points.append((d, z))
+    to_target = np.zeros(n)
+    for i, (d, z) in enumerate(branch_points):
+        # a point beyond an edge crossed whatever target or avoid set touches that edge (clip to
+        # test it); otherwise it is mirrored back, as a reflected diffusion is
+        clipped = _clip(grid, z.copy())
+        stays = union_contains(problem.avoid, grid, clipped) if problem.avoid else np.zeros(n, bool)
+        hit = np.zeros(n)
+        if has_target:
+            hit = problem.target.contains(grid, clipped).astype(float)
+            if d is not None:
+                rate = spread * m * sigma[d] ** 2
+                hit = np.maximum(hit, bridge_hit(problem, d, x, z, taken, since, rate))
+        z = np.where(stays | (hit >= 1.0), clipped, _mirror(grid, z))
+        idx, w = grid.corner_weights(z)
+        cols = slice(i * corners_per, (i + 1) * corners_per)
+        prob[:, cols] = np.where(moving[:, None], w * ((1.0 - hit) / branches)[:, None], 0.0)
+        nbr[:, cols] = idx
+        to_target += hit / branches
+    prob[:, -1] = np.where(moving, to_target, 0.0)
+    nbr[:, -1] = max(setup.target_node, 0)
+    return prob, nbr, np.where(moving, taken, np.inf)
+
+
+def transitions(problem, fields, dtype=np.float64, controls=None):
+    """Probabilities ``(n, K, J)``, neighbours ``(n, K, J)`` (int32) and holding times ``(n, K)``.
+
+    ``fields`` holds ``(b, sigma, cost)`` per control, already checked to be finite. Jumps
+    ``i 2^ndim ... (i + 1) 2^ndim - 1`` are the corners of branch ``i``; the last jump goes to the
+    target and carries what the branches took there. Each control is held for the whole step.
+    ``controls`` (default: the problem's control values) gives the control of each field: a vector,
+    or one value per state (shape ``(m, n)``, for the chain of one feedback law).
+    """
+    fields = list(fields)  # every control's noise decides the branches, so all are needed at once
+    grid = problem.grid
+    n, K = grid.size, len(fields)
+    axes = noisy_axes(fields)
+    J = max(2 * len(axes), 1) * 2 ** grid.ndim + 1
+    # the chain (probabilities and int32 neighbours), the fixed-policy system (weights and
+    # neighbours) and the build's work arrays
+    require_memory(f"the semi-Lagrangian chain of {n:,} states x {K} controls x {J} jumps",
+                   n * (K * J * (np.dtype(dtype).itemsize + 4) + J * 12)
+                   + numba.get_num_threads() * min(n, BLOCK) * 60 * grid.ndim * 8,
+                   "use fewer grid points or controls, or the upwind scheme")
+    has_target = problem.target is not None and bool(problem.target_mask.any())
+    setup = _Setup(
+        axes, J, int(np.argmax(problem.target_mask)) if has_target else -1,
+        union_contains(problem.avoid, grid, problem.coordinates) if problem.avoid else
+        np.zeros(n, dtype=bool),
+        # the noisy axes are handled by the branches and their bridges
+        _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None)
+    prob = np.empty((n, K, J), dtype=dtype)
+    nbr = np.empty((n, K, J), dtype=np.int32)
+    dt = np.empty((n, K))
+    controls = problem.controls.values if controls is None else controls
+    x = problem.coordinates
+    blocks = [slice(lo, min(lo + BLOCK, n)) for lo in range(0, n, BLOCK)]
+    for k, (u, (b, sigma, _)) in enumerate(zip(controls, fields, strict=True)):
+        per_state = np.ndim(u) > 1
+        what = "under the policy" if per_state else f"with control {u.tolist()}"
+
+        def block_step(sl, u=u, b=b, sigma=sigma, per_state=per_state, what=what, k=k):
+            u_sl = u[:, sl] if per_state else u
+
+            def drift(y):
+                return problem.sde.evaluate(y, u_sl)[0]
+
+            prob[sl, k], nbr[sl, k], dt[sl, k] = _step(problem, setup, drift, x[:, sl], b[:, sl],
+                                                       sigma[:, sl], setup.in_avoid[sl], what)
+
+        # numpy and scipy's ufuncs release the GIL, so blocks run in parallel in threads; the
+        # blocks' work arrays, not the whole grid's, are what the build holds on top of the chain
+        with ThreadPoolExecutor(max(1, min(numba.get_num_threads(), len(blocks)))) as pool:
+            list(pool.map(block_step, blocks))  # re-raises a block's exception (DynamicsError)
+    return prob, nbr, dt

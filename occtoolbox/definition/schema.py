@@ -1,0 +1,126 @@
+"""A JSON Schema of problem files, so that an editor checks a file as it is typed.
+
+:func:`problem_schema` builds it from the loader's own tables of keys and choices
+(:mod:`occtoolbox.definition.problem_file`), so the two cannot drift apart;
+``problems/problem.schema.json`` is its output, shipped beside the problem files
+(``tests/test_schema.py`` checks that it is current).
+An editor with a TOML language server (Even Better TOML / Taplo) reads a first line such as
+``#:schema ./problem.schema.json``. The loader stays the judge: it also checks what a schema
+cannot, such as expressions, names that shadow one another and the grid's size.
+
+    python -m occtoolbox.definition.schema > problems/problem.schema.json
+"""
+
+from __future__ import annotations
+
+import json
+
+from occtoolbox.definition.grid import UNITS
+from occtoolbox.definition.problem import AUTO_MARGIN, GENERATORS
+from occtoolbox.definition.problem_file import (
+    ACCURACY_PRESETS,
+    AXIS_KEYS,
+    CONTROL_KEYS,
+    COST_KEYS,
+    SCHEME_KEYS,
+    SOLVER_KEYS,
+    TOP_KEYS,
+)
+from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES
+
+SCHEMA_ID = "https://occtoolbox.example/problem.schema.json"
+NUMBER = {"type": "number"}
+POSITIVE = {"type": "number", "exclusiveMinimum": 0}
+INTERVAL = {"type": "array", "items": NUMBER, "minItems": 2, "maxItems": 2,
+            "description": "[lo, hi] in the axis' units"}
+EXPRESSION = {"anyOf": [NUMBER, {"type": "string"}],
+              "description": "a number, or an expression of the axes, controls and parameters"}
+IDENTIFIER = {"type": "string", "pattern": "^[A-Za-z_][A-Za-z0-9_]*$"}
+
+
+def _table(properties: dict, keys: set[str], required: tuple[str, ...] = (), **extra) -> dict:
+    missing = keys - set(properties)
+    if missing:  # pragma: no cover - a key added to the loader needs its schema here
+        raise AssertionError(f"schema lacks {sorted(missing)}")
+    return {"type": "object", "additionalProperties": False, "properties": properties,
+            **({"required": list(required)} if required else {}), **extra}
+
+
+def problem_schema() -> dict:
+    """The JSON Schema (draft 2020-12) of a problem file, as plain data."""
+    axis = _table({
+        "name": IDENTIFIER, "lo": NUMBER, "hi": NUMBER,
+        "n": {"type": "integer", "minimum": 2, "description": "number of grid points"},
+        "step": {**POSITIVE, "description": "grid step, in the axis' units (instead of n)"},
+        "periodic": {"type": "boolean", "description": "hi wraps to lo (an angle)"},
+        "units": {"enum": sorted(UNITS), "description": "'deg' axes are written in degrees"},
+    }, AXIS_KEYS, ("name", "lo", "hi"),
+        anyOf=[{"required": ["n"]}, {"required": ["step"]}])
+    control = _table({
+        "name": IDENTIFIER, "lo": NUMBER, "hi": NUMBER,
+        "n": {"type": "integer", "minimum": 1, "description": "evenly spaced values in [lo, hi]"},
+        "periodic": {"type": "boolean", "description": "an angle in radians: linear lookups "
+                     "interpolate it along the shorter arc"},
+    }, CONTROL_KEYS, ("name", "lo", "hi", "n"))
+    one_side = {"type": "object", "minProperties": 1, "maxProperties": 1,
+                "properties": {"le": NUMBER, "ge": NUMBER}, "additionalProperties": False}
+    costs = _table({
+        "running": {**EXPRESSION, "description": "cost per unit time; 1 is minimum time"},
+        "penalty": {**NUMBER, "description": "M, paid on entering the avoid set"},
+        "discount": {"type": "number", "minimum": 0, "description": "beta; > 0 needs no target"},
+    }, COST_KEYS)
+    margin = {"anyOf": [{"const": AUTO_MARGIN},
+                        {"type": "object", "additionalProperties": {
+                            "type": "array", "items": {"type": "number", "minimum": 0},
+                            "minItems": 2, "maxItems": 2}}],
+              "description": "'auto', or { axis = [below, above] } in the axis' units"}
+    solver = _table({
+        "hjb": {"type": "string", "description": "a registered HJB backend, e.g. 'mca-pi'"},
+        "bk": {"enum": ["kolmogorov", "kolmogorov-richardson"]},
+        "tol": POSITIVE, "bk_tol": POSITIVE,
+        "max_iterations": {"type": "integer", "minimum": 1},
+        "bk_margin": margin,
+    }, SOLVER_KEYS)
+    scheme = _table({
+        "accuracy": {"enum": list(ACCURACY_PRESETS)},
+        "name": {"enum": list(SCHEME_NAMES)},
+        "courant": POSITIVE, "max_step": POSITIVE,
+        "substeps": {"type": "integer", "minimum": 1},
+        "precision": {"enum": list(PRECISIONS)},
+    }, SCHEME_KEYS)
+    properties = {
+        "extends": {"type": "string", "description": "another problem file, relative to this one, "
+                    "whose keys this file's override (tables merge, arrays replace)"},
+        "name": {"type": "string"}, "description": {"type": "string"},
+        "generator": {"enum": list(GENERATORS)},
+        "parameters": {"type": "object", "propertyNames": IDENTIFIER,
+                       "additionalProperties": EXPRESSION},
+        "axis": {"type": "array", "minItems": 1, "items": axis},
+        "control": {"type": "array", "minItems": 1, "items": control},
+        "drift": {"type": "object", "additionalProperties": EXPRESSION,
+                  "description": "one expression per axis"},
+        "diffusion": {"type": "object", "additionalProperties": EXPRESSION,
+                      "description": "the diagonal of g, >= 0; missing axes have none"},
+        "target": {"type": "object", "additionalProperties": INTERVAL,
+                   "description": "a closed box: axis = [lo, hi]; unnamed axes are free"},
+        "avoid": {"type": "array", "items": {
+            "type": "object", "minProperties": 1,
+            "additionalProperties": {"anyOf": [INTERVAL, one_side]}}},
+        "costs": costs, "solver": solver, "scheme": scheme,
+    }
+    top = _table(properties, TOP_KEYS | {"extends"},
+                 # a file that extends another may leave these to it
+                 **{"if": {"not": {"required": ["extends"]}},
+                    "then": {"required": ["axis", "control", "drift"]}})
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": SCHEMA_ID,
+            "title": "occtoolbox problem file",
+            "description": "A segment problem: dx = f(x, u) dt + g(x, u) dw on a grid, with a "
+                           "target box and an avoid set (docs/problem-files.md).", **top}
+
+
+def main() -> None:
+    print(json.dumps(problem_schema(), indent=2, sort_keys=False))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,103 @@
+"""How a segment problem's SDE becomes a Markov chain: the discretisation scheme and its options.
+
+Two locally consistent schemes (Kushner and Dupuis, 2001) are offered:
+
+``upwind``
+    Jumps to the ``2 ndim`` grid neighbours with the upwind rates of the paper. Cheap and monotone, but
+    it adds a numerical diffusion of about ``|b_i| h_i / 2`` on every axis.
+``semi-lagrangian``
+    Follows the drift for a step ``tau`` of several cells, splits the noise into ``+-`` points and
+    interpolates them multilinearly to the grid (Camilli and Falcone, 1995). Its interpolation
+    diffusion is ``theta (1 - theta) h^2 / tau``, smaller by about the Courant number. The target is
+    tested on the path itself, not only at grid nodes.
+
+Both produce a :class:`occtoolbox.chains.chain.MarkovChain`, so every solver runs on either.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from occtoolbox.core.checks import choice, integer, real
+from occtoolbox.errors import ArgumentError
+
+SCHEME_NAMES = ("upwind", "semi-lagrangian")
+#: Storage of the jump probabilities: float64, or float32 for grids that would not fit otherwise.
+PRECISIONS = {"double": np.float64, "single": np.float32}
+#: courant, max_step and substeps of a default Scheme (the upwind scheme takes no options).
+_DEFAULT_OPTIONS = (3.0, None, 4)
+
+
+@dataclass(frozen=True)
+class Scheme:
+    """Discretisation scheme of the chain (``[scheme]`` in a problem file).
+
+    Parameters
+    ----------
+    name : {'upwind', 'semi-lagrangian'}
+    courant : float
+        Semi-Lagrangian only: cells the drift crosses in one step on the axis it crosses fastest.
+        Larger steps mean less interpolation diffusion but a coarser time discretisation.
+    max_step : float, optional
+        Semi-Lagrangian only: largest step ``tau`` (time units), for states where drift and noise are
+        nearly zero.
+    substeps : int
+        Semi-Lagrangian only: midpoint-rule steps that follow the drift within one ``tau``; the target
+        and avoid sets are tested after each.
+    precision : {'double', 'single'}
+        Storage of the jump probabilities, either scheme. ``'single'`` (float32) halves the chain's
+        largest array. The solvers then solve the chain as stored, in float64 arithmetic, and their
+        error bounds hold for it; rounding each probability to float32 moves V by about
+        ``1e-7`` times the expected number of jumps, relative (docs/performance.md measures it).
+    """
+
+    name: str = "upwind"
+    courant: float = 3.0
+    max_step: float | None = None
+    substeps: int = 4
+    precision: str = "double"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str):
+            raise ArgumentError(f"scheme name must be a string, got {self.name!r}")
+        choice("scheme", self.name, SCHEME_NAMES)
+        object.__setattr__(self, "courant", real("scheme courant", self.courant, positive=True))
+        if self.courant > 50:
+            raise ArgumentError(f"scheme courant must be at most 50 cells, got {self.courant:g}")
+        if self.max_step is not None:
+            object.__setattr__(self, "max_step",
+                               real("scheme max_step", self.max_step, positive=True))
+        object.__setattr__(self, "substeps",
+                           integer("scheme substeps", self.substeps, minimum=1, maximum=64))
+        choice("scheme precision", self.precision, tuple(PRECISIONS))
+        if self.name == "upwind" and self._options() != _DEFAULT_OPTIONS:
+            raise ArgumentError("courant, max_step and substeps apply to the semi-lagrangian "
+                                "scheme only; remove them or set name = \"semi-lagrangian\"")
+
+    def _options(self) -> tuple:
+        return (self.courant, self.max_step, self.substeps)
+
+    @property
+    def is_default(self) -> bool:
+        return self.name == "upwind" and self.precision == "double"
+
+    @property
+    def dtype(self) -> type:
+        """numpy type of the stored jump probabilities."""
+        return PRECISIONS[self.precision]
+
+    def describe(self) -> dict:
+        """Plain data for the problem hash (precision only where it is not the default, so that
+        existing problems keep their hashes)."""
+        described = {"name": self.name, "courant": self.courant,
+                     "max_step": None if self.max_step is None else self.max_step,
+                     "substeps": self.substeps}
+        if self.precision != "double":
+            described["precision"] = self.precision
+        return described
+
+    def step_cap(self) -> float:
+        return math.inf if self.max_step is None else self.max_step

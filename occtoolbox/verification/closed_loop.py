@@ -1,0 +1,540 @@
+"""The closed-loop check: does U(x) equal the expected time the controller really takes?
+
+:func:`closed_loop` simulates the problem's own SDE ``dx = f(x, u) dt + g(x, u) dw`` by
+Euler-Maruyama under the controller's lookup-table policy, from given states, and compares the Monte
+Carlo mean time to the target with U. The drift and diffusion are the problem file's expressions,
+compiled once into a numba kernel that advances every path by one step; noise comes from numpy's
+generator, so results depend on the seed only, not on the thread count.
+
+Conventions (the same as the Kolmogorov equation that defines U):
+
+- the target is tested on the unclipped state after every step; a target or avoid face lying on a
+  bounded edge of the grid extends beyond that edge;
+- bounded axes are clipped only for the lookup (``edges="free"``, the physical closed loop), or the
+  path is reflected at the edge as the Markov chain is (``edges="reflect"``; a problem with
+  ``[solver] bk_margin`` computes U beyond such edges, for the free closed loop);
+- the avoid set is not absorbing for U, so paths go on through it (``avoid="pass"``) and the fraction
+  that touched it is reported; ``avoid="stop"`` ends them there instead (the HJB's convention).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from numba import njit, prange
+
+from occtoolbox.core._html import html_table
+from occtoolbox.core.checks import boolean, choice, finite_points, integer, real, seed
+from occtoolbox.core.progress import Progress
+from occtoolbox.core.table_kernels import angle_lookup, grid_lookup, in_box
+from occtoolbox.definition.expressions import BINARY, CALL, CONST, NAME, UNARY, Expression
+from occtoolbox.definition.sets import BGK, Box, HalfSpace
+from occtoolbox.errors import ArgumentError, DynamicsError, ResourceError
+
+EDGES = ("free", "reflect")
+AVOID_MODES = ("pass", "stop")
+#: Path status codes.
+RUNNING, REACHED, STOPPED, NONFINITE = 0, 1, 2, 3
+#: Largest time step accepted, as a multiple of :func:`default_dt` (a quarter of a cell per step):
+#: 40 times that crosses ten cells in one step.
+MAX_DT_FACTOR = 40.0
+#: Largest Monte Carlo accepted, in path-steps (an upper bound: finished paths stop).
+MAX_PATH_STEPS = 5e11
+
+_OPS = {"add": "+", "sub": "-", "mul": "*", "truediv": "/", "pow": "**", "neg": "-", "pos": "+"}
+_FUNCS = {"sin": "math.sin", "cos": "math.cos", "tan": "math.tan", "atan2": "math.atan2",
+          "sqrt": "math.sqrt", "exp": "math.exp", "log": "math.log", "abs": "abs", "min": "min",
+          "max": "max"}
+
+
+def expression_source(expr: Expression, prefix: str = "v_") -> str:
+    """Python source of a checked expression, every free name prefixed (``x`` -> ``v_x``).
+
+    Built from the validated postfix program, so only numbers, prefixed identifiers, arithmetic
+    and the whitelisted math functions can appear.
+    """
+    stack: list[str] = []
+    for instruction in expr.program:
+        code = instruction[0]
+        if code == CONST:
+            value = instruction[1]
+            stack.append(repr(value) if math.isfinite(value) else
+                         ("math.nan" if math.isnan(value) else "math.inf"))
+        elif code == NAME:
+            name = instruction[1]
+            stack.append("math.pi" if name == "pi" else prefix + name)
+        elif code == BINARY:
+            right, left = stack.pop(), stack.pop()
+            stack.append(f"({left} {_OPS[instruction[1].__name__]} {right})")
+        elif code == UNARY:
+            stack.append(f"({_OPS[instruction[1].__name__]}{stack.pop()})")
+        elif code == CALL:
+            arity = instruction[2]
+            args = stack[-arity:]
+            del stack[-arity:]
+            stack.append(f"{_FUNCS[instruction[1]]}({', '.join(args)})")
+    return stack[0]
+
+
+_KERNELS: dict = {}
+
+
+def compile_step(problem):
+    """A numba kernel advancing paths by one Euler-Maruyama step under a tabulated policy.
+
+    Cached per (expressions, parameters, names): two controllers of one problem share it.
+    """
+    sde = problem.sde
+    if sde.drift_expressions is None or sde.diffusion_expressions is None:
+        raise ArgumentError("the closed-loop check needs dynamics written as expressions (a problem "
+                            "file), not Python callables")
+    names = problem.grid.names
+    controls = problem.controls.names
+    key = (tuple(e.source for e in sde.drift_expressions),
+           tuple(e.source for e in sde.diffusion_expressions),
+           tuple(sorted(sde.params.items())), names, controls, problem.controls.periodic)
+    if key in _KERNELS:
+        return _KERNELS[key]
+    ndim = len(names)
+    lines = ["def step(X, active, noise, dt, sqdt, lo, step_, n, periodic, table, linear,",
+             "         reflect, edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma_out, out):",
+             "    for q in prange(active.shape[0]):",
+             "        i = active[q]"]
+    for d, name in enumerate(names):
+        lines.append(f"        v_{name} = X[{d}, i]")
+    for name, value in sorted(sde.params.items()):
+        lines.append(f"        v_{name} = {float(value)!r}")
+    for c, (name, angle) in enumerate(zip(controls, problem.controls.periodic, strict=True)):
+        lookup = "angle_lookup" if angle else "grid_lookup"  # a heading along the shorter arc
+        lines.append(f"        v_{name} = {lookup}(table[{c}], X, i, lo, step_, n, periodic, linear)")
+    for d, (b, s) in enumerate(zip(sde.drift_expressions, sde.diffusion_expressions, strict=True)):
+        lines.append(f"        b{d} = {expression_source(b)}")
+        lines.append(f"        s{d} = {expression_source(s)}")
+        lines.append(f"        sigma_out[{d}, q] = abs(s{d})")
+    for d in range(ndim):
+        lines.append(f"        y{d} = X[{d}, i] + b{d} * dt + s{d} * sqdt * noise[{d}, q]")
+    finite = " and ".join(f"math.isfinite(y{d})" for d in range(ndim))
+    lines.append(f"        if not ({finite}):")
+    lines.append("            out[q] = 1")
+    lines.append("            continue")
+    lines.append("        out[q] = 0")
+    for d in range(ndim):
+        lines.append(f"        X[{d}, i] = y{d}")
+    lines.append("        _settle(X, i, lo, step_, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, "
+                 "span, tol)")
+    source = "\n".join(lines)
+    namespace = {"math": math, "prange": prange, "grid_lookup": grid_lookup,
+                 "angle_lookup": angle_lookup, "_settle": _settle}
+    exec(compile(source, f"<closed-loop step of {problem.name}>", "exec"), namespace)
+    kernel = njit(parallel=True, error_model="numpy", cache=False)(namespace["step"])
+    _KERNELS[key] = kernel
+    return kernel
+
+
+@njit(cache=True, error_model="numpy")
+def _settle(X, i, lo, step, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, span, tol):
+    """Wrap periodic coordinates; with ``reflect``, mirror bounded ones at the grid's edges unless
+    the step ended in the target (which is tested on the unreflected state)."""
+    ndim = X.shape[0]
+    for d in range(ndim):
+        if periodic[d]:
+            X[d, i] = lo[d] + (X[d, i] - lo[d]) % (step[d] * n[d])
+    if not reflect or in_box(X, i, t_lo, t_hi, periodic, span, tol):
+        return
+    for d in range(ndim):
+        if not periodic[d]:
+            if X[d, i] < edge_lo[d]:
+                X[d, i] = 2.0 * edge_lo[d] - X[d, i]
+            if X[d, i] > edge_hi[d]:
+                X[d, i] = 2.0 * edge_hi[d] - X[d, i]
+
+
+@njit(cache=True, parallel=True)
+def _inside(X, active, lo, hi, periodic, span, tol, widen, out):
+    """Whether each active path lies in the box ``[lo, hi]`` (periodic axes modulo ``span``), each
+    face moved out by ``widen[d, q]`` (the continuity correction; zeros for none)."""
+    ndim = X.shape[0]
+    for q in prange(active.shape[0]):
+        i = active[q]
+        ok = True
+        for d in range(ndim):
+            x = X[d, i]
+            w = widen[d, q] + tol[d]
+            if periodic[d]:
+                off = (x - lo[d] + w) % span[d]
+                if not off <= hi[d] - lo[d] + 2.0 * w:
+                    ok = False
+                    break
+            elif not (lo[d] - w <= x <= hi[d] + w):
+                ok = False
+                break
+        out[q] = ok
+
+
+def _box_arrays(grid, region) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis bounds of a box or half-space; faces on a bounded grid edge extend beyond it."""
+    lo = np.full(grid.ndim, -np.inf)
+    hi = np.full(grid.ndim, np.inf)
+    if isinstance(region, Box):
+        for name, a, b in region.bounds:
+            d = grid.index(name)
+            lo[d], hi[d] = a, b
+    elif isinstance(region, HalfSpace):
+        d = grid.index(region.axis)
+        if region.side == "le":
+            hi[d] = region.value
+        else:
+            lo[d] = region.value
+    for d, axis in enumerate(grid.axes):
+        if axis.periodic:
+            if np.isinf(lo[d]):
+                lo[d], hi[d] = axis.lo, axis.hi
+            continue
+        tol = 1e-9 * axis.step
+        if lo[d] <= axis.lo + tol:
+            lo[d] = -np.inf
+        if hi[d] >= axis.hi - tol:
+            hi[d] = np.inf
+    return lo, hi
+
+
+@dataclass(frozen=True)
+class StateCheck:
+    """The closed-loop check at one state."""
+
+    state: dict
+    U: float
+    mc_mean: float
+    ci95: tuple[float, float]
+    bias: float
+    reached: float
+    avoided: float
+    timeouts: float
+    runs: int
+    U_error: float = math.nan
+
+    @property
+    def within(self) -> bool:
+        """|U - MC| <= max(2% of MC, the CI half-width): the accuracy target of the trust issue."""
+        half = 0.5 * (self.ci95[1] - self.ci95[0])
+        return bool(math.isfinite(self.mc_mean)
+                    and abs(self.U - self.mc_mean) <= max(0.02 * self.mc_mean, half))
+
+    @property
+    def covered(self) -> bool | None:
+        """Whether the controller's a posteriori error estimate covers the measured error:
+        ``|U - MC| <= U_error + the CI half-width`` (``None`` without an estimate)."""
+        if not math.isfinite(self.U_error):
+            return None
+        half = 0.5 * (self.ci95[1] - self.ci95[0])
+        return bool(math.isfinite(self.mc_mean) and abs(self.U - self.mc_mean) <= self.U_error + half)
+
+    def to_dict(self) -> dict:
+        return {"state": self.state, "U": self.U, "mc_mean": self.mc_mean, "ci95": list(self.ci95),
+                "bias": self.bias, "reached": self.reached, "avoided": self.avoided,
+                "timeouts": self.timeouts, "runs": self.runs, "within": self.within,
+                "U_error": self.U_error if math.isfinite(self.U_error) else None,
+                "covered": self.covered}
+
+
+@dataclass(frozen=True)
+class ClosedLoopResult:
+    """Per-state results of :func:`closed_loop` and the settings that produced them."""
+
+    states: tuple[StateCheck, ...]
+    dt: float
+    lookup: str
+    edges: str
+    avoid: str
+    seed: int
+    max_time: float
+    seconds: float
+    options: dict = field(default_factory=dict)
+    #: The recorded paths (``closed_loop(record=N)``): shape ``(N, ndim, steps + 1)``, internal units.
+    paths: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def _repr_html_(self) -> str:
+        worst = max((abs(s.bias) for s in self.states if math.isfinite(s.bias)), default=math.nan)
+        return html_table(f"ClosedLoopResult: {len(self.states)} states", [
+            ("within max(2%, CI95)", f"{sum(s.within for s in self.states)} of {len(self.states)}"),
+            ("estimate covers", "no estimate" if self.covered is None else
+             f"{self.covered} of {len(self.states)}"),
+            ("worst |bias|", f"{100 * worst:.2f}%"), ("dt", f"{self.dt:g}"),
+            ("lookup", self.lookup), ("edges", self.edges), ("seed", self.seed),
+            ("seconds", f"{self.seconds:.1f}")])
+
+    @property
+    def covered(self) -> int | None:
+        """States whose U error estimate covers the measured error (``None`` without estimates)."""
+        flags = [s.covered for s in self.states if s.covered is not None]
+        return sum(flags) if flags else None
+
+    def to_dict(self) -> dict:
+        return {"states": [s.to_dict() for s in self.states],
+                "settings": {"dt": self.dt, "lookup": self.lookup, "edges": self.edges,
+                             "avoid": self.avoid, "seed": self.seed, "max_time": self.max_time},
+                "within": sum(s.within for s in self.states), "covered": self.covered,
+                "seconds": round(self.seconds, 3)}
+
+    def __repr__(self) -> str:
+        inside = sum(s.within for s in self.states)
+        worst = max((abs(s.bias) for s in self.states if math.isfinite(s.bias)), default=math.nan)
+        return (f"ClosedLoopResult({len(self.states)} states, dt={self.dt:g}, {self.lookup} lookup: "
+                f"{inside} within max(2%, CI95), worst |bias| {worst:.3g})")
+
+
+def default_dt(problem, samples: int = 20_000, fraction: float = 0.25) -> float:
+    """A time step of ``fraction`` of the median time a path takes to cross one cell.
+
+    The crossing rate ``sum_i |b_i| / h_i + sigma_i^2 / h_i^2`` is evaluated at up to ``samples``
+    grid states for every control; on the paper grid this gives about 0.05.
+    """
+    grid = problem.grid
+    rng = np.random.default_rng(0)
+    idx = rng.choice(grid.size, size=min(samples, grid.size), replace=False)
+    x = np.stack(np.unravel_index(idx, grid.shape))
+    pts = np.stack([a.points[x[d]] for d, a in enumerate(grid.axes)])
+    h = grid.steps[:, None]
+    rates = []
+    for u in problem.controls.values:
+        b, s = problem.sde.evaluate(pts, u)
+        rates.append(np.sum(np.abs(b) / h + s**2 / h**2, axis=0))
+    rate = np.median(np.concatenate(rates))
+    if not (np.isfinite(rate) and rate > 0):
+        raise DynamicsError("cannot choose a time step: the drift and diffusion are zero or not "
+                            "finite on the grid; pass dt")
+    return float(fraction / rate)
+
+
+def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
+                lookup: str = "nearest", seed_: int = 0, max_time: float | None = None,
+                edges: str = "free", avoid: str = "pass", correction: bool = True,
+                progress: bool = False, record: int = 0, **kwargs) -> ClosedLoopResult:
+    """Monte Carlo of the closed loop from ``states``, against the controller's U.
+
+    Parameters
+    ----------
+    controller : SegmentController
+        With its problem definition (every controller solved or loaded from a problem file has it).
+    states : array, shape (ndim,) or (ndim, n)
+        Initial states in internal units (radians).
+    runs : int
+        Paths per state.
+    dt : float, optional
+        Euler-Maruyama step; default :func:`default_dt`.
+    lookup : {'nearest', 'linear'}
+        How the policy and U are read between grid points.
+    seed_ : int
+        Seed of the noise (also accepted as ``seed=``).
+    max_time : float, optional
+        Paths still running then count as timeouts; default ``10 * max U``.
+    edges : {'free', 'reflect'}
+    avoid : {'pass', 'stop'}
+    correction : bool
+        Move the target's faces out by ``0.5826 sigma_d sqrt(dt)`` (see :data:`BGK`).
+    record : int
+        Keep every step of the first ``record`` paths from the first state (``result.paths``, for
+        pictures); a path that ended keeps its last state.
+
+    Returns
+    -------
+    ClosedLoopResult
+    """
+    if "seed" in kwargs:
+        seed_ = kwargs.pop("seed")
+    if kwargs:
+        raise ArgumentError(f"unknown arguments {sorted(kwargs)}")
+    from occtoolbox.solving.segment import SegmentController
+
+    if not isinstance(controller, SegmentController):
+        raise ArgumentError(f"controller must be a SegmentController (solve_segment or "
+                            f"SegmentController.load), got {type(controller).__name__}")
+    problem = controller.problem
+    if problem is None:
+        raise ArgumentError("the controller carries no problem definition; solve it from a problem "
+                            "file to check it")
+    if problem.target is None:
+        raise ArgumentError("the problem has no target, so there is no time to the target to check")
+    grid = problem.grid
+    x0 = grid.require_inside(finite_points(states, grid.names))
+    runs = integer("runs", runs, minimum=2, maximum=10**7)
+    choice("lookup", lookup, ("nearest", "linear"))
+    choice("edges", edges, EDGES)
+    choice("avoid", avoid, AVOID_MODES)
+    seed_ = seed("seed", seed_)
+    correction = boolean("correction", correction)
+    record = integer("record", record, minimum=0, maximum=runs)
+    suggested = default_dt(problem)
+    dt = suggested if dt is None else real("dt", dt, positive=True)
+    if dt > MAX_DT_FACTOR * suggested:
+        # a step that jumps many cells at once measures the time step, not the controller
+        raise ArgumentError(f"dt = {dt:g} is more than {MAX_DT_FACTOR:g} times the step at which a "
+                            f"path crosses a quarter of a cell ({suggested:.3g}); use a dt of about "
+                            f"{suggested:.3g} or less")
+    U_max = float(np.max(controller.time_grid))
+    max_time = real("max_time", max_time, positive=True) if max_time is not None else \
+        max(10.0 * U_max, 100.0 * dt)
+    steps = int(math.ceil(max_time / dt))
+    paths = runs * x0.shape[1]
+    if float(paths) * steps > MAX_PATH_STEPS:
+        raise ResourceError(f"{paths:,} paths x {steps:,} steps is more than {MAX_PATH_STEPS:.0e} "
+                            "path-steps; use fewer runs or states, a larger dt or a smaller max_time")
+
+    start = time.perf_counter()
+    kernel = compile_step(problem)
+    axes = grid.axes
+    lo = np.array([a.lo for a in axes])
+    step = grid.steps.astype(float)
+    n = np.array([a.n for a in axes], dtype=np.int64)
+    periodic = grid.periodic
+    # one contiguous row per control, so that each lookup reads a flat table
+    table = np.ascontiguousarray(controller.controls.values[controller.policy_grid].T, dtype=float)
+    edge_lo = np.array([a.lo for a in axes])
+    edge_hi = np.array([a.hi for a in axes])
+    span = np.array([a.hi - a.lo for a in axes])
+    tol = 1e-9 * step
+    target = _box_arrays(grid, problem.target) if problem.target is not None else None
+    avoid_boxes = [_box_arrays(grid, r) for r in problem.avoid]
+    # no target: a box nothing lies in, so reflection is never skipped
+    t_lo, t_hi = target if target is not None else (np.full(grid.ndim, np.inf),
+                                                    np.full(grid.ndim, -np.inf))
+
+    X = np.repeat(x0, runs, axis=1)
+    X = np.ascontiguousarray(X)
+    t_end = np.full(paths, np.nan)
+    status = np.zeros(paths, dtype=np.int8)
+    touched = np.zeros(paths, dtype=bool)
+    active = np.arange(paths, dtype=np.int64)
+    rng = np.random.default_rng(seed_)
+    sqdt = math.sqrt(dt)
+    flag = np.zeros(paths, dtype=np.bool_)
+    bad = np.zeros(paths, dtype=np.int8)
+    bar = Progress("check", progress, quantity="paths left")
+
+    sigma = np.zeros((grid.ndim, paths))  # each path's |g| of its last step, per axis
+    no_widening = np.zeros((grid.ndim, paths))
+
+    def mark(region, into, widen):
+        lo_, hi_ = region
+        _inside(X, active, lo_, hi_, periodic, span, tol, widen, into)
+        return into[: active.size]
+
+    trace = [X[:, :record].copy()] if record else None
+    k = 0
+    while active.size and k <= steps:
+        t = k * dt
+        if target is not None:
+            widen = BGK * sqdt * sigma[:, : active.size] if correction else no_widening
+            hit = mark(target, flag, widen).copy()
+            status[active[hit]] = REACHED
+            t_end[active[hit]] = t
+        else:
+            hit = np.zeros(active.size, dtype=bool)
+        for region in avoid_boxes:
+            inside = mark(region, flag, no_widening) & ~hit
+            touched[active[inside]] = True
+            if avoid == "stop":
+                status[active[inside]] = STOPPED
+                t_end[active[inside]] = t
+                hit |= inside
+        active = active[~hit]
+        if not active.size or k == steps:
+            break
+        noise = rng.standard_normal((grid.ndim, active.size))
+        kernel(X, active, noise, dt, sqdt, lo, step, n, periodic, table, lookup == "linear",
+               edges == "reflect", edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma, bad)
+        if bad[: active.size].any():
+            q = int(np.argmax(bad[: active.size]))
+            i = active[q]
+            where = ", ".join(f"{a.name}={X[d, i] / a.scale:.6g}{' ' + a.units if a.units else ''}"
+                              for d, a in enumerate(axes))
+            raise DynamicsError(f"the drift or diffusion is NaN or infinite at {where} (t = {t:g}) "
+                                "in the closed loop; fix the dynamics there")
+        if trace is not None and active[0] < record:  # active stays sorted
+            trace.append(X[:, :record].copy())
+        k += 1
+        bar.update(k, float(active.size))
+    bar.close(k, float(active.size))
+
+    results = []
+    U = controller.expected_time(x0, lookup=lookup)
+    U_error = controller.expected_time_error(x0, lookup=lookup)
+    U_error = np.full(x0.shape[1], np.nan) if U_error is None else U_error
+    for j in range(x0.shape[1]):
+        sl = slice(j * runs, (j + 1) * runs)
+        reached = status[sl] == REACHED
+        times = t_end[sl][reached]
+        if times.size >= 2:
+            mean = float(times.mean())
+            half = 1.96 * float(times.std(ddof=1)) / math.sqrt(times.size)
+        else:
+            mean, half = (float(times.mean()) if times.size else math.nan), math.inf
+        state = {a.name: float(x0[d, j] / a.scale) for d, a in enumerate(axes)}
+        results.append(StateCheck(
+            state, float(U[j]), mean, (mean - half, mean + half),
+            (float(U[j]) - mean) / mean if mean > 0 else math.nan,
+            float(reached.mean()), float(touched[sl].mean()),
+            float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j])))
+    recorded = None if trace is None else np.stack(trace, axis=-1).transpose(1, 0, 2)
+    return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
+                            time.perf_counter() - start, {"correction": correction}, recorded)
+
+
+def closed_loop_paths(controller, state, count: int, *, dt: float | None = None, seed_: int = 0,
+                      lookup: str = "nearest", max_time: float | None = None) -> np.ndarray:
+    """``count`` closed-loop paths from one state, as :func:`closed_loop` flies them, for pictures
+    (:meth:`occtoolbox.solving.segment.SegmentController.plot`): shape ``(count, ndim, steps + 1)``, internal
+    units; a path that ended keeps its last state."""
+    count = integer("paths", count, minimum=1, maximum=1000)
+    x0 = finite_points(state, controller.grid.names)
+    if x0.shape[1] != 1:
+        raise ArgumentError(f"paths start from one state, got {x0.shape[1]}")
+    result = closed_loop(controller, x0, runs=max(count, 2), dt=dt, lookup=lookup, seed_=seed_,
+                         max_time=max_time, record=count)
+    return result.paths
+
+
+def sample_states(controller, count: int, seed_: int = 0) -> np.ndarray:
+    """``count`` grid states drawn uniformly from the states outside the target and avoid set."""
+    problem = controller.problem
+    count = integer("sample", count, minimum=1, maximum=100_000)
+    free = np.flatnonzero(~(problem.target_mask | problem.avoid_mask))
+    if free.size == 0:
+        raise ArgumentError("no grid state lies outside the target and the avoid set")
+    if count > free.size:
+        raise ArgumentError(f"sample: {count:,} states asked for, but only {free.size:,} grid states "
+                            f"lie outside the target and the avoid set; give at most {free.size:,}")
+    rng = np.random.default_rng(seed_)
+    pick = rng.choice(free, size=count, replace=False)
+    return problem.coordinates[:, np.sort(pick)]
+
+
+def plot(result: ClosedLoopResult, path) -> None:
+    """U against the Monte Carlo mean, with 95% CI bars and the 2% band."""
+
+    from occtoolbox.core._io import new_figure, save_figure
+
+    mc = np.array([s.mc_mean for s in result.states])
+    U = np.array([s.U for s in result.states])
+    half = np.array([0.5 * (s.ci95[1] - s.ci95[0]) for s in result.states])
+    fig, ax = new_figure(figsize=(5.5, 5))
+    ok = np.array([s.within for s in result.states])
+    ax.errorbar(mc[ok], U[ok], xerr=half[ok], fmt="o", color="tab:blue", ms=4, capsize=2,
+                label="within max(2%, CI95)")
+    ax.errorbar(mc[~ok], U[~ok], xerr=half[~ok], fmt="o", color="tab:red", ms=4, capsize=2,
+                label="outside")
+    finite = np.isfinite(mc)
+    top = float(max(np.nanmax(U), np.nanmax(mc[finite]) if finite.any() else 1.0)) * 1.05
+    line = np.array([0.0, top])
+    ax.plot(line, line, color="black", lw=1)
+    ax.fill_between(line, 0.98 * line, 1.02 * line, color="gray", alpha=0.2, label="±2%")
+    ax.set_xlabel("closed-loop Monte Carlo mean time")
+    ax.set_ylabel("controller's U")
+    ax.set_title(f"Closed-loop check: {ok.sum()} of {ok.size} within (dt = {result.dt:g}, "
+                 f"{result.lookup})", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    save_figure(fig, path)
