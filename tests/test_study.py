@@ -442,3 +442,22 @@ def test_a_tls_scheduler_with_mutual_certificates_gives_the_same_table(study_dir
 
 def load_result(out: Path):
     return study_module.StudyResult(out, {})
+
+
+def test_figures_of_a_study_where_nothing_was_captured_say_so_without_a_warning(tmp_path):
+    """Every run timed out (a dt far too large, say): the figures are still drawn, each with a word
+    where its data would be, and matplotlib's empty-legend warning does not reach the user."""
+    import warnings
+    from types import SimpleNamespace
+
+    from occtoolbox.intercept.study_figures import FIGURES, draw_all
+
+    cells = [{"p": 0.05}, {"p": 0.2}]
+    spec = SimpleNamespace(cells=lambda: cells, name="none", draws=1, runs=2,
+                           base=SimpleNamespace(p=0.05))
+    rows = [{"cell": c, "draw": 0, "mode": mode, "mean_time": None, "switch_counts": []}
+            for c in range(2) for mode in ("switching", "no_switching")]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        paths = draw_all(spec, rows, tmp_path)
+    assert [p.name for p in paths] == list(FIGURES) and all(p.stat().st_size > 0 for p in paths)

@@ -29,6 +29,15 @@ def _label(cell: dict) -> str:
     return ", ".join(f"{k.removeprefix('parameters.')}={v}" for k, v in cell.items()) or "base"
 
 
+def _legend(ax, empty: str, show: bool = True) -> None:
+    """A legend of the cells drawn (``show``: not too many for one); where none was, ``empty`` says
+    why in the picture, not matplotlib's warning about an empty legend on stderr."""
+    if not ax.get_legend_handles_labels()[0]:
+        ax.text(0.5, 0.5, empty, transform=ax.transAxes, ha="center", va="center", fontsize=9)
+    elif show:
+        ax.legend(fontsize=7)
+
+
 def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
     cells = spec.cells()
     paths = []
@@ -45,7 +54,7 @@ def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
     ax.set_title(f"{spec.name}: {spec.draws} draws x {spec.runs} runs per cell")
     ax.grid(alpha=0.3)
     if len(cells) <= 12:
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7)  # the paper's line is always labelled
     paths.append(save_figure(fig, out / FIGURES[0]))
 
     fig, ax = new_figure(figsize=(6.5, 4.2))
@@ -70,14 +79,14 @@ def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
     ax.set_ylabel("benefit: 1 - median ratio")
     ax.set_title("what switching buys, against p")
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7)
+    _legend(ax, "no draw was captured in both modes")
     paths.append(save_figure(fig, out / FIGURES[1]))
 
     fig, ax = new_figure(figsize=(6.5, 4.2))
     width = 0.8 / max(1, len(cells))
     for i, cell in enumerate(cells):
         counts = [r["switch_counts"] for r in rows if r["cell"] == i and r["mode"] == "switching"]
-        if not counts:
+        if not counts or not any(sum(c) for c in counts):
             continue
         total = np.zeros(max(len(c) for c in counts))
         for c in counts:
@@ -87,7 +96,6 @@ def draw_all(spec, rows: list[dict], out: Path) -> list[Path]:
     ax.set_xlabel("switches per run")
     ax.set_ylabel("fraction of runs")
     ax.set_title("switch counts with switching")
-    if len(cells) <= 12:
-        ax.legend(fontsize=7)
+    _legend(ax, "no run was simulated with switching", show=len(cells) <= 12)
     paths.append(save_figure(fig, out / FIGURES[2]))
     return paths
