@@ -461,3 +461,14 @@ def test_figures_of_a_study_where_nothing_was_captured_say_so_without_a_warning(
         warnings.simplefilter("error")
         paths = draw_all(spec, rows, tmp_path)
     assert [p.name for p in paths] == list(FIGURES) and all(p.stat().st_size > 0 for p in paths)
+
+
+def test_a_swept_value_that_makes_the_segment_unusable_is_blamed_on_its_axis(study_dir):
+    """A ground vehicle five times faster than the pursuer, backwards, leaves 0.5% of the states
+    able to reach the target: the study names the swept axis and value, not the problem file."""
+    text = (study_dir / "study.toml").read_text()
+    assert '"parameters.v_G" = [0.4, 0.5]' in text
+    bad = study_dir / "unusable.toml"
+    bad.write_text(text.replace('"parameters.v_G" = [0.4, 0.5]', '"parameters.v_G" = [0.4, -5.0]'))
+    with pytest.raises(ProblemFileError, match=r"axes\.parameters\.v_G.*v_G = -5\.0 gives an unusable"):
+        run_study(load_study(bad), out=study_dir / "unusable", workers=1)

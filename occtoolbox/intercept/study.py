@@ -41,6 +41,7 @@ from occtoolbox.errors import (
     OutputExistsError,
     OutputPathError,
     ProblemFileError,
+    UnusableResultError,
     warn_caller,
 )
 
@@ -647,7 +648,9 @@ def run_study(spec: StudySpec, client=None, out: str | Path = "occtoolbox-study"
         every = pieces(spec)
         todo = [piece for piece in every if _piece_file(out, piece) not in done]
         needed = {hashes[piece[0]] for piece in todo}
-        controllers = _controllers(spec, {h: problems[h] for h in needed}, out, client, notes)
+        swept = {hashes[i]: {k: v for k, v in sorted(cell.items()) if k.startswith("parameters.")}
+                 for i, cell in enumerate(cells)}
+        controllers = _controllers(spec, {h: problems[h] for h in needed}, out, client, notes, swept)
         stages["segments"] = time.perf_counter() - start - stages["cluster"]
         if todo:
             _warm_up(client, spec, cells[todo[0][0]], controllers[hashes[todo[0][0]]], threads)
@@ -807,6 +810,10 @@ def _warm_up(client, spec: StudySpec, cell: Mapping, controller, threads: int) -
         _unguarded(value)
 
 
+def _cell_values(values: Mapping) -> str:
+    return ", ".join(f"{k} = {v!r}" for k, v in values.items())
+
+
 def _segments(spec: StudySpec, cells: Mapping[int, dict]) -> tuple[dict[int, str], dict]:
     """Each cell's segment hash, and each distinct segment problem by hash. A problem is built once
     per distinct set of ``parameters.*`` values (0.3 s each on the paper grid), not once per cell."""
@@ -818,9 +825,9 @@ def _segments(spec: StudySpec, cells: Mapping[int, dict]) -> tuple[dict[int, str
             try:
                 by_parameters[key] = cell_problem(spec, cell)
             except ProblemFileError as exc:  # the swept value is at fault, not the problem file
-                values = ", ".join(f"{k} = {v!r}" for k, v in key)
                 raise ProblemFileError(spec.source, "axes." + ", axes.".join(k for k, _ in key),
-                                       f"the cell {values} makes the segment problem invalid "
+                                       f"the cell {_cell_values(dict(key))} makes the segment "
+                                       "problem invalid "
                                        f"({exc}); change those axis values") from None
         hashes[i] = by_parameters[key].hash
     return hashes, {problem.hash: problem for problem in by_parameters.values()}
@@ -842,7 +849,8 @@ def _check_controller_files(out: Path, notes: list[str]) -> None:
             _set_aside(out, path, str(exc).removeprefix(f"{path}: ")[:160], notes)
 
 
-def _controllers(spec: StudySpec, problems: Mapping, out: Path, client, notes: list[str]) -> dict:
+def _controllers(spec: StudySpec, problems: Mapping, out: Path, client, notes: list[str],
+                 swept: Mapping[str, Mapping] | None = None) -> dict:
     """One future per distinct segment (by hash), solved once per study and kept in ``out``.
 
     Each is a task, not scattered data, so that Dask can compute it again if the worker holding it
@@ -864,7 +872,17 @@ def _controllers(spec: StudySpec, problems: Mapping, out: Path, client, notes: l
         future = client.submit(_guarded, segment_controller, definition, str(spec.base.problem),
                                str(path.resolve()), key=f"segment-{problem.hash[:16]}")
         if not path.is_file():
-            _unguarded(future.result()).save(path, overwrite=True)  # the study's own folder
+            try:
+                controller = _unguarded(future.result())
+            except UnusableResultError as exc:
+                values = (swept or {}).get(problem.hash)
+                if not values:  # the base problem's own failure
+                    raise
+                # as an invalid swept value is (_segments): the axes are at fault, not the file
+                raise ProblemFileError(spec.source, "axes." + ", axes.".join(values),
+                                       f"the cell {_cell_values(values)} gives an unusable "
+                                       f"controller ({exc}); change those axis values") from None
+            controller.save(path, overwrite=True)  # the study's own folder
         futures[problem.hash] = future
     return futures
 
