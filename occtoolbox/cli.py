@@ -325,7 +325,8 @@ def cmd_plot(args) -> int:
     text = (f"wrote {args.out}: {args.what} on {where}"
             + (f", range [{payload['range'][0]:.4g}, {payload['range'][1]:.4g}]"
                if payload["range"] else "")
-            + (f", {payload['paths']} closed-loop paths" if paths is not None else ""))
+            + (f", {payload['paths']} closed-loop path{'s' * (payload['paths'] != 1)}"
+               if paths is not None else ""))
     _emit(args, payload, text)
     return 0
 
