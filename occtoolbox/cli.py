@@ -1,7 +1,7 @@
 """Stochastic optimal feedback control: solve a problem file, check, plot and export controllers.
 
 Commands: ``occtoolbox solve | query | check | plot | converge | simulate | reproduce | study |
-mintime | export | validate``.
+mintime | export | validate | schema``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
@@ -28,8 +28,6 @@ from .errors import ArgumentError, ConvergenceWarning, OcctError, UnusableResult
 
 def _emit(args, payload: dict, text: str) -> None:
     print(dumps(payload) if args.json else text)
-
-
 
 
 # --------------------------------------------------------------------------- solve
@@ -234,6 +232,23 @@ def cmd_validate(args) -> int:
                "convergence": report.convergence}
     _emit(args, payload, validation.format_table(report.checks))
     return 0 if report.passed else 1
+
+
+# --------------------------------------------------------------------------- schema
+#: The files that have a JSON Schema: kind -> (module, function). Imported when asked for.
+SCHEMAS = {"problem": ("occtoolbox.definition.schema", "problem_schema"),
+           "scenario": ("occtoolbox.intercept.schemas", "scenario_schema"),
+           "study": ("occtoolbox.intercept.schemas", "study_schema")}
+
+
+def cmd_schema(args) -> int:
+    import importlib
+
+    from .definition.schema import to_json
+
+    module, function = SCHEMAS[args.kind]
+    print(to_json(getattr(importlib.import_module(module), function)()), end="")
+    return 0
 
 
 # --------------------------------------------------------------------------- check
@@ -676,6 +691,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="PNG of the MCA vs CasADi convergence")
     p.add_argument("--force", action="store_true", help="overwrite an existing plot")
     p.set_defaults(func=cmd_validate)
+
+    p = common(sub.add_parser("schema", help="the JSON Schema of a kind of file, for editors "
+                              "(problems/*.schema.json are these)"))
+    p.add_argument("kind", choices=tuple(SCHEMAS), help="the kind of file")
+    p.set_defaults(func=cmd_schema)
     return parser
 
 

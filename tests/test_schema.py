@@ -1,5 +1,6 @@
-"""The JSON Schema of problem files (issue 24, item 4): current with the loader's own key tables,
-valid, passed by every shipped problem file, and failing a bad file at the key the loader names."""
+"""The JSON Schemas of problem, scenario and study files (issue 24, item 4): current with the
+loaders' own key tables, valid, passed by every shipped file, and failing a bad file at the key the
+loader names."""
 
 from __future__ import annotations
 
@@ -17,6 +18,8 @@ jsonschema = pytest.importorskip("jsonschema", reason="the schema tests need jso
 
 SHIPPED_SCHEMA = path("problem.schema.json")
 PROBLEMS = sorted(p.name for p in SHIPPED_SCHEMA.parent.glob("*.toml") if "scenario" not in p.name)
+SCENARIOS = sorted(p.name for p in SHIPPED_SCHEMA.parent.glob("*scenario*.toml"))
+STUDIES = sorted(p.name for p in SHIPPED_SCHEMA.parent.glob("studies/*.toml"))
 
 
 @pytest.fixture(scope="module")
@@ -28,7 +31,7 @@ def validator():
 
 def test_the_shipped_schema_is_the_generated_one():
     assert json.loads(SHIPPED_SCHEMA.read_text()) == problem_schema(), \
-        "regenerate: python -m occtoolbox.definition.schema > problems/problem.schema.json"
+        "regenerate: occtoolbox schema problem > problems/problem.schema.json"
 
 
 @pytest.mark.parametrize("name", PROBLEMS)
@@ -73,3 +76,114 @@ def test_a_file_that_extends_another_needs_no_axes_of_its_own(validator):
     assert not list(validator.iter_errors({"extends": "multi_vehicle_intercept.toml",
                                            "parameters": {"v_G": 0.7}}))
     assert list(validator.iter_errors({"parameters": {"v_G": 0.7}}))
+
+
+# ---------------------------------------------------------------- scenario and study files
+def _validator(kind: str):
+    schema = json.loads(path(f"{kind}.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    return jsonschema.Draft202012Validator(schema)
+
+
+@pytest.mark.parametrize("kind", ["problem", "scenario", "study"])
+def test_occtoolbox_schema_prints_the_shipped_file(kind, capsys):
+    from occtoolbox.cli import main
+
+    assert main(["schema", kind]) == 0
+    assert capsys.readouterr().out == path(f"{kind}.schema.json").read_text(), \
+        f"regenerate: occtoolbox schema {kind} > problems/{kind}.schema.json"
+
+
+@pytest.mark.parametrize("kind, name, line", [
+    *[("scenario", n, "#:schema ./scenario.schema.json") for n in SCENARIOS],
+    *[("study", n, "#:schema ../study.schema.json") for n in STUDIES]])
+def test_every_shipped_scenario_and_study_file_passes(kind, name, line):
+    file = SHIPPED_SCHEMA.parent / ("studies/" + name if kind == "study" else name)
+    text = file.read_text()
+    assert text.splitlines()[0] == line  # editors find the schema
+    errors = [e.message for e in _validator(kind).iter_errors(tomllib.loads(text))]
+    assert not errors, errors
+
+
+def test_each_schema_refuses_the_other_kinds():
+    problem = tomllib.loads(path("multi_vehicle_intercept.toml").read_text())
+    scenario = tomllib.loads(path("five_vehicle_scenario.toml").read_text())
+    study = tomllib.loads((SHIPPED_SCHEMA.parent / "studies" / "p_sweep.toml").read_text())
+    for kind, others in (("scenario", (problem, study)), ("study", (problem, scenario))):
+        assert all(list(_validator(kind).iter_errors(o)) for o in others), kind
+
+
+def _toml(data: dict) -> str:
+    """TOML of the small files below: scalars and lists, then tables, then arrays of tables."""
+    def value(v):
+        return str(v).lower() if isinstance(v, bool) else json.dumps(v)
+
+    def tables(v):
+        return isinstance(v, list) and bool(v) and isinstance(v[0], dict)
+
+    lines = [f"{k} = {value(v)}" for k, v in data.items() if not isinstance(v, dict) and not tables(v)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines += [f"[{k}]", *(f'"{kk}" = {value(vv)}' for kk, vv in v.items())]
+        elif tables(v):
+            for entry in v:
+                lines += [f"[[{k}]]", *(f"{kk} = {value(vv)}" for kk, vv in entry.items())]
+    return "\n".join(lines) + "\n"
+
+
+SCENARIO = {"problem": "p.toml", "pursuer": {"x": 0.0, "y": 0.0, "heading_deg": 0.0},
+            "vehicle": [{"x": 100.0, "y": 0.0, "heading_deg": 90.0}]}
+
+
+@pytest.mark.parametrize("edit, where, key", [
+    ({"vehicles": 3}, [], None),
+    ({"switching": {"p": 1.5}}, ["switching", "p"], "switching.p"),
+    ({"simulation": {"lookup": "cubic"}}, ["simulation", "lookup"], "simulation.lookup"),
+    ({"simulation": {"runs": 0}}, ["simulation", "runs"], "simulation.runs"),
+    ({"switching": {"enabled": "yes"}}, ["switching", "enabled"], "switching.enabled"),
+    ({"vehicle": [{"x": 100.0, "y": 0.0}]}, ["vehicle", 0], "vehicle[0].heading_deg"),
+    ({"pursuer": {"x": 0.0, "y": 0.0, "heading_deg": 0.0, "speed": 1.0}}, ["pursuer"],
+     "pursuer.speed"),
+])
+def test_a_bad_scenario_fails_the_schema_where_the_loader_refuses_it(tmp_path, edit, where, key):
+    from occtoolbox.intercept import load_scenario
+
+    (tmp_path / "p.toml").write_text("")  # the loader checks only that the problem file exists
+    data = {**SCENARIO, **edit}
+    errors = list(_validator("scenario").iter_errors(data))
+    assert errors and any(list(e.absolute_path)[:len(where)] == where for e in errors), \
+        [(list(e.absolute_path), e.message) for e in errors]
+    (tmp_path / "s.toml").write_text(_toml(data))
+    assert tomllib.loads((tmp_path / "s.toml").read_text()) == data
+    with pytest.raises(ProblemFileError) as refused:
+        load_scenario(tmp_path / "s.toml")
+    assert (f"'{key}" if key else "unknown key") in str(refused.value), str(refused.value)
+
+
+STUDY = {"name": "s", "base": str(path("five_vehicle_scenario.toml")), "draws": 2, "runs": 10,
+         "axes": {"p": [0.05, 0.1]}}
+
+
+@pytest.mark.parametrize("edit, where, key", [
+    ({"cells": 4}, [], None),
+    ({"draws": 0}, ["draws"], "draws"),
+    ({"runs": 1}, ["runs"], "runs"),
+    ({"name": "a/../b"}, ["name"], "name"),
+    ({"axes": {"p": [1.5]}}, ["axes", "p"], "axes.p"),
+    ({"axes": {"lookup": ["cubic"]}}, ["axes", "lookup"], "axes.lookup"),
+    ({"axes": {"dt": [0.0]}}, ["axes", "dt"], "axes.dt"),
+    ({"axes": {"speed": [1.0]}}, ["axes"], "axes.speed"),
+    ({"axes": {"parameters.v_G": []}}, ["axes", "parameters.v_G"], "axes.parameters.v_G"),
+])
+def test_a_bad_study_fails_the_schema_where_the_loader_refuses_it(tmp_path, edit, where, key):
+    from occtoolbox.intercept.study import load_study
+
+    data = {**STUDY, **edit}
+    errors = list(_validator("study").iter_errors(data))
+    assert errors and any(list(e.absolute_path)[:len(where)] == where for e in errors), \
+        [(list(e.absolute_path), e.message) for e in errors]
+    (tmp_path / "s.toml").write_text(_toml(data))
+    assert tomllib.loads((tmp_path / "s.toml").read_text()) == data
+    with pytest.raises(ProblemFileError) as refused:
+        load_study(tmp_path / "s.toml")
+    assert (f"'{key}" if key else "unknown key") in str(refused.value), str(refused.value)

@@ -8,7 +8,7 @@ An editor with a TOML language server (Even Better TOML / Taplo) reads a first l
 ``#:schema ./problem.schema.json``. The loader stays the judge: it also checks what a schema
 cannot, such as expressions, names that shadow one another and the grid's size.
 
-    python -m occtoolbox.definition.schema > problems/problem.schema.json
+    occtoolbox schema problem > problems/problem.schema.json
 """
 
 from __future__ import annotations
@@ -28,7 +28,9 @@ from occtoolbox.definition.problem_file import (
 )
 from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES
 
-SCHEMA_ID = "https://occtoolbox.example/problem.schema.json"
+SCHEMA_URL = "https://occtoolbox.example/{}.schema.json"
+SCHEMA_ID = SCHEMA_URL.format("problem")
+DRAFT = "https://json-schema.org/draft/2020-12/schema"
 NUMBER = {"type": "number"}
 POSITIVE = {"type": "number", "exclusiveMinimum": 0}
 INTERVAL = {"type": "array", "items": NUMBER, "minItems": 2, "maxItems": 2,
@@ -38,7 +40,8 @@ EXPRESSION = {"anyOf": [NUMBER, {"type": "string"}],
 IDENTIFIER = {"type": "string", "pattern": "^[A-Za-z_][A-Za-z0-9_]*$"}
 
 
-def _table(properties: dict, keys: set[str], required: tuple[str, ...] = (), **extra) -> dict:
+def object_schema(properties: dict, keys: set[str], required: tuple[str, ...] = (), **extra) -> dict:
+    """A table with exactly the loader's ``keys``, each described in ``properties``."""
     missing = keys - set(properties)
     if missing:  # pragma: no cover - a key added to the loader needs its schema here
         raise AssertionError(f"schema lacks {sorted(missing)}")
@@ -48,7 +51,7 @@ def _table(properties: dict, keys: set[str], required: tuple[str, ...] = (), **e
 
 def problem_schema() -> dict:
     """The JSON Schema (draft 2020-12) of a problem file, as plain data."""
-    axis = _table({
+    axis = object_schema({
         "name": IDENTIFIER, "lo": NUMBER, "hi": NUMBER,
         "n": {"type": "integer", "minimum": 2, "description": "number of grid points"},
         "step": {**POSITIVE, "description": "grid step, in the axis' units (instead of n)"},
@@ -56,7 +59,7 @@ def problem_schema() -> dict:
         "units": {"enum": sorted(UNITS), "description": "'deg' axes are written in degrees"},
     }, AXIS_KEYS, ("name", "lo", "hi"),
         anyOf=[{"required": ["n"]}, {"required": ["step"]}])
-    control = _table({
+    control = object_schema({
         "name": IDENTIFIER, "lo": NUMBER, "hi": NUMBER,
         "n": {"type": "integer", "minimum": 1, "description": "evenly spaced values in [lo, hi]"},
         "periodic": {"type": "boolean", "description": "an angle in radians: linear lookups "
@@ -64,7 +67,7 @@ def problem_schema() -> dict:
     }, CONTROL_KEYS, ("name", "lo", "hi", "n"))
     one_side = {"type": "object", "minProperties": 1, "maxProperties": 1,
                 "properties": {"le": NUMBER, "ge": NUMBER}, "additionalProperties": False}
-    costs = _table({
+    costs = object_schema({
         "running": {**EXPRESSION, "description": "cost per unit time; 1 is minimum time"},
         "penalty": {**NUMBER, "description": "M, paid on entering the avoid set"},
         "discount": {"type": "number", "minimum": 0, "description": "beta; > 0 needs no target"},
@@ -74,14 +77,14 @@ def problem_schema() -> dict:
                             "type": "array", "items": {"type": "number", "minimum": 0},
                             "minItems": 2, "maxItems": 2}}],
               "description": "'auto', or { axis = [below, above] } in the axis' units"}
-    solver = _table({
+    solver = object_schema({
         "hjb": {"type": "string", "description": "a registered HJB backend, e.g. 'mca-pi'"},
         "bk": {"enum": ["kolmogorov", "kolmogorov-richardson"]},
         "tol": POSITIVE, "bk_tol": POSITIVE,
         "max_iterations": {"type": "integer", "minimum": 1},
         "bk_margin": margin,
     }, SOLVER_KEYS)
-    scheme = _table({
+    scheme = object_schema({
         "accuracy": {"enum": list(ACCURACY_PRESETS)},
         "name": {"enum": list(SCHEME_NAMES)},
         "courant": POSITIVE, "max_step": POSITIVE,
@@ -108,18 +111,23 @@ def problem_schema() -> dict:
             "additionalProperties": {"anyOf": [INTERVAL, one_side]}}},
         "costs": costs, "solver": solver, "scheme": scheme,
     }
-    top = _table(properties, TOP_KEYS | {"extends"},
+    top = object_schema(properties, TOP_KEYS | {"extends"},
                  # a file that extends another may leave these to it
                  **{"if": {"not": {"required": ["extends"]}},
                     "then": {"required": ["axis", "control", "drift"]}})
-    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "$id": SCHEMA_ID,
+    return {"$schema": DRAFT, "$id": SCHEMA_ID,
             "title": "occtoolbox problem file",
             "description": "A segment problem: dx = f(x, u) dt + g(x, u) dw on a grid, with a "
                            "target box and an avoid set (docs/problem-files.md).", **top}
 
 
+def to_json(schema: dict) -> str:
+    """The text of a shipped ``*.schema.json`` file."""
+    return json.dumps(schema, indent=2, sort_keys=False) + "\n"
+
+
 def main() -> None:
-    print(json.dumps(problem_schema(), indent=2, sort_keys=False))
+    print(to_json(problem_schema()), end="")
 
 
 if __name__ == "__main__":
