@@ -1,11 +1,18 @@
 """Peers side by side on the same problem: the Kolmogorov system of the paper segment's optimal policy
 solved by occtoolbox's GMRES + multigrid, scipy's SuperLU (spsolve) and pyamg-preconditioned GMRES;
-the HJB by occtoolbox's Gauss-Seidel VI against pymdptoolbox's sparse value iteration; and the
-minimum time of the deterministic intercept (v_G = sigma = 0) by occtoolbox's sigma = 0 chain
-against hj_reachability's level sets, both against OMPL's exact Dubins T*.
+the HJB by occtoolbox's policy iteration against MDPSolver's modified policy iteration (C++), and
+one Gauss-Seidel VI sweep against pymdptoolbox's; and the minimum time of the deterministic
+intercept (v_G = sigma = 0) by occtoolbox's sigma = 0 chain against hj_reachability's level sets,
+both against OMPL's exact Dubins T*.
 
-    python benchmarks/peers.py [--n-r 50] [--step 10] [--parts kolmogorov vi min-time]
+    python benchmarks/peers.py [--n-r 50] [--step 10] [--parts kolmogorov hjb vi min-time]
                                [--starts 10] [--horizon 400] [--json]
+
+MDPSolver maximises reward, discounted or on average. Minimum time to a target is neither: it is a
+stochastic shortest path. It runs under the average criterion, with the target absorbing at reward
+0, so that no discount changes the problem (a discount < 1 per step would: each step has its own
+holding time); its bias is -V up to a constant (see mdp_arrays). It is run at two stopping
+tolerances, each in a fresh model, and its error is against occtoolbox's policy iteration to 1e-12.
 
 The default grid is 50 x 36 x 36 (64,800 states). On the paper grid (--n-r 100 --step 5) the
 Kolmogorov and VI parts did not finish within 15 minutes (pyamg's tolerance loop and
@@ -162,6 +169,84 @@ def vi_peers(problem, chain, sweeps: int, discount: float) -> dict:
     return out
 
 
+def mdp_arrays(chain) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The HJB chain as a reward-maximising MDP for MDPSolver: per state and action, the jump
+    probabilities and their columns (n, K, J), and the reward (n, K).
+
+    Minimum time with an avoid penalty is a stochastic shortest path: the reward of an action is
+    minus its cost over the step, less the penalty M times its probability of entering the avoid
+    set, whose jumps are sent to one target state instead. Target and avoid states are absorbing at
+    reward 0, so the only recurrent class any sensible policy has is the target, of gain 0, and the
+    average-reward bias is -V up to a constant: no discount is needed. An action that does not
+    move (infinite holding time) stays put at a reward of -1e3 per step, which no optimal policy
+    takes.
+    """
+    n, K, J = chain.prob.shape
+    status = chain.status
+    interior = status == 0
+    sink = int(np.flatnonzero(status == 1)[0])
+    probs = np.zeros((n, K, J))
+    columns = np.repeat(np.arange(n)[:, None, None], K * J, axis=1).reshape(n, K, J)
+    rewards = np.zeros((n, K))
+    probs[:, :, 0] = 1.0  # absorbing unless set below
+    for k in range(K):
+        nbr = chain.control_neighbours(k)
+        moving = interior & np.isfinite(chain.dt[:, k])
+        p = chain.prob[moving, k]
+        into_avoid = status[nbr[moving]] == 2
+        cols = np.where(into_avoid, sink, nbr[moving])
+        probs[moving, k] = p
+        columns[moving, k] = cols
+        rewards[moving, k] = -chain.cost_dt[moving, k] - chain.penalty * (p * into_avoid).sum(axis=1)
+        rewards[interior & ~moving, k] = -1e3
+    return probs, columns, rewards
+
+
+def mdpsolver_peer(problem, chain, V_ref: np.ndarray, tolerances=(1e-6, 1e-8)) -> dict:
+    """MDPSolver's modified policy iteration on the same chain, under the average-reward criterion
+    (see :func:`mdp_arrays`), at each stopping tolerance; the error is max |V - V_ref| over the
+    interior states, V read as minus the bias relative to the target."""
+    if importlib.util.find_spec("mdpsolver") is None:
+        return {"MDPSolver": "skipped: pip install mdpsolver"}
+    import mdpsolver
+
+    probs, columns, rewards = mdp_arrays(chain)
+    lists = rewards.tolist(), probs.tolist(), columns.astype(np.int64).tolist()
+    interior = chain.status == 0
+    sink = int(np.flatnonzero(chain.status == 1)[0])
+    out = {}
+    for tol in tolerances:  # a fresh model each time: no warm start from the previous tolerance
+        t0 = time.perf_counter()
+        model = mdpsolver.model()
+        # the discount is not used under the average criterion
+        model.mdp(discount=0.99, rewards=lists[0], tranMatProbs=lists[1], tranMatColumns=lists[2])
+        setup = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        model.solve(algorithm="mpi", update="standard", criterion="average", tolerance=tol,
+                    parallel=True)
+        seconds = time.perf_counter() - t1
+        bias = np.asarray(model.getValueVector(), dtype=float)
+        V = -(bias - bias[sink])
+        out[f"MDPSolver MPI (average reward, tol {tol:g})"] = {
+            "seconds": round(seconds, 3), "setup": round(setup, 3),
+            "error": float(np.abs(V - V_ref)[interior].max()), "tolerance": tol}
+    return out
+
+
+def hjb_peers(problem, chain) -> dict:
+    """The HJB on the same chain: occtoolbox's policy iteration against MDPSolver, both measured
+    against a reference solve to 1e-12."""
+    reference = get_solver("mca-pi").solve(problem, chain, options=SolveOptions(tol=1e-12))
+    t0 = time.perf_counter()
+    ours = get_solver("mca-pi").solve(problem, chain, options=SolveOptions(tol=problem.settings.tol))
+    interior = chain.status == 0
+    out = {"occtoolbox mca-pi": {"seconds": round(time.perf_counter() - t0, 3),
+                                 "error": float(np.abs(ours.value - reference.value)[interior].max()),
+                                 "iterations": ours.iterations}}
+    out.update(mdpsolver_peer(problem, chain, reference.value))
+    return out
+
+
 def deterministic_problem(n_r: int, step: float, scheme: str = "upwind"):
     """The paper segment with a stationary vehicle (v_G = 0, sigma = 0): its minimum time T* is a
     Dubins shortest path, which OMPL computes exactly (occtoolbox.verification.validation). ``scheme`` is the
@@ -295,7 +380,7 @@ def _hj_reachability(problem, x0: np.ndarray, horizon: float) -> dict:
             "note": "first call, JAX compilation included"}
 
 
-PARTS = ("kolmogorov", "vi", "min-time")
+PARTS = ("kolmogorov", "hjb", "vi", "min-time")
 
 
 def main() -> None:
@@ -313,12 +398,14 @@ def main() -> None:
         parser.error("--starts must be at least 1 and --horizon positive")
     problem = paper_problem(args.n_r, args.step)
     report = {"machine": machine(), "states": problem.grid.size}
-    if {"kolmogorov", "vi"} & set(args.parts):
+    if {"kolmogorov", "hjb", "vi"} & set(args.parts):
         chain = build_chain(problem)
         hjb = get_solver("mca-pi").solve(problem, chain,
                                          options=SolveOptions(tol=problem.settings.tol))
     if "kolmogorov" in args.parts:
         report["kolmogorov"] = kolmogorov_peers(problem, chain, hjb.policy)
+    if "hjb" in args.parts:
+        report["hjb"] = hjb_peers(problem, chain)
     if "vi" in args.parts:
         report["value_iteration"] = vi_peers(problem, chain, args.sweeps, 0.999)
     if "min-time" in args.parts:
@@ -329,6 +416,8 @@ def main() -> None:
     print(f"machine  {report['machine']}; {report['states']:,} states")
     if "kolmogorov" in report:
         show(report["kolmogorov"], "occtoolbox GMRES + multigrid", "seconds", "s")
+    if "hjb" in report:
+        show(report["hjb"], "occtoolbox mca-pi", "seconds", "s")
     if "value_iteration" in report:
         show(report["value_iteration"], "occtoolbox Gauss-Seidel VI", "seconds_per_sweep",
              "s per sweep")
