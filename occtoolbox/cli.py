@@ -1,7 +1,7 @@
 """Stochastic optimal feedback control: solve a problem file, check, plot and export controllers.
 
 Commands: ``occtoolbox solve | query | check | plot | converge | simulate | reproduce | study |
-mintime | export | validate | schema``.
+mintime | export | validate | schema | warmup``.
 
 Every computing command takes ``--json`` and then prints exactly one JSON object on stdout; progress
 and messages go to stderr. Errors print one line naming the file, key or argument, and exit 2.
@@ -248,6 +248,20 @@ def cmd_schema(args) -> int:
 
     module, function = SCHEMAS[args.kind]
     print(to_json(getattr(importlib.import_module(module), function)()), end="")
+    return 0
+
+
+# --------------------------------------------------------------------------- warmup
+def cmd_warmup(args) -> int:
+    from .warmup import warm_up
+
+    report = warm_up(progress=not args.quiet)
+    text = "\n".join([f"compiled or loaded {report['compile_events']} numba kernels in "
+                      f"{report['compile_seconds']:.1f} s ({report['seconds']:.1f} s in all); the "
+                      "next runs load them from numba's cache"]
+                     + [f"  {name}: {row['seconds']:.1f} s, {row['compile_events']} kernels"
+                        for name, row in report["stages"].items()])
+    _emit(args, report, text)
     return 0
 
 
@@ -696,6 +710,10 @@ def build_parser() -> argparse.ArgumentParser:
                               "(problems/*.schema.json are these)"))
     p.add_argument("kind", choices=tuple(SCHEMAS), help="the kind of file")
     p.set_defaults(func=cmd_schema)
+
+    p = common(sub.add_parser("warmup", help="compile every numba kernel now, so that the first "
+                              "solve after pip install does not wait for it"))
+    p.set_defaults(func=cmd_warmup)
     return parser
 
 

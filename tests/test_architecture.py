@@ -33,7 +33,7 @@ LAYERS = [
     ("export", {"export"}),
     ("verification", {"verification"}),
     ("application", {"intercept"}),
-    ("interface", {"cli", "__main__"}),
+    ("interface", {"cli", "__main__", "warmup"}),
 ]
 LAYER_OF = {name: i for i, (_, names) in enumerate(LAYERS) for name in names}
 ALLOWED_DYNAMIC = {("solving.registry", "occtoolbox.solvers")}

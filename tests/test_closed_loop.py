@@ -165,3 +165,48 @@ def test_converge_refuses_a_state_outside_the_grid(capsys):
     code = main(["converge", str(shipped("brownian_exit_1d.toml")), "--state", "x=5", "--levels", "2"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "x=5" in err[0] and "outside the grid" in err[0]
+
+
+_STEP_KERNEL_RUN = """
+import json, sys
+import numpy as np
+from occtoolbox import load_problem, solve_segment
+from occtoolbox.problems import path
+from occtoolbox.verification.closed_loop import closed_loop, compile_step
+controller = solve_segment(load_problem(path("brownian_exit_1d.toml")))[0]
+result = closed_loop(controller, np.array([[0.5]]), runs=200, seed_=3)
+kernel = compile_step(controller.problem)
+print(json.dumps({"hits": sum(kernel.stats.cache_hits.values()),
+                  "misses": sum(kernel.stats.cache_misses.values()),
+                  "file": kernel.py_func.__code__.co_filename,
+                  "mean": result.states[0].mc_mean}))
+"""
+
+
+def _step_kernel_process(tmp_path, cache: str) -> dict:
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "OCCTOOLBOX_CACHE": str(tmp_path / cache),
+           "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    done = subprocess.run([sys.executable, "-c", _STEP_KERNEL_RUN], env=env, cwd=tmp_path,
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def test_the_step_kernel_is_compiled_once_not_by_every_check(tmp_path):
+    """The closed loop's kernel is generated from the problem's expressions. Written to a file in
+    the cache folder, numba's on-disk cache keeps it: the second process loads what the first
+    compiled, and flies the same paths. Where the cache folder cannot hold the file, the kernel is
+    compiled in the process as before, with the same numbers."""
+    first = _step_kernel_process(tmp_path, "cache")
+    second = _step_kernel_process(tmp_path, "cache")
+    assert (first["misses"], first["hits"]) == (1, 0)
+    assert (second["misses"], second["hits"]) == (0, 1)
+    assert first["file"] == second["file"] and first["file"].startswith(str(tmp_path / "cache"))
+    assert second["mean"] == first["mean"]
+    (tmp_path / "blocked").write_text("a file where the cache folder would be")
+    blocked = _step_kernel_process(tmp_path, "blocked")
+    assert blocked["file"].startswith("<closed-loop step") and blocked["mean"] == first["mean"]
