@@ -120,6 +120,23 @@ def test_export_refuses_an_existing_file(controller, tmp_path):
     assert target.read_text() == "a user's file"
 
 
+@pytest.mark.parametrize("fmt", ["netcdf", "zarr", "c"])
+def test_an_empty_output_path_is_refused_not_read_as_the_working_folder(controller, tmp_path,
+                                                                          monkeypatch, capsys, fmt):
+    """Path("") is ".": an empty --out wrote the C files into the working folder."""
+    from occtoolbox.cli import main
+    from occtoolbox.errors import ArgumentError
+    from occtoolbox.export.formats import export_controller
+
+    monkeypatch.chdir(tmp_path)
+    controller.save(tmp_path / "c.npz")
+    assert main(["export", "c.npz", "--format", fmt, "--out", ""]) == 2
+    assert "output path is empty" in capsys.readouterr().err
+    with pytest.raises(ArgumentError, match="--out"):
+        export_controller(controller, " ", fmt)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.npz"]
+
+
 # ----------------------------------------------------------------------------- packaging
 def test_version_is_single_sourced():
     assert importlib.metadata.version("occtoolbox") == __version__

@@ -90,6 +90,8 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
         raise ArgumentError(f"format must be one of {tuple(FORMATS)}, got {format!r}")
     if not isinstance(path, str | Path):
         raise ArgumentError(f"path must be a file or folder path, got {type(path).__name__}")
+    if not str(path).strip():  # Path("") is the working folder, which nobody means by it
+        raise ArgumentError("the output path is empty (CLI: --out); give the file or folder to write")
     return FORMATS[format](controller, Path(path), overwrite, lookup)
 
 
