@@ -133,57 +133,46 @@ def _toml(data: dict) -> str:
 
 SCENARIO = {"problem": "p.toml", "pursuer": {"x": 0.0, "y": 0.0, "heading_deg": 0.0},
             "vehicle": [{"x": 100.0, "y": 0.0, "heading_deg": 90.0}]}
-
-
-@pytest.mark.parametrize("edit, where, key", [
-    ({"vehicles": 3}, [], None),
-    ({"switching": {"p": 1.5}}, ["switching", "p"], "switching.p"),
-    ({"simulation": {"lookup": "cubic"}}, ["simulation", "lookup"], "simulation.lookup"),
-    ({"simulation": {"runs": 0}}, ["simulation", "runs"], "simulation.runs"),
-    ({"switching": {"enabled": "yes"}}, ["switching", "enabled"], "switching.enabled"),
-    ({"vehicle": [{"x": 100.0, "y": 0.0}]}, ["vehicle", 0], "vehicle[0].heading_deg"),
-    ({"pursuer": {"x": 0.0, "y": 0.0, "heading_deg": 0.0, "speed": 1.0}}, ["pursuer"],
-     "pursuer.speed"),
-])
-def test_a_bad_scenario_fails_the_schema_where_the_loader_refuses_it(tmp_path, edit, where, key):
-    from occtoolbox.intercept import load_scenario
-
-    (tmp_path / "p.toml").write_text("")  # the loader checks only that the problem file exists
-    data = {**SCENARIO, **edit}
-    errors = list(_validator("scenario").iter_errors(data))
-    assert errors and any(list(e.absolute_path)[:len(where)] == where for e in errors), \
-        [(list(e.absolute_path), e.message) for e in errors]
-    (tmp_path / "s.toml").write_text(_toml(data))
-    assert tomllib.loads((tmp_path / "s.toml").read_text()) == data
-    with pytest.raises(ProblemFileError) as refused:
-        load_scenario(tmp_path / "s.toml")
-    assert (f"'{key}" if key else "unknown key") in str(refused.value), str(refused.value)
-
-
 STUDY = {"name": "s", "base": str(path("five_vehicle_scenario.toml")), "draws": 2, "runs": 10,
          "axes": {"p": [0.05, 0.1]}}
+BASES = {"scenario": SCENARIO, "study": STUDY}
 
 
-@pytest.mark.parametrize("edit, where, key", [
-    ({"cells": 4}, [], None),
-    ({"draws": 0}, ["draws"], "draws"),
-    ({"runs": 1}, ["runs"], "runs"),
-    ({"name": "a/../b"}, ["name"], "name"),
-    ({"axes": {"p": [1.5]}}, ["axes", "p"], "axes.p"),
-    ({"axes": {"lookup": ["cubic"]}}, ["axes", "lookup"], "axes.lookup"),
-    ({"axes": {"dt": [0.0]}}, ["axes", "dt"], "axes.dt"),
-    ({"axes": {"speed": [1.0]}}, ["axes"], "axes.speed"),
-    ({"axes": {"parameters.v_G": []}}, ["axes", "parameters.v_G"], "axes.parameters.v_G"),
-])
-def test_a_bad_study_fails_the_schema_where_the_loader_refuses_it(tmp_path, edit, where, key):
+def _load(kind: str, file):
+    from occtoolbox.intercept import load_scenario
     from occtoolbox.intercept.study import load_study
 
-    data = {**STUDY, **edit}
-    errors = list(_validator("study").iter_errors(data))
+    return {"scenario": load_scenario, "study": load_study}[kind](file)
+
+
+@pytest.mark.parametrize("kind, edit, where, key", [
+    ("scenario", {"vehicles": 3}, [], None),
+    ("scenario", {"switching": {"p": 1.5}}, ["switching", "p"], "switching.p"),
+    ("scenario", {"simulation": {"lookup": "cubic"}}, ["simulation", "lookup"], "simulation.lookup"),
+    ("scenario", {"simulation": {"runs": 0}}, ["simulation", "runs"], "simulation.runs"),
+    ("scenario", {"switching": {"enabled": "yes"}}, ["switching", "enabled"], "switching.enabled"),
+    ("scenario", {"vehicle": [{"x": 100.0, "y": 0.0}]}, ["vehicle", 0], "vehicle[0].heading_deg"),
+    ("scenario", {"pursuer": {"x": 0.0, "y": 0.0, "heading_deg": 0.0, "speed": 1.0}}, ["pursuer"],
+     "pursuer.speed"),
+    ("study", {"cells": 4}, [], None),
+    ("study", {"draws": 0}, ["draws"], "draws"),
+    ("study", {"runs": 1}, ["runs"], "runs"),
+    ("study", {"name": "a/../b"}, ["name"], "name"),
+    ("study", {"axes": {"p": [1.5]}}, ["axes", "p"], "axes.p"),
+    ("study", {"axes": {"lookup": ["cubic"]}}, ["axes", "lookup"], "axes.lookup"),
+    ("study", {"axes": {"dt": [0.0]}}, ["axes", "dt"], "axes.dt"),
+    ("study", {"axes": {"speed": [1.0]}}, ["axes"], "axes.speed"),
+    ("study", {"axes": {"parameters.v_G": []}}, ["axes", "parameters.v_G"], "axes.parameters.v_G"),
+])
+def test_a_bad_scenario_or_study_fails_the_schema_where_the_loader_refuses_it(tmp_path, kind, edit,
+                                                                               where, key):
+    (tmp_path / "p.toml").write_text("")  # the scenario loader checks only that the file exists
+    data = {**BASES[kind], **edit}
+    errors = list(_validator(kind).iter_errors(data))
     assert errors and any(list(e.absolute_path)[:len(where)] == where for e in errors), \
         [(list(e.absolute_path), e.message) for e in errors]
     (tmp_path / "s.toml").write_text(_toml(data))
     assert tomllib.loads((tmp_path / "s.toml").read_text()) == data
     with pytest.raises(ProblemFileError) as refused:
-        load_study(tmp_path / "s.toml")
+        _load(kind, tmp_path / "s.toml")
     assert (f"'{key}" if key else "unknown key") in str(refused.value), str(refused.value)
