@@ -524,3 +524,111 @@ def reaching_states(policy, prob, nbr, dt, free, any_action):
     return reach
 
 
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _coarse_offset(a, b, d, cmulti, cshape, periodic):
+    """Offset along axis ``d`` from coarse cell ``a`` to ``b``; the shorter way round a periodic
+    axis."""
+    delta = cmulti[d, b] - cmulti[d, a]
+    if periodic[d]:
+        n = cshape[d]
+        if delta > n // 2:
+            delta -= n
+        elif delta < -((n - 1) // 2):
+            delta += n
+    return delta
+
+
+@njit(cache=True, nogil=True)
+def rows_by_aggregate(agg, starts, order):
+    """The fine rows of each aggregate, ``order[starts[a]:starts[a + 1]]`` (a counting sort)."""
+    fill = starts[:-1].copy()
+    for s in range(agg.shape[0]):
+        a = agg[s]
+        if a >= 0:
+            order[fill[a]] = s
+            fill[a] += 1
+
+
+@njit(cache=True, nogil=True)
+def galerkin_radius(weights, nbr, agg, cmulti, cshape, periodic, radius):
+    """Largest coarse offset per axis, ``radius[d]``, of the aggregated stencil: the window
+    :func:`galerkin_wide` collects each coarse row in."""
+    n, J = weights.shape
+    radius[:] = 0
+    for s in range(n):
+        a = agg[s]
+        if a < 0:
+            continue
+        for j in range(J):
+            if weights[s, j] == 0.0:
+                continue
+            b = agg[nbr[s, j]]
+            if b < 0 or b == a:
+                continue
+            for d in range(cmulti.shape[0]):
+                delta = abs(_coarse_offset(a, b, d, cmulti, cshape, periodic))
+                if delta > radius[d]:
+                    radius[d] = delta
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def galerkin_wide(weights, nbr, diag, agg, order, starts, cmulti, cshape, periodic, radius,
+                  width, c_weights, c_nbr, c_diag, counts):
+    """Galerkin coarse operator ``Z^T A Z`` of block aggregates for a stencil of any shape (the
+    semi-Lagrangian chain's jumps reach several cells): each coarse row gathers the couplings of
+    its fine rows (``order[starts[a]:starts[a + 1]]``) in a dense window of coarse offsets, then
+    writes them packed, padded with weight 0 on itself. With ``width`` 0 only ``counts`` (the
+    couplings per coarse row) is written, to size the arrays. Each of a fixed number of chunks of
+    rows keeps one window and clears only the slots it used."""
+    ndim = cmulti.shape[0]
+    size = 1
+    for d in range(ndim):
+        size *= 2 * radius[d] + 1
+    n_coarse = starts.shape[0] - 1
+    J = weights.shape[1]
+    chunks = 64
+    for c in prange(chunks):
+        table = np.zeros(size)
+        column = np.empty(size, dtype=np.int64)
+        touched = np.empty(size, dtype=np.int64)
+        for a in range(c * n_coarse // chunks, (c + 1) * n_coarse // chunks):
+            used = 0
+            acc = 0.0
+            for q in range(starts[a], starts[a + 1]):
+                s = order[q]
+                acc += diag[s]
+                for j in range(J):
+                    w = weights[s, j]
+                    if w == 0.0:
+                        continue
+                    b = agg[nbr[s, j]]
+                    if b < 0:
+                        continue  # a fixed fine cell: the correction there is 0
+                    if b == a:
+                        acc -= w
+                        continue
+                    slot = 0
+                    stride = 1
+                    for d in range(ndim):
+                        slot += ((_coarse_offset(a, b, d, cmulti, cshape, periodic) + radius[d])
+                                 * stride)
+                        stride *= 2 * radius[d] + 1
+                    if table[slot] == 0.0:
+                        touched[used] = slot
+                        column[slot] = b
+                        used += 1
+                    table[slot] += w
+            counts[a] = used
+            if width > 0:
+                c_diag[a] = acc if starts[a] < starts[a + 1] else 1.0  # no free cell: identity
+                for k in range(width):
+                    if k < used:
+                        c_weights[a, k] = table[touched[k]]
+                        c_nbr[a, k] = column[touched[k]]
+                    else:
+                        c_weights[a, k] = 0.0
+                        c_nbr[a, k] = a
+            for k in range(used):
+                table[touched[k]] = 0.0

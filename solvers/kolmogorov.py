@@ -25,6 +25,7 @@ from occtoolbox.errors import AccuracyWarning, ArgumentError, warn_caller
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import PolicySolver, register
 
+from . import linear
 from .common import chain_for, finish
 from .linear import PolicySystem, hierarchy_for
 
@@ -47,7 +48,8 @@ def _policy_solve(chain, policy, options: SolveOptions, value0, name: str,
     ``overwrite_chain`` lets the system take the chain's probabilities (the chain is then spent)."""
     free = chain.free_mask(hjb=False)
     system = PolicySystem(chain, policy, free, np.zeros(chain.n_states), chain.dt, 0.0,
-                          hierarchy_for(chain, free), overwrite_chain=overwrite_chain)
+                          hierarchy_for(chain, free), overwrite_chain=overwrite_chain,
+                          wide=linear.WIDE_MULTIGRID)
     progress = Progress(f"bk {name}", options.progress, callback=options.callback)
     U, info = system.solve(value0, options.tol, options.max_iterations, progress)
     progress.close(info.iterations, info.residual)

@@ -38,6 +38,11 @@ from . import kernels
 
 #: The coarsest level has at most this many cells and is factorised by sparse LU.
 COARSEST = 4_000
+#: Multigrid for the semi-Lagrangian chain's Kolmogorov systems too (:func:`wide_levels`), which
+#: otherwise are preconditioned by Gauss-Seidel on the fine level alone. Policy iteration does not
+#: use it: its systems start from the last policy's values and converge in a few sweeps, where
+#: building the levels again for every policy would cost more than it saves.
+WIDE_MULTIGRID = True
 #: Gram-Schmidt runs a second pass only when the new vector's norm fell below this fraction of its
 #: norm before orthogonalisation. Kahan's 1/sqrt(2) triggered on nearly every step here and cost a
 #: third of the solve (3.5 s vs 2.5 s before the line smoother) with the same iterations; GMRES
@@ -219,6 +224,55 @@ def _coarsen(agg: Aggregation, weights, nbr, diag, coarse_nbr):
     return np.ascontiguousarray(c_weights), coarse_nbr, diag
 
 
+def _galerkin_wide(agg: Aggregation, periodic: np.ndarray, weights, nbr, diag):
+    """Galerkin coarse operator of a stencil of any shape (:func:`kernels.galerkin_wide`), in the
+    padded (weights, neighbours, diagonal) form every level uses."""
+    starts = np.zeros(agg.n_coarse + 1, dtype=np.int64)
+    np.cumsum(np.bincount(agg.agg[agg.agg >= 0], minlength=agg.n_coarse), out=starts[1:])
+    order = np.empty(int(starts[-1]), dtype=np.int64)
+    kernels.rows_by_aggregate(agg.agg, starts, order)
+    cmulti = np.ascontiguousarray(agg.coarse_multi, dtype=np.int64)
+    cshape = np.array(agg.coarse_shape, dtype=np.int64)
+    radius = np.zeros(len(cshape), dtype=np.int64)
+    kernels.galerkin_radius(weights, nbr, agg.agg, cmulti, cshape, periodic, radius)
+    counts = np.zeros(agg.n_coarse, dtype=np.int64)
+    none = np.empty((0, 0))
+    kernels.galerkin_wide(weights, nbr, diag, agg.agg, order, starts, cmulti, cshape, periodic,
+                          radius, 0, none, none.astype(np.int32), np.empty(0), counts)
+    width = max(1, int(counts.max()))
+    c_weights = np.empty((agg.n_coarse, width))
+    c_nbr = np.empty((agg.n_coarse, width), dtype=np.int32)
+    c_diag = np.empty(agg.n_coarse)
+    kernels.galerkin_wide(weights, nbr, diag, agg.agg, order, starts, cmulti, cshape, periodic,
+                          radius, width, c_weights, c_nbr, c_diag, counts)
+    return c_weights, c_nbr, c_diag
+
+
+def wide_levels(chain: MarkovChain, free: np.ndarray, weights, nbr, diag,
+                coarsest: int = COARSEST) -> tuple[list[Aggregation], list[tuple]]:
+    """Aggregation levels for a fixed policy's system on a stencil wider than nearest neighbours
+    (the semi-Lagrangian chain): blocks of 2 cells per axis, as for the upwind chain, with Galerkin
+    operators computed for whatever couplings the stencil has. Returns the aggregations and the
+    operators of levels 1, 2, ...; the last is small enough for sparse LU."""
+    shape = tuple(chain.shape)
+    periodic = np.array(chain.periodic, dtype=np.bool_)
+    multi = np.indices(shape).reshape(len(shape), -1)
+    cells = free
+    aggs, ops = [], []
+    op = (weights, nbr, diag)
+    while int(cells.sum()) > coarsest:
+        agg = Aggregation(shape, chain.periodic, multi, cells)
+        if int(agg.active.sum()) >= int(cells.sum()):  # nothing left to coarsen
+            break
+        op = _galerkin_wide(agg, periodic, *op)
+        aggs.append(agg)
+        ops.append(op)
+        shape, multi, cells = agg.coarse_shape, agg.coarse_multi, agg.active
+        if all(n <= 1 for n in shape):
+            break
+    return aggs, ops
+
+
 def _as_csc(weights, nbr, diag):
     n, J = weights.shape
     rows = np.repeat(np.arange(n), J)
@@ -274,7 +328,8 @@ class PolicySystem:
 
     def __init__(self, chain: MarkovChain, policy: np.ndarray, free: np.ndarray,
                  boundary: np.ndarray, cost_dt: np.ndarray, discount: float,
-                 hierarchy: Hierarchy | None, overwrite_chain: bool = False):
+                 hierarchy: Hierarchy | None, overwrite_chain: bool = False,
+                 wide: bool = False):
         n, J = chain.n_states, chain.prob.shape[2]
         self.free = free
         self.boundary = boundary
@@ -291,12 +346,17 @@ class PolicySystem:
         if hierarchy is None:
             nbr = chain.policy_neighbours(policy)
             self.ops = [(weights, nbr, diag)]
-            # without a hierarchy (the semi-Lagrangian chain) the Gauss-Seidel preconditioner is the
-            # whole cost; its jumps stay within a few planes, so the two-colour blocks run it in
-            # parallel where they are valid (checked, skipping the zero-weight target jump)
+            # the semi-Lagrangian chain's jumps stay within a few planes, so the two-colour blocks
+            # run its Gauss-Seidel sweeps in parallel where they are valid (checked, skipping the
+            # zero-weight target jump); its coarse levels are Galerkin operators of its own stencil
             stride = n // chain.shape[0]
-            self.aggs = []
             self.blocks = [smoother_blocks(np.arange(n) // stride, chain.shape[0], nbr, weights)]
+            self.aggs, coarse = (wide_levels(chain, free, weights, nbr, diag) if wide
+                                 else ([], []))
+            self.ops += coarse
+            for agg, (c_weights, c_nbr, _) in zip(self.aggs, coarse, strict=True):
+                self.blocks.append(smoother_blocks(agg.coarse_multi[0], agg.coarse_shape[0], c_nbr,
+                                                   c_weights))
         else:
             self.ops = [(weights, hierarchy.neighbours[0], diag)]
             self.aggs, self.blocks = hierarchy.levels, hierarchy.blocks
@@ -312,7 +372,8 @@ class PolicySystem:
                     self.lines[level] = LineSmoother(w, nbr, d, shape, axis, self.blocks[level])
         # the coarsest level is factorised; with a hierarchy but no coarse level (a small problem)
         # that is the fine system itself, and the preconditioner is a direct solve
-        self.coarse_lu = splu(_as_csc(*self.ops[-1])) if hierarchy is not None else None
+        self.coarse_lu = (splu(_as_csc(*self.ops[-1])) if hierarchy is not None or self.aggs
+                          else None)
         # per level: right-hand side, solution and residual work arrays; level 0's right-hand side
         # and solution are the caller's
         self._work = [(None, None, np.empty(n))] + [tuple(np.empty(len(d)) for _ in range(3))

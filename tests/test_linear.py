@@ -129,3 +129,73 @@ def test_parallel_solve_is_deterministic():
     for other in out[1:]:
         for a, b in zip(out[0], other, strict=True):
             np.testing.assert_array_equal(a, b)
+
+
+# ------------------------------------------------------------ multigrid for wide stencils
+def wide_stencil(shape, periodic, rng, reach=3, J=9):
+    """A random M-matrix whose jumps reach up to ``reach`` cells along every axis (as the
+    semi-Lagrangian chain's do), a few of them of weight 0, with some cells fixed."""
+    n, ndim = int(np.prod(shape)), len(shape)
+    multi = np.indices(shape).reshape(ndim, -1)
+    nbr = np.empty((n, J), dtype=np.int64)
+    for j in range(J):
+        moved = multi + rng.integers(-reach, reach + 1, (ndim, n))
+        for d in range(ndim):
+            moved[d] = np.mod(moved[d], shape[d]) if periodic[d] else np.clip(moved[d], 0,
+                                                                                shape[d] - 1)
+        nbr[:, j] = np.ravel_multi_index(moved, shape)
+    weights = rng.uniform(0.1, 1.0, (n, J)) * (rng.random((n, J)) > 0.1)
+    free = rng.random(n) > 0.05
+    diag = weights.sum(axis=1) + 0.01
+    weights[~free], diag[~free] = 0.0, 1.0  # fixed cells: identity rows
+    return weights, nbr, diag, free
+
+
+@pytest.mark.parametrize("periodic", [(True, False, True), (False, False, False)])
+def test_wide_galerkin_operator_is_the_aggregation_product(periodic):
+    """The coarse operator of a wide stencil equals Z^T A Z over the free cells, Z the block
+    aggregation, computed by scipy; coarse cells without a free fine cell are identity rows."""
+    from occtoolbox.solvers.linear import Aggregation, _galerkin_wide
+
+    rng = np.random.default_rng(5)
+    shape = (9, 8, 7)
+    weights, nbr, diag, free = wide_stencil(shape, periodic, rng)
+    n = weights.shape[0]
+    agg = Aggregation(shape, periodic, np.indices(shape).reshape(3, -1), free)
+    c_weights, c_nbr, c_diag = _galerkin_wide(agg, np.array(periodic), weights, nbr, diag)
+    A = sp.csr_matrix(dense(weights, nbr, diag))
+    keep = np.flatnonzero(free)
+    Z = sp.csr_matrix((np.ones(keep.size), (keep, agg.agg[keep])), shape=(n, agg.n_coarse))
+    mask = sp.diags(free.astype(float))
+    expected = (Z.T @ (mask @ A @ mask) @ Z).toarray()
+    inactive = ~agg.active
+    expected[inactive, inactive] = 1.0
+    np.testing.assert_allclose(dense(c_weights, c_nbr, c_diag), expected, rtol=1e-12, atol=1e-12)
+
+
+def test_semi_lagrangian_systems_get_a_multigrid_that_changes_nothing_but_the_iterations(monkeypatch):
+    """U of one policy on the semi-Lagrangian chain, with the wide multigrid and with Gauss-Seidel
+    alone: the same to within the stopping tolerance, in fewer GMRES iterations."""
+    import tomllib
+
+    from occtoolbox import SolveOptions, get_solver, problem_from_dict
+    from occtoolbox.solvers import linear
+
+    from reference_problems import coarse_intercept_text
+
+    data = tomllib.loads(coarse_intercept_text().replace('accuracy = "fast"', 'accuracy = "accurate"'))
+    data["solver"]["bk"] = "kolmogorov"
+    data["solver"].pop("bk_margin", None)
+    problem = problem_from_dict(data, "coarse-sl")
+    assert problem.scheme.name == "semi-lagrangian"
+    chain = build_chain(problem)
+    policy = get_solver("mca-pi").solve(problem, chain, options=SolveOptions(tol=1e-6)).policy
+    solve = get_solver("kolmogorov").solve
+    tol = 1e-9
+    with_mg = solve(problem, policy, chain, options=SolveOptions(tol=tol))
+    monkeypatch.setattr(linear, "WIDE_MULTIGRID", False)
+    without = solve(problem, policy, chain, options=SolveOptions(tol=tol))
+    assert with_mg.success and without.success
+    scale = float(np.max(without.value))
+    assert np.max(np.abs(with_mg.value - without.value)) <= 4 * tol * scale
+    assert with_mg.iterations < without.iterations
