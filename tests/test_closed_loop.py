@@ -210,3 +210,19 @@ def test_the_step_kernel_is_compiled_once_not_by_every_check(tmp_path):
     (tmp_path / "blocked").write_text("a file where the cache folder would be")
     blocked = _step_kernel_process(tmp_path, "blocked")
     assert blocked["file"].startswith("<closed-loop step") and blocked["mean"] == first["mean"]
+
+
+def test_a_problem_name_cannot_break_the_kernel_file(tmp_path, monkeypatch):
+    """The name goes into the generated file's docstring, quotes and backslashes removed."""
+    from occtoolbox import problem_from_dict
+    from occtoolbox.definition.problem_file import read_toml
+
+    monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path))
+    data = read_toml(shipped("brownian_exit_1d.toml"))
+    data["name"] = 'odd """ name \\ with\nlines'
+    data["parameters"]["mu"] = 0.4375  # a kernel of its own, not one this process already made
+    controller = solve_segment(problem_from_dict(data, "odd"))[0]
+    result = closed_loop(controller, np.array([[0.5]]), runs=50, seed_=1)
+    assert math.isfinite(result.states[0].mc_mean)
+    files = list((tmp_path / "occtoolbox" / "kernels").glob("*.py"))
+    assert len(files) == 1 and '"""The closed-loop step of odd ___ name _ with_lines' in files[0].read_text()

@@ -163,6 +163,7 @@ def _kernel_from_file(source: str, name: str):
     import hashlib
     import importlib.util
     import inspect
+    import re
     import sys
 
     from occtoolbox._version import __version__
@@ -171,7 +172,8 @@ def _kernel_from_file(source: str, name: str):
     from occtoolbox.errors import OutputExistsError, OutputPathError
     from occtoolbox.solving.cache import cache_dir
 
-    text = _KERNEL_FILE.format(name=name.replace('"', "'"), version=__version__, source=source)
+    shown = re.sub(r"[^\w .+-]", "_", name)[:80]  # a problem's name may hold quotes or backslashes
+    text = _KERNEL_FILE.format(name=shown, version=__version__, source=source)
     callees = inspect.getsource(table_kernels) + inspect.getsource(_settle.py_func)
     digest = hashlib.sha256((text + callees).encode()).hexdigest()[:20]
     module_name = f"occtoolbox_closed_loop_step_{digest}"
