@@ -209,8 +209,9 @@ class Hierarchy:
 
 def hierarchy_for(chain: MarkovChain, free: np.ndarray) -> Hierarchy | None:
     """The multigrid levels of ``chain``, or None where its stencil is not the shared
-    nearest-neighbour one that aggregation and line smoothing need (the semi-Lagrangian chain):
-    its systems are then solved by Gauss-Seidel-preconditioned GMRES on the fine level alone."""
+    nearest-neighbour one that this hierarchy and line smoothing need (the semi-Lagrangian chain):
+    a system of one policy then builds its own levels (``PolicySystem(wide=True)``,
+    :func:`wide_levels`) or is preconditioned by Gauss-Seidel on the fine level alone."""
     return Hierarchy(chain, free) if chain.structured else None
 
 
