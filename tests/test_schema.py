@@ -176,3 +176,13 @@ def test_a_bad_scenario_or_study_fails_the_schema_where_the_loader_refuses_it(tm
     with pytest.raises(ProblemFileError) as refused:
         _load(kind, tmp_path / "s.toml")
     assert (f"'{key}" if key else "unknown key") in str(refused.value), str(refused.value)
+
+
+def test_an_unknown_kind_of_file_is_refused_by_name(capsys):
+    from occtoolbox.cli import main
+
+    with pytest.raises(SystemExit) as refused:
+        main(["schema", "fleet"])
+    assert refused.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'fleet'" in err and "problem" in err and "study" in err
