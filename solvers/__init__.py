@@ -3,4 +3,4 @@
 Optional dependencies (casadi, cvxpy) are imported inside the backends' ``solve`` methods only.
 """
 
-from . import casadi_mintime, kolmogorov, mca_lp, mca_pi, mca_vi  # noqa: F401  (registration)
+from . import casadi_mintime, kolmogorov, mca_lp, mca_pi, mca_vi, otf  # noqa: F401  (registration)

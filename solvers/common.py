@@ -6,18 +6,20 @@ Every helper that more than one backend uses lives here, so that no backend impo
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
 from occtoolbox.chains.chain import TARGET, MarkovChain, build_chain
+from occtoolbox.core.progress import Progress
 from occtoolbox.errors import ArgumentError, ConvergenceError, ConvergenceWarning, warn_caller
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.result import CONVERGED, SolveResult
 
 from . import kernels
 
-__all__ = ["TIE_FACTOR", "SolveOptions", "chain_for", "error_bound", "final_policy", "finish",
-           "greedy_residual", "initial_value", "sweep_orders"]
+__all__ = ["TIE_FACTOR", "SolveOptions", "chain_for", "checked_chain", "error_bound", "final_policy",
+           "finish", "greedy_residual", "initial_value", "sweep_orders", "value_iteration"]
 
 #: Controls whose values differ by less than this times the requested tolerance count as tied.
 TIE_FACTOR = 4.0
@@ -48,12 +50,23 @@ def chain_for(problem, chain: MarkovChain | None) -> MarkovChain:
     """The chain a backend works on: the one it was handed (checked to be ``problem``'s), or a new one.
 
     ``solve_segment`` builds the chain once and hands it to every backend; a backend called on its own
-    builds it here.
+    builds it here. These backends read stored arrays: a problem whose ``[scheme] storage`` is
+    ``"on-the-fly"`` is refused (the ``-otf`` backends take it).
     """
+    if problem.scheme.on_the_fly:
+        raise ArgumentError(f"the problem {problem.name!r} has [scheme] storage = \"on-the-fly\", "
+                            "which this backend cannot read; use method 'mca-vi-otf' and bk "
+                            "'kolmogorov-otf', or storage = \"stored\"")
+    return checked_chain(problem, chain, MarkovChain, "a MarkovChain")
+
+
+def checked_chain(problem, chain, kind: type, what: str):
+    """``chain`` if it is a ``kind`` built for ``problem`` (``build_chain(problem)`` if ``None``);
+    anything else is refused, saying what was expected (``what``)."""
     if chain is None:
         return build_chain(problem)
-    if not isinstance(chain, MarkovChain):
-        raise ArgumentError(f"chain must be a MarkovChain (occtoolbox.build_chain(problem)), got "
+    if not isinstance(chain, kind):
+        raise ArgumentError(f"chain must be {what} (occtoolbox.build_chain(problem)), got "
                             f"{type(chain).__name__}")
     if chain.problem_hash != problem.hash or chain.shape != problem.grid.shape:
         raise ArgumentError(f"the chain given was built for another problem (hash "
@@ -118,3 +131,57 @@ def finish(method: str, value, policy, iterations: int, residual: float, seconds
         if options.on_failure == "warn":
             warn_caller(f"{method}: {message}", ConvergenceWarning)
     return result
+
+
+def value_iteration(name: str, chain, sweep, greedy, options: SolveOptions, value0, adapt_threads,
+                    final=None, evaluate=None, evaluations: int = 0,
+                    faster: str = "use method='mca-pi'") -> SolveResult:
+    """Gauss-Seidel value iteration, alternating forward and backward sweeps, on any chain storage.
+
+    ``sweep(V, policy, forward)`` runs one sweep in place; ``greedy(V)`` gives the greedy policy,
+    the Bellman residual rate and the free mask. The stopping rule is :func:`error_bound` of that
+    residual, every ``options.check_every`` sweeps. ``final(V, tie)`` gives the returned policy
+    (default: :func:`final_policy` on the stored chain). With ``evaluate(V, policy, forward)``, each
+    sweep is followed by ``evaluations`` sweeps of the policy it left (modified policy iteration);
+    the stopping rule is the same. ``faster`` is what a message that it did not converge
+    suggests besides more iterations.
+    """
+    start = time.perf_counter()
+    V = initial_value(chain) if value0 is None else np.array(value0, dtype=float)
+    policy = np.zeros(chain.n_states, dtype=np.int64)
+    progress = Progress(f"hjb {name}", options.progress, callback=options.callback)
+    bound = np.inf
+    sweeps = 0
+    rate = np.zeros(chain.n_states)
+    free = chain.free_mask(hjb=True)
+    while sweeps < options.max_iterations:
+        adapt_threads()
+        for _ in range(min(options.check_every, options.max_iterations - sweeps)):
+            sweep(V, policy, sweeps % 2 == 0)
+            for e in range(evaluations):
+                evaluate(V, policy, (sweeps + e) % 2 == 1)
+            sweeps += 1
+        policy, rate, free = greedy(V)
+        bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+        progress.update(sweeps, float(np.abs(rate[free]).max()) if free.any() else 0.0,
+                        f"bound {bound:.2e}", bound=bound)
+        if not np.all(np.isfinite(V[free])):
+            break
+        if bound <= options.limit(V, free):
+            break
+    residual = float(np.abs(rate[free]).max()) if free.any() else 0.0
+    del rate, policy  # the final policy is made anew: do not hold two
+    progress.close(sweeps, residual, f"bound {bound:.2e}")
+    limit = options.limit(V, free)
+    converged = bound <= limit
+    done = f"{sweeps} sweeps" + (f" (and {sweeps * evaluations} of the policy alone)"
+                                 if evaluations else "")
+    message = (f"error bound {bound:.3g} <= tol {limit:g} after {done}" if converged else
+               f"error bound {bound:.3g} > tol {limit:g} after {done}; raise max_iterations, "
+               f"loosen tol, or {faster}")
+    if final is None:
+        return finish(name, V, None, sweeps, residual, time.perf_counter() - start, converged,
+                      message, options, bound, chain=chain)
+    policy = final(V, TIE_FACTOR * options.tol)
+    return finish(name, V, policy, sweeps, residual, time.perf_counter() - start, converged,
+                  message, options, bound)

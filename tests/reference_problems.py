@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, SegmentProblem
+from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, SegmentProblem, SolverSettings
 from occtoolbox.definition.scheme import Scheme
 
 
@@ -107,6 +107,23 @@ def pure_drift(n: int = 51, speed: float = 0.8, length: float = 3.0) -> SegmentP
 
 
 SEMI_LAGRANGIAN = Scheme("semi-lagrangian")
+ON_THE_FLY = Scheme(storage="on-the-fly")
+
+
+def on_the_fly(problem: SegmentProblem, drift: str, diffusion: str) -> SegmentProblem:
+    """A 1-D reference with its dynamics written as expressions (``drift``, ``diffusion`` in x, u and
+    the problem's parameters) and the on-the-fly chain, which compiles them."""
+    from occtoolbox.definition.expressions import parse
+
+    names = ("x", "u", *problem.sde.params)
+    sde = SDE.from_expressions(("x",), ("u",), (parse(drift, names),), (parse(diffusion, names),),
+                               problem.sde.params)
+    return problem.with_(sde=sde, scheme=ON_THE_FLY, name=problem.name + "-otf",
+                         settings=SolverSettings(hjb_method="mca-vi-otf", bk_method="kolmogorov-otf"))
+
+
+def brownian_exit_otf(n: int = 41) -> SegmentProblem:
+    return on_the_fly(brownian_exit(n), "mu + u", "sigma")
 
 REFERENCES = [
     Reference("brownian-1d", brownian_exit(81), lambda c: brownian_exact(c[0]), 0.01),
@@ -116,7 +133,36 @@ REFERENCES = [
               lambda c: brownian_exact(c[0]), 0.025),
     Reference("pure-drift-sl", pure_drift().with_(scheme=SEMI_LAGRANGIAN),
               lambda c: (3.0 - c[0]) / 0.8, 0.05),
+    # the upwind chain without its arrays: the same tolerances as the stored chain's
+    Reference("brownian-1d-otf", brownian_exit_otf(81), lambda c: brownian_exact(c[0]), 0.01),
+    Reference("pure-drift-otf", on_the_fly(pure_drift(), "u", "0"), lambda c: (3.0 - c[0]) / 0.8,
+              1e-9),
 ]
+
+
+#: References whose dynamics compile a module of their own on the fly (30-50 s on 2 cores): run under
+#: ``-m slow``; ``pure-drift-otf`` takes the on-the-fly backends through the default suite.
+SLOW_REFERENCES = ("brownian-1d-otf",)
+
+
+def reference_params() -> list:
+    """``REFERENCES`` as pytest parameters, named, the slow ones marked."""
+    import pytest
+
+    return [pytest.param(r, id=r.name, marks=pytest.mark.slow) if r.name in SLOW_REFERENCES
+            else pytest.param(r, id=r.name) for r in REFERENCES]
+
+
+def pure_drift_otf(n: int = 51) -> SegmentProblem:
+    return on_the_fly(pure_drift(n), "u", "0")
+
+
+def takes(name: str, problem: SegmentProblem) -> bool:
+    """Whether the backend ``name`` works on ``problem``'s chain storage (the registry's check)."""
+    from occtoolbox.solving.registry import _REGISTRY
+
+    storages = _REGISTRY[name].storages
+    return storages is None or problem.scheme.storage in storages
 
 
 #: A study of the coarse intercept: 2 x 2 cells, a drawn scenario with one vehicle inside R_max

@@ -213,7 +213,8 @@ def test_the_step_kernel_is_compiled_once_not_by_every_check(tmp_path):
 
 
 def test_a_problem_name_cannot_break_the_kernel_file(tmp_path, monkeypatch):
-    """The name goes into the generated file's docstring, quotes and backslashes removed."""
+    """The generated file never holds the problem's name (problems with the same dynamics share it),
+    so no name, quotes, backslashes and newlines included, can break it."""
     from occtoolbox import problem_from_dict
     from occtoolbox.definition.problem_file import read_toml
 
@@ -225,4 +226,4 @@ def test_a_problem_name_cannot_break_the_kernel_file(tmp_path, monkeypatch):
     result = closed_loop(controller, np.array([[0.5]]), runs=50, seed_=1)
     assert math.isfinite(result.states[0].mc_mean)
     files = list((tmp_path / "occtoolbox" / "kernels").glob("*.py"))
-    assert len(files) == 1 and '"""The closed-loop step of odd ___ name _ with_lines' in files[0].read_text()
+    assert len(files) == 1 and "odd" not in files[0].read_text()

@@ -22,7 +22,7 @@ from occtoolbox import (
 from occtoolbox.solving.registry import _REGISTRY, CONTRACTS, KINDS
 from occtoolbox.solving.result import SolveResult
 
-from reference_problems import REFERENCES, brownian_exit
+from reference_problems import brownian_exit, pure_drift, pure_drift_otf, reference_params, takes
 
 ALL = available_solvers(installed_only=False)
 TIGHT = SolveOptions(tol=1e-9, max_iterations=500_000)
@@ -65,22 +65,23 @@ def test_registering_a_backend_of_the_wrong_base_is_refused():
     assert "loose" not in _REGISTRY and "unknown" not in _REGISTRY
 
 
-@pytest.mark.parametrize("ref", REFERENCES, ids=lambda r: r.name)
+@pytest.mark.parametrize("ref", reference_params())
 def test_every_mca_backend_through_the_contract(ref):
     """hjb backends give V, policy backends U, from one chain built once; both against the closed
-    form within the reference's tolerance, and each result is a SolveResult that says converged."""
+    form within the reference's tolerance, and each result is a SolveResult that says converged.
+    Every backend that works on the reference's chain storage takes part."""
     problem = ref.problem
     chain = build_chain(problem)
     exact = ref.exact(problem.coordinates)
     policies = []
-    for name in available_solvers("hjb"):
+    for name in filter(lambda n: takes(n, problem), available_solvers("hjb")):
         solver = get_solver(name, kind="hjb", problem=problem)
         result = solver.solve(problem, chain, options=TIGHT)
         assert isinstance(result, SolveResult) and result.success, (name, result.message)
         assert result.method == name and result.value.shape == (problem.grid.size,)
         assert np.abs(result.value - exact).max() <= ref.tol, name
         policies.append(result.policy)
-    for name in available_solvers("policy"):
+    for name in filter(lambda n: takes(n, problem), available_solvers("policy")):
         if not get_solver(name, kind="policy").can_solve(problem)[0]:
             continue  # kolmogorov-richardson needs expression dynamics (tested in test_linear.py)
         solver = get_solver(name, kind="policy", problem=problem)
@@ -91,10 +92,14 @@ def test_every_mca_backend_through_the_contract(ref):
 
 
 def test_a_chain_of_another_problem_is_refused():
+    for problem_of in (pure_drift, pure_drift_otf):
+        chain, other = build_chain(problem_of(21)), problem_of(41)
+        for name in filter(lambda n, p=other: takes(n, p), available_solvers("hjb")):
+            with pytest.raises(ArgumentError, match="built for another problem"):
+                get_solver(name).solve(other, chain)
+    with pytest.raises(ArgumentError, match="on-the-fly chain"):
+        get_solver("mca-vi-otf").solve(pure_drift_otf(21), build_chain(pure_drift(21)))
     chain = build_chain(brownian_exit(21))
-    for name in available_solvers("hjb"):
-        with pytest.raises(ArgumentError, match="built for another problem"):
-            get_solver(name).solve(brownian_exit(41), chain)
     with pytest.raises(ArgumentError, match="built for another problem"):
         get_solver("kolmogorov").solve(brownian_exit(41), np.zeros(41, dtype=int), chain)
     with pytest.raises(ArgumentError, match="must be a MarkovChain"):

@@ -17,7 +17,15 @@ from occtoolbox import (
 )
 from occtoolbox.definition.scheme import Scheme
 
-from reference_problems import REFERENCES, Axis, brownian_exact, brownian_exit
+from reference_problems import (
+    REFERENCES,
+    Axis,
+    brownian_exact,
+    brownian_exit,
+    brownian_exit_otf,
+    reference_params,
+    takes,
+)
 
 HJB = available_solvers("hjb")
 TIGHT = SolveOptions(tol=1e-9, max_iterations=500_000)
@@ -33,20 +41,23 @@ def test_registry_lists_builtin_solvers():
 
 
 @pytest.mark.parametrize("method", HJB)
-@pytest.mark.parametrize("ref", REFERENCES, ids=lambda r: r.name)
+@pytest.mark.parametrize("ref", reference_params())
 def test_reference_problems(method, ref):
+    if not takes(method, ref.problem):
+        pytest.skip(f"{method} works on another chain storage than {ref.name}'s")
     solver = get_solver(method)
     res = solver.solve(ref.problem, options=TIGHT)
     assert res.success, res.message
     exact = ref.exact(ref.problem.coordinates)
     assert np.abs(res.value - exact).max() <= ref.tol
-    U = get_solver("kolmogorov").solve(ref.problem, policy=res.policy,
-                                       options=SolveOptions(tol=1e-11))
+    otf = ref.problem.scheme.on_the_fly
+    U = get_solver("kolmogorov-otf" if otf else "kolmogorov").solve(
+        ref.problem, policy=res.policy, options=SolveOptions(tol=1e-11, max_iterations=10**6))
     assert U.success
     assert np.abs(U.value - exact).max() <= ref.tol
     # the bound the solver reports really bounds its distance to the exact discrete solution
-    ref_sol = get_solver("mca-vi").solve(ref.problem, options=SolveOptions(tol=1e-12,
-                                                                           max_iterations=10**6))
+    ref_sol = get_solver("mca-vi-otf" if otf else "mca-vi").solve(
+        ref.problem, options=SolveOptions(tol=1e-12, max_iterations=10**6))
     assert np.abs(res.value - ref_sol.value).max() <= res.error_bound + 1e-12
 
 
@@ -61,16 +72,19 @@ def test_pure_drift_is_exact():
 @pytest.mark.parametrize("scheme", ["upwind", "semi-lagrangian"])
 # Gauss-Seidel VI, the reference, takes 20-25 s per scheme here: -m slow, so that the default suite
 # keeps to 10 minutes; policy iteration and the LP fit the same slope in the default suite
-@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow) if m == "mca-vi" else m
-                                    for m in HJB])
+@pytest.mark.parametrize("method", [pytest.param(m, marks=pytest.mark.slow)
+                                    if m == "mca-vi" or m.endswith("-otf") else m for m in HJB])
 def test_first_order_convergence(method, scheme):
     """Error at grid points shrinks like h: fitted slope of log(err) vs log(h) is about 1 for both
     schemes (semi-Lagrangian: max errors 0.066, 0.034, 0.019, 0.010, slope 0.9)."""
     if method == "mca-lp" and scheme != "upwind":
         pytest.skip("the LP is checked on the semi-Lagrangian chain by the reference problems")
+    if method.endswith("-otf") and scheme != "upwind":
+        pytest.skip("the on-the-fly chain is the upwind one")
     hs, errs = [], []
     for n in (21, 41, 81, 161):
-        problem = brownian_exit(n).with_(scheme=Scheme(scheme))
+        problem = brownian_exit_otf(n) if method.endswith("-otf") else \
+            brownian_exit(n).with_(scheme=Scheme(scheme))
         res = get_solver(method).solve(problem, options=TIGHT)
         x = problem.coordinates[0]
         hs.append(problem.grid.steps[0])

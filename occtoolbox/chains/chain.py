@@ -20,14 +20,14 @@ import numpy as np
 
 from occtoolbox.chains import kernels as chain_kernels
 from occtoolbox.chains import semi_lagrangian
+from occtoolbox.chains.on_the_fly import build_on_the_fly
+from occtoolbox.chains.states import AVOID, TARGET, ByStatus, describe_state
 from occtoolbox.definition.problem import SegmentProblem
 from occtoolbox.errors import DimensionError, DynamicsError
 
-INTERIOR, TARGET, AVOID = 0, 1, 2
-
 
 @dataclass(frozen=True)
-class MarkovChain:
+class MarkovChain(ByStatus):
     """Transition data, stored per state for cache-friendly sweeps.
 
     Attributes
@@ -64,23 +64,8 @@ class MarkovChain:
     problem_hash: str = ""
 
     @property
-    def n_states(self) -> int:
-        return self.status.shape[0]
-
-    @property
     def n_controls(self) -> int:
         return self.dt.shape[1]
-
-    def boundary_values(self, hjb: bool = True) -> np.ndarray:
-        """Values held fixed: 0 on the target and, for the HJB, ``M`` on the avoid set."""
-        values = np.zeros(self.n_states)
-        if hjb:
-            values[self.status == AVOID] = self.penalty
-        return values
-
-    def free_mask(self, hjb: bool = True) -> np.ndarray:
-        """States that are unknowns: interior (HJB), or everything but the target (Kolmogorov)."""
-        return self.status == INTERIOR if hjb else self.status != TARGET
 
     @property
     def structured(self) -> bool:
@@ -105,15 +90,6 @@ class MarkovChain:
     def nbytes(self) -> int:
         arrays = {id(a): a for a in (self.prob, self.neighbours, self.dt, self.cost_dt, self.status)}
         return sum(a.nbytes for a in arrays.values())  # cost_dt may be dt itself (minimum time)
-
-
-def _describe_state(problem: SegmentProblem, s: int) -> str:
-    x = problem.coordinates[:, s]
-    parts = []
-    for axis, value in zip(problem.grid.axes, x, strict=True):
-        shown = value / axis.scale
-        parts.append(f"{axis.name}={shown:.6g}{(' ' + axis.units) if axis.units else ''}")
-    return ", ".join(parts)
 
 
 #: Grids with at least this many states x controls are built by the numba kernels of
@@ -189,14 +165,14 @@ def _check_fields(problem: SegmentProblem, control: str, b, sigma, c) -> None:
         if bad.any():
             d, s = np.argwhere(bad)[0]
             raise DynamicsError(
-                f"{name} is {arr[d, s]} at state {_describe_state(problem, s)} {control}"
+                f"{name} is {arr[d, s]} at state {describe_state(problem, s)} {control}"
                 f"{' (axis ' + grid.names[d] + ')' if arr.shape[0] > 1 else ''}; "
                 "fix the dynamics there or shrink the grid to exclude it"
             )
     if (sigma < 0).any() or (c < 0).any():
         what = "diffusion" if (sigma < 0).any() else "running cost"
         s = int(np.argwhere((sigma < 0).any(axis=0) | (c < 0))[0, 0])
-        raise DynamicsError(f"{what} is negative at state {_describe_state(problem, s)}")
+        raise DynamicsError(f"{what} is negative at state {describe_state(problem, s)}")
 
 
 def evaluate_fields(problem: SegmentProblem) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
@@ -256,10 +232,12 @@ def upwind_transitions(problem: SegmentProblem, fields, dtype=np.float64, kernel
 TRANSITIONS = {"upwind": upwind_transitions, "semi-lagrangian": semi_lagrangian.transitions}
 
 
-def build_chain(problem: SegmentProblem, dtype=None) -> MarkovChain:
-    """Construct and check the locally consistent chain of ``problem``, by its scheme.
+def build_chain(problem: SegmentProblem, dtype=None):
+    """Construct and check the locally consistent chain of ``problem``, by its scheme and storage.
 
-    ``dtype`` of the probabilities defaults to the scheme's ``precision``.
+    ``dtype`` of the probabilities defaults to the scheme's ``precision``. A problem with
+    ``[scheme] storage = "on-the-fly"`` gets an :class:`~occtoolbox.chains.on_the_fly.OnTheFlyChain`
+    (no arrays per control), which the ``-otf`` backends solve.
 
     Raises
     ------
@@ -267,6 +245,8 @@ def build_chain(problem: SegmentProblem, dtype=None) -> MarkovChain:
         If drift, diffusion or cost is NaN/inf at a state (the message names it), or if a free state
         cannot move under any control.
     """
+    if problem.scheme.on_the_fly:
+        return build_on_the_fly(problem)
     fields = ControlFields(problem)
     dtype = problem.scheme.dtype if dtype is None else dtype
     prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, fields, dtype)
@@ -366,6 +346,6 @@ def check_consistency(chain: MarkovChain, problem: SegmentProblem) -> None:
     if stuck.any():
         s = int(np.argmax(stuck))
         raise DynamicsError(
-            f"state {_describe_state(problem, s)} cannot move under any control (zero drift and "
+            f"state {describe_state(problem, s)} cannot move under any control (zero drift and "
             "diffusion): dt is infinite. Add diffusion there, or include the state in the target"
         )

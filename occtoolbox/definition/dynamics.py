@@ -198,8 +198,9 @@ class SDE:
             yield (np.broadcast_to(self.drift(x, u, self.params, memo), shape),
                    np.broadcast_to(self.diffusion(x, u, self.params, memo), shape))
 
-    def describe(self, x: np.ndarray, controls: ControlSet) -> dict:
-        """A JSON-able description used in the problem hash."""
+    def describe(self, x, controls: ControlSet) -> dict:
+        """A JSON-able description used in the problem hash. ``x`` is the grid's states, or a
+        function giving them: expression dynamics describe themselves without them."""
         if self.drift_expressions is not None and self.diffusion_expressions is not None:
             return {
                 "drift": [e.source for e in self.drift_expressions],
@@ -207,6 +208,7 @@ class SDE:
                 "params": dict(sorted(self.params.items())),
             }
         # Python callables cannot be serialised: fingerprint what they compute on the grid.
+        x = x() if callable(x) else x
         digest = hashlib.sha256()
         for u in controls.values:
             for arr in self.evaluate(x, u):

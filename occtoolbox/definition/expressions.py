@@ -277,3 +277,63 @@ def _run(program: tuple, env: Mapping[str, object], lib: Mapping[str, Callable],
         if pc - 1 in ends:
             memo[key, ends[pc - 1]] = stack[-1]
     return stack[0]
+
+
+_OPS = {"add": "+", "sub": "-", "mul": "*", "truediv": "/", "pow": "**", "neg": "-", "pos": "+"}
+_FUNCS = {"sin": "math.sin", "cos": "math.cos", "tan": "math.tan", "atan2": "math.atan2",
+          "sqrt": "math.sqrt", "exp": "math.exp", "log": "math.log", "abs": "abs", "min": "min",
+          "max": "max"}
+
+
+def python_source(expr: Expression, prefix: str = "v_", varying: frozenset[str] = frozenset(),
+                  hoisted: dict[str, str] | None = None, fixed: frozenset[str] = frozenset(),
+                  tabulated: dict[str, str] | None = None) -> str:
+    """Python source of a checked expression for generated numba code, every free name prefixed
+    (``x`` -> ``v_x``), the functions as :mod:`math`'s (the code must import math).
+
+    Built from the validated postfix program, so only numbers, prefixed identifiers, arithmetic
+    and the whitelisted math functions can appear. Generated loops can compute parts once:
+
+    - with ``hoisted``, every largest computed part that uses no name in ``varying`` (as
+      :meth:`Expression.evaluate_reusing` finds them) is replaced by a name ``w_<i>``, and
+      ``hoisted`` maps its source to that name;
+    - with ``tabulated``, every largest computed part that uses no name in ``fixed`` but some
+      name in ``varying`` is replaced by ``t_[k, <i>]`` (column ``i`` of a table with a row ``k``
+      per value of the varying names), and ``tabulated`` maps its source to ``<i>``.
+
+    Equal parts share one entry; the sources in both maps hold no ``w_`` or ``t_`` name.
+    """
+    def ends_of(names: frozenset[str]) -> dict[int, int]:
+        return {end: begin for begin, end in _invariant_subtrees(expr.program, names).items()}
+
+    hoist = ends_of(varying) if hoisted is not None else {}
+    table = ends_of(fixed) if tabulated is not None else {}
+    raw: list[str] = []   # the plain source of every operand
+    stack: list[str] = []  # the same with hoisted and tabulated parts replaced
+    for i, instruction in enumerate(expr.program):
+        code = instruction[0]
+        if code in (CONST, NAME):
+            if code == CONST:
+                value = instruction[1]
+                text = (repr(value) if math.isfinite(value) else
+                        ("math.nan" if math.isnan(value) else "math.inf"))
+            else:
+                text = "math.pi" if instruction[1] == "pi" else prefix + instruction[1]
+            raw.append(text)
+            stack.append(text)
+            continue
+        arity = 1 if code == UNARY else 2 if code == BINARY else instruction[2]
+        for operands in (raw, stack):
+            args = operands[len(operands) - arity:]
+            del operands[len(operands) - arity:]
+            if code == BINARY:
+                operands.append(f"({args[0]} {_OPS[instruction[1].__name__]} {args[1]})")
+            elif code == UNARY:
+                operands.append(f"({_OPS[instruction[1].__name__]}{args[0]})")
+            else:
+                operands.append(f"{_FUNCS[instruction[1]]}({', '.join(args)})")
+        if i in hoist:
+            stack[-1] = hoisted.setdefault(raw[-1], f"w_{len(hoisted)}")
+        elif i in table:
+            stack[-1] = f"t_[k, {tabulated.setdefault(raw[-1], str(len(tabulated)))}]"
+    return stack[0]

@@ -245,6 +245,12 @@ class Grid:
         mesh = np.meshgrid(*[a.points for a in self.axes], indexing="ij")
         return np.stack([m.ravel() for m in mesh])
 
+    def coordinates_of(self, flat: np.ndarray) -> np.ndarray:
+        """The grid points of the flat indices ``flat``, shape ``(ndim, len(flat))``: the columns
+        :meth:`coordinates` has there, without building all of them."""
+        index = np.unravel_index(np.asarray(flat, dtype=np.int64), self.shape)
+        return np.stack([a.points[i] for a, i in zip(self.axes, index, strict=True)])
+
     def as_points(self, x) -> np.ndarray:
         """Validate a batch of states: returns shape ``(ndim, n)`` (a single state gives n = 1).
 

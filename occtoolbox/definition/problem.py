@@ -23,10 +23,20 @@ from occtoolbox.errors import ArgumentError
 GENERATORS = ("ito", "paper")
 #: ``SolverSettings.bk_margin`` value that derives the margins from the policy (occtoolbox.chains.edges).
 AUTO_MARGIN = "auto"
+#: States per chunk where masks are computed without holding every coordinate.
+MASK_CHUNK = 1 << 20
 
 
-def solve_bytes(n_states: int, ndim: int, n_controls: int) -> int:
+#: Bytes per state of a solve on the on-the-fly chain, whatever the controls: V, U, the policy and
+#: the residual's work arrays (float64 and int64 each), the status and masks, and the saved tables.
+#: Measured: docs/performance.md ("On-the-fly transitions").
+ON_THE_FLY_BYTES = 64
+
+
+def solve_bytes(n_states: int, ndim: int, n_controls: int, storage: str = "stored") -> int:
     """Estimated peak memory of building the chain and solving the HJB and Kolmogorov equations.
+
+    With ``storage = "on-the-fly"`` nothing is stored per control: :data:`ON_THE_FLY_BYTES` a state.
 
     The chain stores ``(2 ndim + 2)`` float64 per state and control (probabilities, holding time,
     cost); the neighbour table, the policy system and its multigrid copies about four tables of
@@ -35,17 +45,21 @@ def solve_bytes(n_states: int, ndim: int, n_controls: int) -> int:
     On the paper grid (518,400 states, 3 controls) this gives 0.45 GB against a measured peak of
     0.53-0.57 GB with the interpreter and libraries.
     """
+    if storage == "on-the-fly":
+        return int(n_states) * ON_THE_FLY_BYTES
     per_state = n_controls * (2 * ndim + 2) * 8 + 4 * 2 * ndim * 8 + 43 * 8 + 6 * ndim * 8
     return int(n_states) * per_state
 
 
-def check_resources(grid: Grid, n_controls: int) -> None:
+def check_resources(grid: Grid, n_controls: int, storage: str = "stored") -> None:
     """Refuse, before any allocation, a problem whose solve would not fit in memory."""
-    needed = solve_bytes(grid.size, grid.ndim, n_controls)
+    needed = solve_bytes(grid.size, grid.ndim, n_controls, storage)
+    chain = ("transitions on the fly" if storage == "on-the-fly" else
+             f"chain {format_bytes(grid.size * n_controls * (2 * grid.ndim + 2) * 8)}")
     require_memory(
-        f"a grid of {format_count(grid.size)} states x {n_controls:,} controls "
-        f"(chain {format_bytes(grid.size * n_controls * (2 * grid.ndim + 2) * 8)})", needed,
-        "use fewer grid points (n or a larger step) or fewer control values")
+        f"a grid of {format_count(grid.size)} states x {n_controls:,} controls ({chain})", needed,
+        "use fewer grid points (n or a larger step) or fewer control values"
+        + ("" if storage == "on-the-fly" else ", or [scheme] storage = \"on-the-fly\""))
 
 
 @dataclass(frozen=True)
@@ -251,8 +265,19 @@ class SegmentProblem:
 
     @cached_property
     def coordinates(self) -> np.ndarray:
-        check_resources(self.grid, self.controls.size)
+        check_resources(self.grid, self.controls.size, self.scheme.storage)
         return self.grid.coordinates()
+
+    def _over_states(self, mask_of) -> np.ndarray:
+        """``mask_of(x)`` for every grid state, in chunks where the coordinates are not held: the
+        on-the-fly chain never builds all of them (``ndim`` float64 per state)."""
+        if not self.scheme.on_the_fly or "coordinates" in self.__dict__:
+            return mask_of(self.coordinates)
+        out = np.empty(self.grid.size, dtype=bool)
+        for start in range(0, self.grid.size, MASK_CHUNK):
+            stop = min(self.grid.size, start + MASK_CHUNK)
+            out[start:stop] = mask_of(self.grid.coordinates_of(np.arange(start, stop)))
+        return out
 
     @cached_property
     def deterministic(self) -> bool:
@@ -265,11 +290,12 @@ class SegmentProblem:
     def target_mask(self) -> np.ndarray:
         if self.target is None:
             return np.zeros(self.grid.size, dtype=bool)
-        return self.target.contains(self.grid, self.coordinates)
+        return self._over_states(lambda x: self.target.contains(self.grid, x))
 
     @cached_property
     def avoid_mask(self) -> np.ndarray:
-        return union_contains(self.avoid, self.grid, self.coordinates) & ~self.target_mask
+        return self._over_states(lambda x: union_contains(self.avoid, self.grid, x)) & \
+            ~self.target_mask
 
     @cached_property
     def _target_faces(self) -> tuple[np.ndarray, np.ndarray]:
@@ -304,7 +330,7 @@ class SegmentProblem:
                          # only where one is, so that earlier descriptions stay as they were
                          **({"periodic": list(self.controls.periodic)}
                             if any(self.controls.periodic) else {})},
-            "dynamics": self.sde.describe(self.coordinates, self.controls),
+            "dynamics": self.sde.describe(lambda: self.coordinates, self.controls),
             "target": None if self.target is None else self.target.to_dict(),
             "avoid": [r.to_dict() for r in self.avoid],
             "costs": self.costs.describe(),

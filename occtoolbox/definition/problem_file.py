@@ -24,7 +24,7 @@ from occtoolbox.definition.problem import (
     SolverSettings,
     check_resources,
 )
-from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES, Scheme
+from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES, STORAGES, Scheme
 from occtoolbox.definition.sets import Box, HalfSpace
 from occtoolbox.errors import ArgumentError, OcctError, ProblemFileError
 
@@ -41,7 +41,10 @@ AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
 CONTROL_KEYS = {"name", "lo", "hi", "n", "periodic"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin"}
-SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision"}
+SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision", "storage"}
+#: The backends of an on-the-fly chain, unless ``[solver]`` names others (which are then checked
+#: against the storage, and refused by name if they need stored arrays).
+ON_THE_FLY_SOLVERS = {"hjb": "mca-mpi-otf", "bk": "kolmogorov-otf"}
 
 #: ``[scheme] accuracy``: the keys each preset sets, unless the file sets them itself. A file that
 #: names neither an accuracy nor a scheme gets ``"accurate"``; one that names only its scheme gets
@@ -151,7 +154,8 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
 
     params = _parameters(path, _section(path, data, "parameters", dict, required=False))
     grid = _grid(path, _section(path, data, "axis", list), params)
-    controls = _controls(path, _section(path, data, "control", list), grid, params)
+    controls = _controls(path, _section(path, data, "control", list), grid, params,
+                         _storage(path, data))
     names = set(grid.names) | set(controls.names) | set(params)
 
     drift_table = _section(path, data, "drift", dict)
@@ -185,8 +189,9 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
         )
     except ArgumentError as exc:
         raise ProblemFileError(path, None, str(exc)) from None
-    if _check_diffusion(path, problem, diffusion_table) and \
-            solver_table.get("bk") == DETERMINISTIC_BK[0] and "bk" not in (solver or {}):
+    # an on-the-fly chain checks the diffusion in its own pass, without holding every coordinate
+    deterministic = not scheme.on_the_fly and _check_diffusion(path, problem, diffusion_table)
+    if deterministic and solver_table.get("bk") == DETERMINISTIC_BK[0] and "bk" not in (solver or {}):
         # the accurate preset's two-grid U assumes an error expansion in h that a deterministic
         # problem's U lacks: there one grid's U is the closer (DETERMINISTIC_BK)
         problem = replace(problem, settings=_settings(
@@ -308,7 +313,17 @@ def _grid(path, entries: list, params: Mapping) -> Grid:
         raise ProblemFileError(path, "axis", str(exc)) from None
 
 
-def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
+def _storage(path, data: Mapping) -> str:
+    """``[scheme] storage``, read before the controls: it decides the memory a solve needs."""
+    table = data.get("scheme", {})
+    storage = table.get("storage", "stored") if isinstance(table, Mapping) else "stored"
+    if not isinstance(storage, str) or storage not in STORAGES:
+        raise ProblemFileError(path, "scheme.storage", f"must be one of {list(STORAGES)}, got "
+                               f"{storage!r}")
+    return storage
+
+
+def _controls(path, entries: list, grid: Grid, params, storage: str = "stored") -> ControlSet:
     bounds, periodic = {}, []
     for i, entry in enumerate(entries):
         key = f"control[{i}]"
@@ -338,7 +353,7 @@ def _controls(path, entries: list, grid: Grid, params) -> ControlSet:
         raise ProblemFileError(path, "control", "at least one [[control]] is required")
     count = math.prod(n for _, _, n in bounds.values())
     try:  # the chain's size, before the control values are built
-        check_resources(grid, count)
+        check_resources(grid, count, storage)
     except OcctError as exc:
         key = "axis" if grid.size * 3 >= count else "control"  # name the larger factor
         raise ProblemFileError(path, key, str(exc)) from None
@@ -440,6 +455,11 @@ def _with_accuracy(path, scheme: Mapping, solver: Mapping, has_target: bool) -> 
     file does not set them (:data:`ACCURACY_PRESETS`)."""
     check_keys(path, "scheme", scheme, SCHEME_KEYS)
     check_keys(path, "solver", solver, SOLVER_KEYS)
+    if scheme.get("storage") == "on-the-fly":
+        if "accuracy" not in scheme and "name" not in scheme:
+            raise ProblemFileError(path, "scheme.storage", "\"on-the-fly\" computes the upwind chain "
+                                   "only; add accuracy = \"fast\" to [scheme]")
+        solver = {**ON_THE_FLY_SOLVERS, **solver}
     accuracy = scheme.get("accuracy", None if "name" in scheme else DEFAULT_ACCURACY)
     scheme = {k: v for k, v in scheme.items() if k != "accuracy"}
     if accuracy is None:
@@ -454,6 +474,8 @@ def _with_accuracy(path, scheme: Mapping, solver: Mapping, has_target: bool) -> 
                                f"not {scheme['name']!r}; remove one of the two keys")
     if not has_target:  # no expected time to compute, so the preset's U keys do not apply
         preset_solver = {}
+    if scheme.get("storage") == "on-the-fly":  # the preset's U backend needs stored arrays
+        preset_solver = {k: v for k, v in preset_solver.items() if k != "bk"}
     return {**preset_scheme, **scheme}, {**preset_solver, **solver}
 
 
@@ -519,6 +541,8 @@ def _scheme(path, table: Mapping) -> Scheme:
             raise ProblemFileError(path, "scheme.precision",
                                    f"must be one of {list(PRECISIONS)}, got {precision!r}")
         kwargs["precision"] = precision
+    if "storage" in table:
+        kwargs["storage"] = table["storage"]  # checked by _storage
     try:
         return Scheme(**kwargs)
     except ArgumentError as exc:

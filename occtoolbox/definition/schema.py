@@ -26,7 +26,7 @@ from occtoolbox.definition.problem_file import (
     SOLVER_KEYS,
     TOP_KEYS,
 )
-from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES
+from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES, STORAGES
 
 SCHEMA_URL = "https://occtoolbox.example/{}.schema.json"
 SCHEMA_ID = SCHEMA_URL.format("problem")
@@ -79,7 +79,7 @@ def problem_schema() -> dict:
               "description": "'auto', or { axis = [below, above] } in the axis' units"}
     solver = object_schema({
         "hjb": {"type": "string", "description": "a registered HJB backend, e.g. 'mca-pi'"},
-        "bk": {"enum": ["kolmogorov", "kolmogorov-richardson"]},
+        "bk": {"enum": ["kolmogorov", "kolmogorov-richardson", "kolmogorov-otf"]},
         "tol": POSITIVE, "bk_tol": POSITIVE,
         "max_iterations": {"type": "integer", "minimum": 1},
         "bk_margin": margin,
@@ -90,6 +90,8 @@ def problem_schema() -> dict:
         "courant": POSITIVE, "max_step": POSITIVE,
         "substeps": {"type": "integer", "minimum": 1},
         "precision": {"enum": list(PRECISIONS)},
+        "storage": {"enum": list(STORAGES), "description": "'on-the-fly' computes the upwind "
+                    "chain's transitions in every sweep instead of storing them: ~60 bytes a state"},
     }, SCHEME_KEYS)
     properties = {
         "extends": {"type": "string", "description": "another problem file, relative to this one, "

@@ -27,6 +27,10 @@ from occtoolbox.errors import ArgumentError
 SCHEME_NAMES = ("upwind", "semi-lagrangian")
 #: Storage of the jump probabilities: float64, or float32 for grids that would not fit otherwise.
 PRECISIONS = {"double": np.float64, "single": np.float32}
+#: Where the transitions live: in arrays built once (``stored``), or computed inside the solvers'
+#: kernels from the compiled drift and diffusion at every use (``on-the-fly``, upwind only), which
+#: stores nothing per control.
+STORAGES = ("stored", "on-the-fly")
 #: courant, max_step and substeps of a default Scheme (the upwind scheme takes no options).
 _DEFAULT_OPTIONS = (3.0, None, 4)
 
@@ -52,6 +56,12 @@ class Scheme:
         largest array. The solvers then solve the chain as stored, in float64 arithmetic, and their
         error bounds hold for it; rounding each probability to float32 moves V by about
         ``1e-7`` times the expected number of jumps, relative (docs/performance.md measures it).
+    storage : {'stored', 'on-the-fly'}
+        ``'stored'`` builds the chain's arrays once (``(2 ndim + 2)`` numbers per state and control).
+        ``'on-the-fly'`` recomputes each transition from the drift and diffusion, compiled from the
+        problem's expressions, whenever a sweep needs it: the same chain, about 40 bytes per state
+        instead of hundreds, at the price of evaluating the dynamics in every sweep
+        (:mod:`occtoolbox.chains.on_the_fly`). Upwind scheme only.
     """
 
     name: str = "upwind"
@@ -59,6 +69,7 @@ class Scheme:
     max_step: float | None = None
     substeps: int = 4
     precision: str = "double"
+    storage: str = "stored"
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str):
@@ -73,9 +84,20 @@ class Scheme:
         object.__setattr__(self, "substeps",
                            integer("scheme substeps", self.substeps, minimum=1, maximum=64))
         choice("scheme precision", self.precision, tuple(PRECISIONS))
+        choice("scheme storage", self.storage, STORAGES)
+        if self.storage == "on-the-fly" and self.name != "upwind":
+            raise ArgumentError("scheme storage 'on-the-fly' computes the upwind chain only; set "
+                                "name = \"upwind\" (accuracy = \"fast\") or storage = \"stored\"")
+        if self.storage == "on-the-fly" and self.precision != "double":
+            raise ArgumentError("scheme precision applies to stored transitions; an on-the-fly chain "
+                                "stores none, so remove precision")
         if self.name == "upwind" and self._options() != _DEFAULT_OPTIONS:
             raise ArgumentError("courant, max_step and substeps apply to the semi-lagrangian "
                                 "scheme only; remove them or set name = \"semi-lagrangian\"")
+
+    @property
+    def on_the_fly(self) -> bool:
+        return self.storage == "on-the-fly"
 
     def _options(self) -> tuple:
         return (self.courant, self.max_step, self.substeps)

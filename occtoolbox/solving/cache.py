@@ -10,28 +10,18 @@ always inside that folder, whatever the problem calls itself. An entry that fail
 
 from __future__ import annotations
 
-import os
 import re
 import sys
 from pathlib import Path
 
-import platformdirs
-
 from occtoolbox._version import __version__
 from occtoolbox.core._io import is_own_file
+from occtoolbox.core.generated import cache_dir
 from occtoolbox.definition.problem import SegmentProblem
 from occtoolbox.errors import ControllerFileError, OutputPathError, UnusableResultError
 from occtoolbox.solving.segment import SegmentController, solve_segment, unusable_reasons
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_-]+")
-
-
-def cache_dir() -> Path:
-    """The controller cache folder (not created here)."""
-    base = os.environ.get("OCCTOOLBOX_CACHE")
-    if base:
-        return Path(base) / "occtoolbox"
-    return Path(platformdirs.user_cache_dir("occtoolbox", appauthor=False))
 
 
 def cache_path(problem: SegmentProblem) -> Path:

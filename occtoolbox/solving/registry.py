@@ -26,6 +26,9 @@ Rules, in the manner of scipy's ``OdeSolver``:
 - Optional dependencies are listed in ``requires`` and imported inside ``solve`` only.
 - ``can_solve(problem)`` returns ``(False, why)`` for problems the backend cannot take;
   :func:`get_solver` with ``problem=`` refuses them with that message before any work.
+- ``storages`` names the chain storages (``[scheme] storage``) the backend works on: the MCA
+  backends read stored arrays, the ``-otf`` ones compute transitions on the fly. :func:`get_solver`
+  refuses a problem of another storage, as it refuses what ``can_solve`` refuses.
 """
 
 from __future__ import annotations
@@ -51,6 +54,8 @@ class Solver(ABC):
     kind: ClassVar[str]
     requires: ClassVar[tuple[str, ...]] = ()
     install_hint: ClassVar[str] = ""
+    #: Chain storages the backend works on (``Scheme.storage``); ``None``: it uses no chain.
+    storages: ClassVar[tuple[str, ...] | None] = ("stored",)
 
     @classmethod
     def is_installed(cls) -> bool:
@@ -89,6 +94,7 @@ class MinTimeSolver(Solver):
     """Deterministic (sigma = 0) minimum time from one initial state."""
 
     kind = "mintime"
+    storages = None
 
     @abstractmethod
     def solve(self, problem, x0, *, options=None, guess_policies=()):
@@ -155,14 +161,26 @@ def get_solver(name: str, kind: str | None = None, problem=None) -> Solver:
         )
     solver = cls()
     if problem is not None:
-        ok, why = solver.can_solve(problem)
+        ok, why = _takes_storage(cls, problem)
+        if ok:
+            ok, why = solver.can_solve(problem)
         if not ok:
             others = [n for n in available_solvers(cls.kind) if n != name
+                      and _takes_storage(_REGISTRY[n], problem)[0]
                       and _REGISTRY[n]().can_solve(problem)[0]]
             raise SolverNotFoundError(
                 f"solver {name!r} cannot solve {getattr(problem, 'name', 'this problem')!r}: {why}"
                 + (f" (these can: {', '.join(others)})" if others else ""))
     return solver
+
+
+def _takes_storage(cls: type[Solver], problem) -> tuple[bool, str]:
+    storage = getattr(getattr(problem, "scheme", None), "storage", "stored")
+    if cls.storages is None or storage in cls.storages:
+        return True, ""
+    needs = " or ".join(repr(s) for s in cls.storages)
+    return False, (f"it works on chains with storage {needs}, and the problem's [scheme] storage is "
+                   f"{storage!r}")
 
 
 def available_solvers(kind: str | None = None, installed_only: bool = True) -> list[str]:

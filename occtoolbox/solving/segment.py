@@ -548,12 +548,18 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
     bk = get_solver(bk_method or settings.bk_method, kind="policy", problem=problem)
     options = options or SolveOptions(tol=settings.tol, max_iterations=settings.max_iterations,
                                       progress=progress)
-    bk_options = bk_options or SolveOptions(tol=settings.bk_tol, max_iterations=5000,
-                                            progress=progress)
+    bk_options = bk_options or SolveOptions(
+        tol=settings.bk_tol, progress=progress,
+        # GMRES iterations for the stored chain; sweeps, which converge more slowly, on the fly
+        max_iterations=settings.max_iterations if problem.scheme.on_the_fly else 5000)
     chain = chain if chain is not None else build_chain(problem)
     hjb_result = hjb.solve(problem, chain, options=options)
     if problem.target is not None:
-        bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options)
+        # Gauss-Seidel on the on-the-fly chain starts from V, which is U wherever the avoid set is
+        # out of reach in a minimum-time problem; GMRES on the stored chain starts from 0, as always
+        minimum_time = isinstance(problem.costs.running, (int, float)) and problem.costs.running == 1
+        start = hjb_result.value if problem.scheme.on_the_fly and minimum_time else None
+        bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options, value0=start)
     else:  # a discounted problem: U = inf solves the Kolmogorov equation with no target, exactly
         bk_result = SolveResult(bk.name, np.full(problem.grid.size, np.inf), hjb_result.policy, 0,
                                 0.0, 0.0, CONVERGED, NO_TARGET_MESSAGE)

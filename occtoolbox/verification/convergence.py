@@ -220,7 +220,8 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
             level_problem = scaled_problem(problem, factor)
             # each level's own chain: the extrapolating backend would solve every level on a grid
             # twice as fine, a two-grid estimate inside the study of grids
-            controller, hjb, bk = solve_segment(level_problem, method=method, bk_method="kolmogorov",
+            one_grid = "kolmogorov-otf" if problem.scheme.on_the_fly else "kolmogorov"
+            controller, hjb, bk = solve_segment(level_problem, method=method, bk_method=one_grid,
                                                 progress=progress)
         except ResourceError as exc:
             if not solved:  # nothing to report: a study of no grid is not a result
