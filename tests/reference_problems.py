@@ -140,9 +140,10 @@ REFERENCES = [
 ]
 
 
-#: References whose dynamics compile a module of their own on the fly (30-50 s on 2 cores): run under
-#: ``-m slow``; ``pure-drift-otf`` takes the on-the-fly backends through the default suite.
-SLOW_REFERENCES = ("brownian-1d-otf",)
+#: References whose dynamics compile a module of their own on the fly (30-50 s on 2 cores each, which
+#: the default suite's 10 minutes cannot hold): run under ``-m slow``. By default the on-the-fly
+#: backends are checked against the stored chain on the paper intercept (tests/test_on_the_fly.py).
+SLOW_REFERENCES = ("brownian-1d-otf", "pure-drift-otf")
 
 
 def reference_params() -> list:

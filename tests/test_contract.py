@@ -91,14 +91,17 @@ def test_every_mca_backend_through_the_contract(ref):
             assert np.abs(result.value - exact).max() <= ref.tol, name
 
 
-def test_a_chain_of_another_problem_is_refused():
-    for problem_of in (pure_drift, pure_drift_otf):
-        chain, other = build_chain(problem_of(21)), problem_of(41)
-        for name in filter(lambda n, p=other: takes(n, p), available_solvers("hjb")):
-            with pytest.raises(ArgumentError, match="built for another problem"):
-                get_solver(name).solve(other, chain)
-    with pytest.raises(ArgumentError, match="on-the-fly chain"):
-        get_solver("mca-vi-otf").solve(pure_drift_otf(21), build_chain(pure_drift(21)))
+@pytest.mark.parametrize("problem_of", [pure_drift, pytest.param(pure_drift_otf,
+                                                                   marks=pytest.mark.slow)])
+def test_a_chain_of_another_problem_is_refused(problem_of):
+    chain, other = build_chain(problem_of(21)), problem_of(41)
+    for name in filter(lambda n: takes(n, other), available_solvers("hjb")):
+        with pytest.raises(ArgumentError, match="built for another problem"):
+            get_solver(name).solve(other, chain)
+    if problem_of is pure_drift_otf:
+        with pytest.raises(ArgumentError, match="on-the-fly chain"):
+            get_solver("mca-vi-otf").solve(pure_drift_otf(21), build_chain(pure_drift(21)))
+        return
     chain = build_chain(brownian_exit(21))
     with pytest.raises(ArgumentError, match="built for another problem"):
         get_solver("kolmogorov").solve(brownian_exit(41), np.zeros(41, dtype=int), chain)

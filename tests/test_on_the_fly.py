@@ -36,9 +36,9 @@ def _pair(name: str, **axes) -> tuple:
 
 
 #: Each problem's dynamics compile into a module of their own (10-40 s on 2 cores, once per
-#: install): the default suite solves the paper intercept and checks the boat's and the LQR's
-#: transitions; the rest runs under ``-m slow``.
-SLOW = ("brownian_exit_1d", "intercept_speed_4d")
+#: install): the default suite solves the paper intercept and checks the LQR's transitions (a
+#: running cost in u, a discount); the rest runs under ``-m slow``.
+SLOW = ("brownian_exit_1d", "intercept_speed_4d", "boat_current_2d")
 SOLVED = ("multi_vehicle_intercept",)
 PROBLEMS = {
     "brownian_exit_1d": {},
@@ -169,7 +169,8 @@ def test_a_solve_on_the_fly_holds_under_80_bytes_a_state():
     state on a 40 x 18 x 18 intercept (59.6 measured; 59.3 on 20 x 36 x 36, so the fixed part is
     small). Its stored chain alone is 217 bytes a state, and the 6-D
     point mass's 2905, where the solve on the fly peaks at 59 (docs/performance.md)."""
-    _, on_the_fly = _pair("multi_vehicle_intercept", **PROBLEMS["multi_vehicle_intercept"])
+    _, on_the_fly = _pair("multi_vehicle_intercept", r={"n": 12}, phi={"step": 30},
+                          alpha={"step": 30})
     solve_segment(on_the_fly)  # the kernels, compiled outside the trace
     _, problem = _pair("multi_vehicle_intercept", r={"n": 40}, phi={"step": 20},
                        alpha={"step": 20})
