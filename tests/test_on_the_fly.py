@@ -9,6 +9,7 @@ against closed forms, other solvers and the closed loop.
 from __future__ import annotations
 
 import tracemalloc
+from dataclasses import replace
 
 import numba
 import numpy as np
@@ -231,3 +232,19 @@ def test_python_callable_dynamics_cannot_go_on_the_fly():
         scheme=Scheme(storage="on-the-fly"))
     with pytest.raises(ArgumentError, match="written as expressions"):
         build_chain(problem)
+
+
+def test_kolmogorov_on_the_fly_refuses_a_margin_and_a_bad_policy_in_one_line():
+    _, on_the_fly = _pair("multi_vehicle_intercept", r={"n": 12}, phi={"step": 30},
+                          alpha={"step": 30})
+    with_margin = on_the_fly.with_(settings=replace(on_the_fly.settings, bk_margin="auto"))
+    with pytest.raises(SolverNotFoundError, match="bk_margin computes U on a larger grid"):
+        get_solver("kolmogorov-otf", problem=with_margin)
+    solver = get_solver("kolmogorov-otf", problem=on_the_fly)
+    n = on_the_fly.grid.size
+    for policy, match in ((np.zeros(n - 1, dtype=int), "policy must be integers of shape"),
+                          (np.zeros(n), "policy must be integers of shape"),
+                          (np.full(n, 7), r"policy entries must be in \[0, 3\)")):
+        with pytest.raises(ArgumentError, match=match) as caught:
+            solver.solve(on_the_fly, policy)
+        assert "\n" not in str(caught.value)
