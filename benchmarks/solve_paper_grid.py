@@ -9,7 +9,9 @@ fixed number of sweeps in the same run, so speed-ups are ratios measured side by
 absolute times. Unless ``--no-cli``, it then times ``occtoolbox solve FILE`` in a fresh process, as a
 user runs it (wall time from start to file written, and that process's peak RSS).
 
-``--problem problems/multi_vehicle_intercept_accurate.toml`` times the semi-Lagrangian file.
+``--problem problems/multi_vehicle_intercept_accurate.toml`` times the semi-Lagrangian file;
+``--problem problems/intercept_correlated_5d.toml --method mca-pi-otf`` the 5-D on-the-fly one
+(about 8 minutes in process and 8 more as a fresh process on 2 cores).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 from occtoolbox import SolveOptions, build_chain, get_solver, load_problem
+from occtoolbox.chains.chain import MarkovChain
 from occtoolbox.problems import path as shipped
 from occtoolbox.solvers import kernels
 from occtoolbox.solvers.common import sweep_orders
@@ -77,7 +80,8 @@ def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
     bk = get_solver(problem.settings.bk_method).solve(problem, hjb.policy, chain,
                                                      options=SolveOptions(tol=problem.settings.bk_tol))
     peak = peak_rss_mb()
-    yardstick = chain if chain.structured else build_chain(load_problem(shipped(PAPER)))
+    stored_upwind = isinstance(chain, MarkovChain) and chain.structured
+    yardstick = chain if stored_upwind else build_chain(load_problem(shipped(PAPER)))
     per_sweep = reference_sweeps(yardstick, reference) if reference else None
     return {
         "machine": machine(),
@@ -107,9 +111,11 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--no-cli", action="store_true", help="skip the fresh-process timing")
     args = parser.parse_args()
-    # Warm the numba caches on a tiny problem so compile time is not billed to a stage.
-    get_solver(args.method).solve(load_problem(shipped("double_integrator_2d.toml")),
-                                  options=SolveOptions(tol=1e-3, on_failure="ignore"))
+    # Warm the numba caches on a tiny problem so compile time is not billed to a stage (an
+    # on-the-fly backend's kernels compile per set of dynamics: the first run of a file pays them)
+    tiny = load_problem(shipped("double_integrator_2d.toml"))
+    if get_solver(args.method).storages == ("stored",):
+        get_solver(args.method).solve(tiny, options=SolveOptions(tol=1e-3, on_failure="ignore"))
     r = run(args.problem, args.method, args.reference_sweeps, not args.no_cli)
     if args.json:
         print(json.dumps(r))

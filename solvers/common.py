@@ -18,8 +18,9 @@ from occtoolbox.solving.result import CONVERGED, SolveResult
 
 from . import kernels
 
-__all__ = ["TIE_FACTOR", "SolveOptions", "chain_for", "checked_chain", "error_bound", "final_policy",
-           "finish", "greedy_residual", "initial_value", "sweep_orders", "value_iteration"]
+__all__ = ["TIE_FACTOR", "SolveOptions", "chain_for", "checked_chain", "checked_policy",
+           "error_bound", "final_policy", "finish", "greedy_residual", "initial_value",
+           "linear_tolerance", "policy_outcome", "sweep_orders", "value_iteration"]
 
 #: Controls whose values differ by less than this times the requested tolerance count as tied.
 TIE_FACTOR = 4.0
@@ -44,6 +45,46 @@ def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost:
     if rho == 0.0:
         return 0.0
     return rho * horizon
+
+
+def linear_tolerance(V: np.ndarray, free: np.ndarray, rho: float, bound: float, chain,
+                     options: SolveOptions) -> float:
+    """The residual (cost per time) to which policy iteration evaluates its next policy: just
+    accurate enough, a tenth of the current Bellman residual ``rho``, and near the end a residual
+    whose error bound is a tenth of the tolerance."""
+    vmax = max(float(np.abs(V[free]).max()), 1e-300) if free.any() else 1e-300
+    c_min = chain.min_running_cost if chain.min_running_cost > 0 else chain.discount * vmax
+    target_rho = 0.1 * options.limit(V, free) * max(c_min, 1e-300) / vmax
+    return max(min(0.1 * rho, 0.1 * bound * c_min / vmax), target_rho)
+
+
+def checked_policy(policy, n_states: int, n_controls: int) -> np.ndarray:
+    """``policy`` as int64, refused unless it is one control index in ``[0, n_controls)`` per
+    state."""
+    policy = np.asarray(policy)
+    if policy.shape != (n_states,) or not np.issubdtype(policy.dtype, np.integer):
+        raise ArgumentError(f"policy must be integers of shape ({n_states},), got {policy.dtype} "
+                            f"of shape {policy.shape}")
+    if policy.size and (policy.min() < 0 or policy.max() >= n_controls):
+        raise ArgumentError(f"policy entries must be in [0, {n_controls})")
+    return policy.astype(np.int64)
+
+
+def policy_outcome(U: np.ndarray, info, free: np.ndarray, tol: float) -> tuple:
+    """``(converged, bound, message)`` of a Kolmogorov solve by a Krylov method: converged when
+    the relative residual met ``tol`` and U is finite and nonnegative; the bound on
+    ``max |U - U*|`` is ``rho max U / (1 - rho)``."""
+    finite = bool(np.all(np.isfinite(U)))
+    converged = info.converged and finite and bool((U[free] >= 0).all())
+    bound = info.residual * float(np.max(U)) / max(1.0 - info.residual, 1e-300) if finite else None
+    if converged:
+        message = (f"relative residual {info.residual:.3g} <= tol {tol:g} after "
+                   f"{info.iterations} GMRES iterations")
+    else:
+        message = (f"relative residual {info.residual:.3g} > tol {tol:g} after "
+                   f"{info.iterations} iterations ({info.message}); check that the policy "
+                   "reaches the target from every state, or raise max_iterations")
+    return converged, bound, message
 
 
 def chain_for(problem, chain: MarkovChain | None) -> MarkovChain:

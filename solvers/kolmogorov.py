@@ -26,7 +26,7 @@ from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import PolicySolver, register
 
 from . import linear
-from .common import chain_for, finish
+from .common import chain_for, checked_policy, finish, policy_outcome
 from .linear import PolicySystem, hierarchy_for
 
 
@@ -53,16 +53,7 @@ def _policy_solve(chain, policy, options: SolveOptions, value0, name: str,
     progress = Progress(f"bk {name}", options.progress, callback=options.callback)
     U, info = system.solve(value0, options.tol, options.max_iterations, progress)
     progress.close(info.iterations, info.residual)
-    finite = bool(np.all(np.isfinite(U)))
-    converged = info.converged and finite and bool((U[free] >= 0).all())
-    bound = info.residual * float(np.max(U)) / max(1.0 - info.residual, 1e-300) if finite else None
-    if converged:
-        message = (f"relative residual {info.residual:.3g} <= tol {options.tol:g} after "
-                   f"{info.iterations} GMRES iterations")
-    else:
-        message = (f"relative residual {info.residual:.3g} > tol {options.tol:g} after "
-                   f"{info.iterations} iterations ({info.message}); check that the policy "
-                   "reaches the target from every state, or raise max_iterations")
+    converged, bound, message = policy_outcome(U, info, free, options.tol)
     return U, converged, info.iterations, info.residual, bound, message
 
 
@@ -92,14 +83,7 @@ def _evaluation(problem, policy, name: str) -> tuple:
 
 def _checked_policy(problem, policy) -> np.ndarray:
     """``policy`` as int64, refused unless it is one control index per state of the grid."""
-    n = problem.grid.size
-    policy = np.asarray(policy)
-    if policy.shape != (n,) or not np.issubdtype(policy.dtype, np.integer):
-        raise ArgumentError(f"policy must be integers of shape ({n},), got {policy.dtype} of shape "
-                            f"{policy.shape}")
-    if policy.min() < 0 or policy.max() >= problem.controls.size:
-        raise ArgumentError(f"policy entries must be in [0, {problem.controls.size})")
-    return policy.astype(np.int64)
+    return checked_policy(policy, problem.grid.size, problem.controls.size)
 
 
 def _solve_on(problem, policy, chain, grid, options: SolveOptions, value0, name: str):

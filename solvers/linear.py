@@ -182,7 +182,7 @@ class Hierarchy:
     def __init__(self, chain: MarkovChain, free: np.ndarray, coarsest: int = COARSEST):
         self.levels: list[Aggregation] = []
         shape, multi, cells = chain.shape, np.indices(chain.shape).reshape(len(chain.shape), -1), free
-        self.neighbours = [chain.neighbours.astype(np.int32)]
+        self.neighbours = [chain.neighbours.astype(np.int32, copy=False)]
         self.blocks = [smoother_blocks(multi[0], shape[0], chain.neighbours)]
         # level 0 holds every grid state (fixed ones as identity rows), so it is a full grid
         self.shapes: list[tuple[int, ...]] = [tuple(chain.shape)]

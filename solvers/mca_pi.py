@@ -16,7 +16,15 @@ from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import HJBSolver, register
 
 from . import kernels
-from .common import chain_for, error_bound, finish, greedy_residual, initial_value, sweep_orders
+from .common import (
+    chain_for,
+    error_bound,
+    finish,
+    greedy_residual,
+    initial_value,
+    linear_tolerance,
+    sweep_orders,
+)
 from .linear import PolicySystem, hierarchy_for
 from .mca_vi import ValueIteration
 
@@ -101,10 +109,10 @@ def cascade_start(problem, options: SolveOptions, chain=None) -> np.ndarray | No
     if V is None or len(levels) == 1:
         return V
     for i in range(len(levels) - 2, 0, -1):
-        V = _cascade_level(levels[i], quiet, levels[i + 1].grid.interpolate(V, levels[i].coordinates))
+        V = _cascade_level(levels[i], quiet, levels[i + 1].grid.interpolate_onto(V, levels[i].grid))
         if V is None:  # no warm start rather than a wrong one
             return None
-    return levels[1].grid.interpolate(V, levels[0].coordinates)
+    return levels[1].grid.interpolate_onto(V, levels[0].grid)
 
 
 def _cascade_level(problem, options: SolveOptions, value0, chain=None) -> np.ndarray | None:
@@ -179,12 +187,7 @@ class PolicyIteration(HJBSolver):
                 break
             if chain.discount == 0:  # with discounting every policy has a finite cost
                 repaired += make_proper(chain, policy, free)
-            vmax = max(float(np.abs(V[free]).max()), 1e-300)
-            # Solve just accurately enough: a tenth of the current residual, and at the end a
-            # residual whose error bound is a tenth of tol.
-            c_min = chain.min_running_cost if chain.min_running_cost > 0 else chain.discount * vmax
-            target_rho = 0.1 * options.limit(V, free) * max(c_min, 1e-300) / vmax
-            lin_tol = max(min(0.1 * rho, 0.1 * bound * c_min / vmax), target_rho)
+            lin_tol = linear_tolerance(V, free, rho, bound, chain, options)
             system = PolicySystem(chain, policy, free, boundary, chain.cost_dt, chain.discount,
                                   hierarchy)
             V_new, info = system.solve(V, lin_tol, maxiter=2000, progress=NO_PROGRESS)

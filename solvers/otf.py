@@ -17,15 +17,28 @@ from dataclasses import replace
 
 import numpy as np
 
+from occtoolbox.chains.chain import MarkovChain
 from occtoolbox.chains.on_the_fly import OnTheFlyChain, can_build
 from occtoolbox.chains.states import INTERIOR, TARGET
-from occtoolbox.core.progress import Progress
+from occtoolbox.core.checks import format_count, require_memory
+from occtoolbox.core.progress import NO_PROGRESS, Progress
 from occtoolbox.core.threads import adaptive_threads
-from occtoolbox.errors import ArgumentError
+from occtoolbox.definition.problem import ON_THE_FLY_BYTES
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import HJBSolver, PolicySolver, register
 
-from .common import checked_chain, finish, value_iteration
+from . import linear
+from .common import (
+    TIE_FACTOR,
+    checked_chain,
+    checked_policy,
+    error_bound,
+    finish,
+    linear_tolerance,
+    policy_outcome,
+    value_iteration,
+)
+from .mca_pi import cascade_start
 
 STORAGE = ("on-the-fly",)
 
@@ -124,13 +137,7 @@ class OnTheFlyKolmogorov(PolicySolver):
         """U for ``policy``; ``value0`` is a start (V is a good one for minimum time)."""
         options = options or SolveOptions(tol=1e-6)
         chain = _chain(problem, chain)
-        policy = np.asarray(policy)
-        if policy.shape != (chain.n_states,) or not np.issubdtype(policy.dtype, np.integer):
-            raise ArgumentError(f"policy must be integers of shape ({chain.n_states},), got "
-                                f"{policy.dtype} of shape {policy.shape}")
-        if policy.size and (policy.min() < 0 or policy.max() >= chain.n_controls):
-            raise ArgumentError(f"policy entries must be in [0, {chain.n_controls})")
-        policy = policy.astype(np.int64)
+        policy = checked_policy(policy, chain.n_states, chain.n_controls)
         with adaptive_threads() as adapt_threads:
             return self._solve(chain, policy, options, value0, adapt_threads)
 
@@ -167,3 +174,188 @@ class OnTheFlyKolmogorov(PolicySolver):
                    "max_iterations")
         return finish(self.name, U, policy, sweeps, rho, time.perf_counter() - start, converged,
                       message, options, bound)
+
+
+def row_bytes(ndim: int) -> int:
+    """Peak bytes a state of a solve by :class:`PolicyRows`: the rows (``2 ndim + 2`` float64 and
+    ``2 ndim`` int32), the Krylov basis (``RESTART + 1`` vectors), the multigrid's and GMRES's
+    work arrays and the solver's own (about 14 vectors), and the on-the-fly chain's
+    :data:`~occtoolbox.definition.problem.ON_THE_FLY_BYTES`."""
+    return (2 * ndim + 2) * 8 + 2 * ndim * 4 + (RESTART + 1) * 8 + 14 * 8 + ON_THE_FLY_BYTES
+
+
+class PolicyRows:
+    """The chain of one policy at a time, computed from the on-the-fly chain into buffers that every
+    policy reuses: probabilities ``(n, 1, J)``, an int32 neighbour table, holding time and cost.
+
+    With the multigrid levels of the first policy (they depend on the free states and the stencil,
+    not on the policy), each :meth:`system` is a :class:`solvers.linear.PolicySystem` that takes the
+    probabilities in place. About ``(2 ndim + 2) 8 + 2 ndim 4`` bytes a state: on the 5-D intercept
+    128 against the stored chain's 900.
+    """
+
+    def __init__(self, chain: OnTheFlyChain):
+        n, J = chain.n_states, 2 * len(chain.shape)
+        require_memory(f"policy iteration on the fly ({format_count(n)} states: each policy's "
+                       "rows, its multigrid and the Krylov basis)", n * row_bytes(len(chain.shape)),
+                       "use method='mca-mpi-otf' and bk='kolmogorov-otf', which need "
+                       f"{ON_THE_FLY_BYTES} bytes a state, or fewer grid points")
+        self.source = chain
+        self.prob = np.empty((n, 1, J))
+        self.neighbours = np.empty((n, J), dtype=np.int32)
+        self.dt = np.empty((n, 1))
+        self.cost_dt = np.empty((n, 1))
+        self.hierarchy: linear.Hierarchy | None = None
+        self._filled = False
+
+    def chain(self, policy: np.ndarray) -> MarkovChain:
+        """The one-control chain of ``policy`` (its arrays are this object's buffers)."""
+        src = self.source
+        src.kernels.policy_rows(policy, src.geometry, not self._filled, self.prob, self.neighbours,
+                                self.dt, self.cost_dt)
+        self._filled = True
+        return MarkovChain(self.prob, self.neighbours, self.dt, self.cost_dt, src.status,
+                           src.penalty, src.discount, src.min_running_cost, src.shape, src.periodic,
+                           src.problem_hash)
+
+    def system(self, policy: np.ndarray, free: np.ndarray, boundary: np.ndarray, hjb: bool):
+        """The scaled linear system of ``policy`` (the HJB's, or with ``hjb=False`` the Kolmogorov
+        equation's: cost ``dt`` and no discount), with multigrid levels built once."""
+        chain = self.chain(policy)
+        if self.hierarchy is None:
+            self.hierarchy = linear.hierarchy_for(chain, free)
+        zero = np.zeros(chain.n_states, dtype=np.int64)
+        return linear.PolicySystem(chain, zero, free, boundary,
+                                   chain.cost_dt if hjb else chain.dt,
+                                   chain.discount if hjb else 0.0, self.hierarchy,
+                                   overwrite_chain=True)
+
+
+#: Krylov vectors per GMRES cycle of the on-the-fly policy solves: the basis is ``RESTART + 1``
+#: vectors, the largest array of these solvers, so fewer than the stored solvers' 30.
+RESTART = 10
+#: Bellman sweeps when a policy's evaluation fails, before the next policy is tried.
+FALLBACK_SWEEPS = 4
+MAX_FALLBACKS = 20
+STALL_UPDATES = 25
+
+
+def _stored(problem):
+    """The problem with stored transitions: the cascade's coarse levels fit in memory."""
+    return problem.with_(scheme=replace(problem.scheme, storage="stored"))
+
+
+@register
+class OnTheFlyPolicyIteration(HJBSolver):
+    """Policy iteration on the on-the-fly chain: each policy is improved greedily from the computed
+    transitions and evaluated by multigrid GMRES on its own rows (:class:`PolicyRows`), which are a
+    K-th of the stored chain. It starts from ``mca-pi``'s coarse-to-fine cascade, whose coarse
+    levels are stored (each a ``2^ndim``-th of the grid), and stops on value iteration's error
+    bound, as ``mca-pi`` does. Memory is the policy's rows, the multigrid and the Krylov basis:
+    about 400 bytes a state in 5-D, against 60 for ``mca-mpi-otf``, for far fewer sweeps."""
+
+    name = "mca-pi-otf"
+    kind = "hjb"
+    storages = STORAGE
+
+    def can_solve(self, problem) -> tuple[bool, str]:
+        return can_build(problem)
+
+    def solve(self, problem, chain=None, *, options: SolveOptions | None = None, value0=None):
+        chain = _chain(problem, chain)
+        options = options or SolveOptions()
+        start = time.perf_counter()  # the cascade is part of the solve's time
+        if value0 is None:
+            value0 = cascade_start(_stored(problem), options)
+        with adaptive_threads() as adapt_threads:
+            return self._solve(chain, options, value0, adapt_threads, start)
+
+    def _solve(self, chain, options, value0, adapt_threads, start):
+        free = chain.free_mask(hjb=True)
+        boundary = chain.boundary_values(hjb=True)
+        V = boundary.copy() if value0 is None else np.where(free, value0, boundary)
+        rows = PolicyRows(chain)
+        progress = Progress(f"hjb {self.name}", options.progress, callback=options.callback)
+        policy, rate, _ = greedy_residual(chain, V)
+        bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+        rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
+        updates = krylov = fallbacks = 0
+        best_bound, best_at = bound, 0
+        message = ""
+        while bound > options.limit(V, free) and updates < options.max_iterations:
+            adapt_threads()
+            if bound < best_bound:
+                best_bound, best_at = bound, updates
+            elif updates - best_at >= STALL_UPDATES:
+                message = (f"policy iteration stalled: no better error bound in {STALL_UPDATES} "
+                           f"policy updates (bound {bound:.3g}); use method='mca-mpi-otf'.")
+                break
+            system = rows.system(policy, free, boundary, hjb=True)
+            V_new, info = system.solve(V, linear_tolerance(V, free, rho, bound, chain, options),
+                                       maxiter=2000, progress=NO_PROGRESS, restart=RESTART)
+            del system
+            krylov += info.iterations
+            updates += 1
+            if info.converged and np.all(np.isfinite(V_new)):
+                V = V_new
+            else:  # a nearly improper policy: improve V by Bellman sweeps instead, then retry
+                fallbacks += 1
+                if fallbacks > MAX_FALLBACKS:
+                    message = f"policy evaluation failed {fallbacks} times: {info.message}."
+                    break
+                for i in range(FALLBACK_SWEEPS):
+                    chain.kernels.bellman_gs_sweep(V, policy, chain.status, chain.discount,
+                                                   i % 2 == 0, chain.geometry)
+            del V_new
+            policy, rate, _ = greedy_residual(chain, V)
+            rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
+            bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
+            progress.update(updates, rho, f"bound {bound:.2e} krylov {krylov}", bound=bound)
+        progress.close(updates, rho, f"bound {bound:.2e} krylov {krylov}")
+        del rows, rate, policy
+        limit = options.limit(V, free)
+        converged = bound <= limit
+        done = f"{updates} policy updates ({krylov} Krylov iterations)"
+        message = (f"error bound {bound:.3g} <= tol {limit:g} after {done}" if converged else
+                   f"error bound {bound:.3g} > tol {limit:g} after {done}. {message} Raise "
+                   "max_iterations, or check that every state can reach the target").strip()
+        policy = final_policy(chain, V, TIE_FACTOR * options.tol)
+        return finish(self.name, V, policy, updates, rho, time.perf_counter() - start, converged,
+                      message, options, bound,
+                      info={"krylov_iterations": krylov, "fallbacks": fallbacks})
+
+
+@register
+class OnTheFlyKolmogorovGMRES(PolicySolver):
+    """Expected time to the target of a fixed policy on the on-the-fly chain, by ``kolmogorov``'s
+    multigrid GMRES on the policy's own rows (:class:`PolicyRows`): ``kolmogorov-otf``'s answer in
+    a few dozen Krylov iterations instead of thousands of sweeps, for about 300 bytes a state."""
+
+    name = "kolmogorov-otf-gmres"
+    kind = "policy"
+    storages = STORAGE
+
+    def can_solve(self, problem) -> tuple[bool, str]:
+        return OnTheFlyKolmogorov().can_solve(problem)
+
+    def solve(self, problem, policy, chain=None, *, options: SolveOptions | None = None,
+              value0=None):
+        """U for ``policy``; ``value0`` is a start (V is a good one for minimum time)."""
+        options = options or SolveOptions(tol=1e-6)
+        chain = _chain(problem, chain)
+        policy = checked_policy(policy, chain.n_states, chain.n_controls)
+        start = time.perf_counter()
+        free = chain.status != TARGET
+        guess = None
+        if value0 is not None:  # V holds the penalty on the avoid set, where U is a time
+            guess = np.where((chain.status == INTERIOR) & np.isfinite(value0), value0, 0.0)
+        with adaptive_threads():
+            system = PolicyRows(chain).system(policy, free, np.zeros(chain.n_states), hjb=False)
+            progress = Progress(f"bk {self.name}", options.progress, callback=options.callback)
+            U, info = system.solve(guess, options.tol, options.max_iterations, progress,
+                                   restart=RESTART)
+        del system
+        progress.close(info.iterations, info.residual)
+        converged, bound, message = policy_outcome(U, info, free, options.tol)
+        return finish(self.name, U, policy, info.iterations, info.residual,
+                      time.perf_counter() - start, converged, message, options, bound)

@@ -238,3 +238,25 @@ def coarse_speed_intercept(n_r: int = 12, step: float = 30, n_v: int = 3,
     if precision is not None:
         data["scheme"]["precision"] = precision
     return problem_from_dict(data, f"coarse speed intercept {n_r}x{step}x{n_v}")
+
+
+def coarse_correlated_intercept(n_r: int = 9, step: float = 30, n_v: int = 3, n_omega: int = 3,
+                                storage: str = "stored") -> SegmentProblem:
+    """The shipped 5-D intercept with correlated steering (problems/intercept_correlated_5d.toml)
+    on a coarse grid, target widened as in :func:`coarse_speed_intercept`; ``storage`` replaces
+    the file's on-the-fly storage (stored: no module to compile)."""
+    from occtoolbox import problem_from_dict
+    from occtoolbox.definition.problem_file import read_toml
+    from occtoolbox.problems import path
+
+    data = read_toml(path("intercept_correlated_5d.toml"))
+    for axis, n in zip(data["axis"], (n_r, None, None, n_v, n_omega), strict=True):
+        if n is None:
+            axis["step"] = step
+        else:
+            axis["n"] = n
+    data["target"]["phi"] = [-step, step]
+    data["target"]["alpha"] = [-2 * step, 2 * step]
+    data["scheme"]["storage"] = storage
+    data["solver"] = {"tol": 1e-6, "bk_tol": 1e-6} if storage == "stored" else data["solver"]
+    return problem_from_dict(data, f"coarse correlated intercept {n_r}x{step}x{n_v}x{n_omega}")

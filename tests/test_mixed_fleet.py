@@ -61,7 +61,7 @@ def test_compiled_observation_matches_reference_functions(small_intercept_contro
     U, u, accel = np.zeros((runs, n)), np.zeros((runs, n)), np.ones((runs, n))
     inside = np.zeros((runs, n), dtype=bool)
     pv = np.full(runs, fleet.v_a)
-    observe(px, py, pth, pv, gx, gy, gth, *fleet.tables, lookup == "linear",
+    observe(px, py, pth, pv, gx, gy, gth, np.zeros((runs, n)), *fleet.tables, lookup == "linear",
             np.ones(runs, dtype=bool), U, u, accel, inside)
     np.testing.assert_array_equal(accel, 0.0)  # 3-D segments: the pursuer keeps its speed
     rel = relative_state(px, py, pth, gx, gy, gth)
@@ -97,8 +97,10 @@ def test_compiled_motion_matches_numpy_step(small_intercept_controller, other_co
     want[4][r] += fleet.v_g * np.sin(gth[r]) * dt
     want[5][r] += fleet.sigma * math.sqrt(dt) * noise[r]
     pv = np.full(runs, fleet.v_a)
-    advance(px, py, pth, pv, gx, gy, gth, u, np.zeros(runs), noise, running, fleet.speed_lo,
-            fleet.speed_hi, fleet.v_g, fleet.sigma * math.sqrt(dt), dt)
+    gw = np.zeros((runs, 3))
+    advance(px, py, pth, pv, gx, gy, gth, gw, u, np.zeros(runs), noise, running, fleet.speed_lo,
+            fleet.speed_hi, fleet.v_g, fleet.steering(dt), dt)
+    np.testing.assert_array_equal(gw, 0.0)  # white steering: no turn-rate state
     np.testing.assert_array_equal(pv, fleet.v_a)
     for got, ref in zip((px, py, pth, gx, gy, gth), want, strict=True):
         np.testing.assert_allclose(got, ref, rtol=1e-14, atol=1e-12)

@@ -103,20 +103,37 @@ def test_modified_policy_iteration_reaches_value_iterations_values_in_fewer_swee
     assert "of the policy alone" in mpi.message
 
 
+@pytest.mark.parametrize("method", ["kolmogorov-otf", "kolmogorov-otf-gmres"])
 @pytest.mark.parametrize("name", _marked(["boat_current_2d", "multi_vehicle_intercept",
                                           "intercept_speed_4d"], SOLVED))
-def test_kolmogorov_on_the_fly_agrees_with_gmres_on_the_stored_chain(name):
-    """U of one policy by Gauss-Seidel on the fly and by GMRES on the stored system: both stop at a
-    relative residual of 1e-9, so they agree to within their bounds (rho max U / (1 - rho))."""
+def test_kolmogorov_on_the_fly_agrees_with_gmres_on_the_stored_chain(name, method):
+    """U of one policy on the fly (by Gauss-Seidel, or by GMRES on the policy's rows) and by GMRES
+    on the stored system: all stop at a relative residual of 1e-9, so they agree to within their
+    bounds (rho max U / (1 - rho))."""
     stored, on_the_fly = _pair(name, **PROBLEMS[name])
     chain = build_chain(stored)
     policy = get_solver("mca-pi").solve(stored, chain, options=SolveOptions(tol=1e-8)).policy
     options = SolveOptions(tol=1e-9, max_iterations=200_000)
     a = get_solver("kolmogorov").solve(stored, policy, chain, options=options)
-    b = get_solver("kolmogorov-otf").solve(on_the_fly, policy, options=options)
+    b = get_solver(method).solve(on_the_fly, policy, options=options)
     assert a.success and b.success
     assert np.max(np.abs(b.value - a.value)) <= a.error_bound + b.error_bound
     assert np.max(np.abs(b.value - a.value)) <= 1e-6 * np.max(a.value)
+
+
+@pytest.mark.parametrize("name", _marked(["multi_vehicle_intercept", "intercept_speed_4d"], SOLVED))
+def test_policy_iteration_on_the_fly_gives_the_stored_policy_iterations_values(name):
+    """``mca-pi-otf`` evaluates each policy on its own rows, computed from the on-the-fly chain,
+    with the stored solver's multigrid GMRES and stopping rule: V within both error bounds of
+    ``mca-pi``'s on the stored chain, the same policy, in as few policy updates."""
+    stored, on_the_fly = _pair(name, **PROBLEMS[name])
+    options = SolveOptions(tol=1e-7)
+    a = get_solver("mca-pi").solve(stored, build_chain(stored), options=options)
+    b = get_solver("mca-pi-otf", problem=on_the_fly).solve(on_the_fly, options=options)
+    assert a.success and b.success
+    assert np.max(np.abs(b.value - a.value)) <= a.error_bound + b.error_bound
+    np.testing.assert_array_equal(b.policy, a.policy)
+    assert b.iterations <= a.iterations + 2
 
 
 def test_the_numbers_are_the_same_at_every_thread_count():
@@ -188,7 +205,7 @@ def test_a_solve_on_the_fly_holds_under_80_bytes_a_state():
 def test_a_stored_backend_is_refused_by_name_for_an_on_the_fly_problem():
     _, on_the_fly = _pair("brownian_exit_1d")  # refused before anything compiles
     with pytest.raises(SolverNotFoundError, match=r"storage 'stored'.*'on-the-fly'.*these can: "
-                                                  r"mca-mpi-otf, mca-vi-otf"):
+                                                  r"mca-mpi-otf, mca-pi-otf, mca-vi-otf"):
         get_solver("mca-pi", kind="hjb", problem=on_the_fly)
     with pytest.raises(ArgumentError, match="storage"):  # called directly, without the registry
         get_solver("mca-pi").solve(on_the_fly)

@@ -78,6 +78,13 @@ def test_base_file_parses(tmp_path):
     assert p.grid.axes[1].n == 12
 
 
+def test_a_parameter_may_use_one_defined_after_it(tmp_path):
+    """A controller file stores its problem with sorted keys, so a parameter can come back before
+    the one it uses (sigma_omega = "sigma/tau" before tau): that order loads the same problem."""
+    p = load_problem(write(tmp_path, BASE.replace("a = 1.0", "c = \"b + a\"\na = 1.0")))
+    assert p.sde.params["c"] == 3.0 and list(p.sde.params)[:2] == ["c", "a"]
+
+
 @pytest.mark.parametrize(
     ("change", "key", "fix"),
     [
@@ -96,6 +103,7 @@ def test_base_file_parses(tmp_path):
         (("[target]\nx = [0.9, 1.0]", "[target]\nx = [0.93, 0.97]"), "target", "no grid point"),
         (("lo = -1\nhi = 1\nn = 3", "lo = 1\nhi = -1\nn = 3"), "control[0]", "inverted"),
         (("b = \"2*a\"", "b = \"2*zz\""), "parameters.b", "unknown name 'zz'"),
+        (("a = 1.0", "a = \"b/2\""), "parameters.a", "['a', 'b'] are defined by each other"),
         (("[target]\nx = [0.9, 1.0]", "[target]\ny = [0.9, 1.0]"), "target.y", "not an axis"),
         (("[target]\nx = [0.9, 1.0]", "[target]"), "target", "empty box"),
         (("[target]", "[scheme]\nprecision = \"half\"\n[target]"), "scheme.precision",

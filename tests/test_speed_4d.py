@@ -110,8 +110,8 @@ def test_compiled_speed_lookups_match_the_controller(speed_controller):
     for linear in (False, True):
         U, turn, accel = (np.zeros((runs, 2)) for _ in range(3))
         inside = np.zeros((runs, 2), dtype=bool)
-        observe(px, py, pth, pv, gx, gy, gth, *fleet.tables, linear, np.ones(runs, dtype=bool), U,
-                turn, accel, inside)
+        observe(px, py, pth, pv, gx, gy, gth, np.zeros((runs, 2)), *fleet.tables, linear,
+                np.ones(runs, dtype=bool), U, turn, accel, inside)
         rel = relative_state(px, py, pth, gx, gy, gth)
         lookup = "linear" if linear else "nearest"
         for j in range(2):
@@ -138,8 +138,8 @@ def test_pursuer_speed_follows_the_acceleration_within_its_axis():
     running = rng.random(runs) < 0.9
     want_x = np.where(running, px + pv * np.cos(pth) * dt, px)
     want_v = np.where(running, np.clip(pv + accel * dt, 0.6, 1.4), pv)
-    advance(px, py, pth, pv, gx, gy, gth, turn, accel, np.zeros((runs, 1)), running, 0.6, 1.4,
-            np.array([0.5]), np.array([0.0]), dt)
+    advance(px, py, pth, pv, gx, gy, gth, np.zeros((runs, 1)), turn, accel, np.zeros((runs, 1)),
+            running, 0.6, 1.4, np.array([0.5]), np.zeros((1, 3)), dt)
     np.testing.assert_allclose(px, want_x, rtol=1e-14, atol=1e-12)
     np.testing.assert_array_equal(pv, want_v)
     assert (pv == 1.4).any() and (pv == 0.6).any()

@@ -336,3 +336,23 @@ def evaluation_gs_sweep(V, policy, status, beta, forward, geometry):
         dt, acc = _control_value(V, k, beta, geometry, scratch)
         if dt < INF:
             V[s] = acc
+
+
+@njit(cache=True, parallel=True, nogil=True, error_model="numpy")
+def policy_rows(policy, geometry, neighbours, prob_out, nbr_out, dt_out, cost_dt_out):
+    """The stored chain's rows of one feedback law: at every state ``s`` the probabilities
+    ``(n, 1, J)``, holding time and cost ``(n, 1)`` of control ``policy[s]``, and with
+    ``neighbours`` the neighbour table ``(n, J)``, which no policy changes. Policy iteration's
+    linear solves need these: ``2 ndim + 2`` numbers a state, a K-th of the stored chain."""
+    n = policy.shape[0]
+    for c in prange((n + CHUNK - 1) // CHUNK):
+        x, nbr, at_lo, at_hi, b, sig, cost, prob = _scratch(geometry)
+        for s in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            k = policy[s]
+            _locate(s, geometry, x, nbr, at_lo, at_hi)
+            _fields(x, geometry, k, k + 1, b, sig, cost)
+            dt_out[s, 0], cost_dt_out[s, 0] = _jumps(k, geometry, at_lo, at_hi, b, sig, cost, prob)
+            for j in range(nbr.shape[0]):
+                prob_out[s, 0, j] = prob[j]
+                if neighbours:
+                    nbr_out[s, j] = nbr[j]

@@ -30,7 +30,6 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
-from scipy.special import log_ndtr, ndtr
 
 from occtoolbox.core.checks import require_memory
 from occtoolbox.definition.sets import Box, union_contains
@@ -131,6 +130,8 @@ def _check_finite(problem, x, what: str, *drifts) -> None:
 
 def _log_normal_expectation(kappa, centre, mean, var):
     """log E[exp(-kappa (centre - y)) 1{y < centre}] for y ~ N(mean, var), var > 0."""
+    from scipy.special import log_ndtr  # here, not at import: an upwind solve never needs it
+
     sd = np.sqrt(var)
     return -kappa * (centre - mean) + 0.5 * kappa**2 * var + log_ndtr((centre - mean - kappa * var) / sd)
 
@@ -148,6 +149,8 @@ def bridge_hit(problem, d: int, start: np.ndarray, end: np.ndarray, tau: np.ndar
     against the Gaussian position ``y`` at ``since``. Testing the end point alone would make the target
     look smaller by about ``0.58 sqrt(rate tau)`` per face (Broadie, Glasserman and Kou, 1997).
     """
+    from scipy.special import ndtr  # as in _log_normal_expectation
+
     grid = problem.grid
     n = start.shape[1]
     bounds = {name: (lo, hi) for name, lo, hi in problem.target.bounds}

@@ -295,6 +295,15 @@ class Grid:
             out += weight[:, corner] * values[index[:, corner]]
         return out
 
+    def interpolate_onto(self, values: np.ndarray, grid: Grid, chunk: int = 1 << 16) -> np.ndarray:
+        """:meth:`interpolate` at every node of ``grid``, a chunk of nodes at a time, so that the
+        nodes' coordinates are never all held (a fine grid's are ``8 ndim`` bytes a state)."""
+        out = np.empty(grid.size)
+        for lo in range(0, grid.size, chunk):
+            flat = np.arange(lo, min(grid.size, lo + chunk))
+            out[lo:lo + flat.size] = self.interpolate(values, grid.coordinates_of(flat))
+        return out
+
     def require_inside(self, x, what: str = "state") -> np.ndarray:
         """``x`` (internal units, shape ``(ndim,)`` or ``(ndim, n)``) as points, refused with an
         :class:`ArgumentError` naming the axis where a state lies beyond a bounded edge.

@@ -242,27 +242,49 @@ def _merge(base: Mapping, over: Mapping) -> dict:
 
 
 def _parameters(path, table: Mapping) -> dict[str, float]:
-    params: dict[str, float] = {}
-    for key, value in table.items():
+    """The file's parameters as numbers. An expression may use any other parameter, in any order:
+    a controller file stores its problem with sorted keys, so a parameter may come back before
+    the one it uses. A cycle is refused, naming the parameters in it."""
+    for key in table:
         try:
             check_name(key, "parameter")
         except ArgumentError as exc:
             raise ProblemFileError(path, f"parameters.{key}", str(exc)) from None
-        if isinstance(value, str):
-            try:
-                expr = parse(value, params)
-            except ExpressionError as exc:
-                raise ProblemFileError(path, f"parameters.{key}", f"{exc}; a parameter may use "
-                                       "earlier parameters and pi") from None
-            result = expr.evaluate(params)
-            if not (np.ndim(result) == 0 and math.isfinite(float(result))):
-                raise ProblemFileError(path, f"parameters.{key}", f"{value!r} evaluates to "
-                                       f"{float(result)}, not a finite number (overflow or division "
-                                       "by zero); fix the expression")
-            params[key] = float(result)
-        else:
-            params[key] = number(path, f"parameters.{key}", value)
-    return params
+    params: dict[str, float] = {}
+    pending = dict(table)
+    while pending:
+        done = [key for key, value in pending.items() if _parameter(path, key, value, params, pending)]
+        if not done:
+            raise ProblemFileError(path, f"parameters.{next(iter(pending))}",
+                                   f"the parameters {sorted(pending)} are defined by each other, in "
+                                   "a cycle; give one of them a number")
+        for key in done:
+            del pending[key]
+    return {key: params[key] for key in table}
+
+
+def _parameter(path, key: str, value, params: dict, pending: Mapping) -> bool:
+    """Evaluate parameter ``key`` into ``params``; False if it uses one still ``pending``."""
+    if not isinstance(value, str):
+        params[key] = number(path, f"parameters.{key}", value)
+        return True
+    try:
+        expr = parse(value, params)
+    except ExpressionError as exc:
+        later = {name: 0.0 for name in pending if name != key}
+        try:
+            parse(value, {**params, **later})
+        except ExpressionError:
+            raise ProblemFileError(path, f"parameters.{key}", f"{exc}; a parameter may use other "
+                                   "parameters and pi") from None
+        return False  # it uses a parameter not evaluated yet
+    result = expr.evaluate(params)
+    if not (np.ndim(result) == 0 and math.isfinite(float(result))):
+        raise ProblemFileError(path, f"parameters.{key}", f"{value!r} evaluates to "
+                               f"{float(result)}, not a finite number (overflow or division "
+                               "by zero); fix the expression")
+    params[key] = float(result)
+    return True
 
 
 def _grid(path, entries: list, params: Mapping) -> Grid:

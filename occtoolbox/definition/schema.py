@@ -79,7 +79,8 @@ def problem_schema() -> dict:
               "description": "'auto', or { axis = [below, above] } in the axis' units"}
     solver = object_schema({
         "hjb": {"type": "string", "description": "a registered HJB backend, e.g. 'mca-pi'"},
-        "bk": {"enum": ["kolmogorov", "kolmogorov-richardson", "kolmogorov-otf"]},
+        "bk": {"enum": ["kolmogorov", "kolmogorov-richardson", "kolmogorov-otf",
+                         "kolmogorov-otf-gmres"]},
         "tol": POSITIVE, "bk_tol": POSITIVE,
         "max_iterations": {"type": "integer", "minimum": 1},
         "bk_margin": margin,

@@ -31,9 +31,10 @@ def _wrap(a):
 
 
 @njit(cache=True, inline="always")
-def _relative(px, py, pth, pv, gx, gy, gth, i, j, X):
+def _relative(px, py, pth, pv, gx, gy, gth, gw, i, j, X):
     """Eqs. (19)-(21) of run ``i``, vehicle ``j``, into column ``i`` of ``X``; a fourth row, where
-    ``X`` has one, is the pursuer's speed (the 4-D speed segment)."""
+    ``X`` has one, is the pursuer's speed (the 4-D speed segment), and a fifth the vehicle's turn
+    rate (the 5-D segment with correlated steering)."""
     dx = gx[i, j] - px[i]
     dy = gy[i, j] - py[i]
     X[0, i] = math.hypot(dx, dy)
@@ -41,13 +42,19 @@ def _relative(px, py, pth, pv, gx, gy, gth, i, j, X):
     X[2, i] = _wrap(gth[i, j] - pth[i])
     if X.shape[0] > 3:
         X[3, i] = pv[i]
+    if X.shape[0] > 4:
+        X[4, i] = gw[i, j]
 
 
 @njit(cache=True, inline="always")
-def _move(px, py, pth, pv, gx, gy, gth, i, turn, accel, noise, speed_lo, speed_hi, v_g,
-          sigma_sqrt_dt, dt):
+def _move(px, py, pth, pv, gx, gy, gth, gw, i, turn, accel, noise, speed_lo, speed_hi, v_g,
+          steering, dt):
     """One explicit Euler step of run ``i``: the pursuer (1)-(3) at its speed ``pv[i]``, which the
-    acceleration then changes within ``[speed_lo, speed_hi]``, and every vehicle (4)-(6)."""
+    acceleration then changes within ``[speed_lo, speed_hi]``, and every vehicle (4)-(6).
+
+    ``steering`` holds per vehicle ``(sigma sqrt(dt), dt / tau, sigma_omega sqrt(dt))``: a vehicle
+    steers by white noise (the paper's (6)) or by its turn rate ``gw``, an Ornstein-Uhlenbeck
+    process that the same noise drives; the unused terms are 0."""
     c, s = math.cos(pth[i]), math.sin(pth[i])
     px[i] += pv[i] * c * dt
     py[i] += pv[i] * s * dt
@@ -57,11 +64,12 @@ def _move(px, py, pth, pv, gx, gy, gth, i, turn, accel, noise, speed_lo, speed_h
     for j in range(gx.shape[1]):
         gx[i, j] += v_g[j] * math.cos(gth[i, j]) * dt
         gy[i, j] += v_g[j] * math.sin(gth[i, j]) * dt
-        gth[i, j] += sigma_sqrt_dt[j] * noise[i, j]
+        gth[i, j] += gw[i, j] * dt + steering[j, 0] * noise[i, j]
+        gw[i, j] += -gw[i, j] * steering[j, 1] + steering[j, 2] * noise[i, j]
 
 
 @njit(cache=True, parallel=True)
-def observe(px, py, pth, pv, gx, gy, gth, start, size, lo, step, n, periodic, U, turn, accel,
+def observe(px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n, periodic, U, turn, accel,
             target_lo, target_hi, span, tol, linear, running, U_out, turn_out, accel_out,
             inside_out):
     """Relative state (19)-(21) of every (run, vehicle), its U, turn rate and acceleration, and
@@ -89,7 +97,7 @@ def observe(px, py, pth, pv, gx, gy, gth, start, size, lo, step, n, periodic, U,
         for i in prange(runs):
             if not running[i]:
                 continue
-            _relative(px, py, pth, pv, gx, gy, gth, i, j, X)
+            _relative(px, py, pth, pv, gx, gy, gth, gw, i, j, X)
             inside_out[i, j] = in_box(X, i, t_lo, t_hi, periodic_j, span_j, tol_j)
             U_out[i, j] = grid_lookup(U_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
             turn_out[i, j] = grid_lookup(turn_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
@@ -97,23 +105,24 @@ def observe(px, py, pth, pv, gx, gy, gth, start, size, lo, step, n, periodic, U,
 
 
 @njit(cache=True, parallel=True)
-def advance(px, py, pth, pv, gx, gy, gth, turn, accel, noise, running, speed_lo, speed_hi, v_g,
-            sigma_sqrt_dt, dt):
+def advance(px, py, pth, pv, gx, gy, gth, gw, turn, accel, noise, running, speed_lo, speed_hi,
+            v_g, steering, dt):
     """One explicit Euler step of the pursuer (1)-(3) and the ground vehicles (4)-(6).
 
-    ``v_g`` and ``sigma_sqrt_dt`` hold one value per vehicle: each moves with its own problem's
-    speed and heading noise. ``turn`` and ``accel`` hold the active controller's controls per run.
+    ``v_g`` and ``steering`` hold one row per vehicle: each moves with its own problem's speed and
+    steering (see :func:`_move`). ``turn`` and ``accel`` hold the active controller's controls per
+    run.
     """
     for i in prange(gx.shape[0]):
         if running[i]:
-            _move(px, py, pth, pv, gx, gy, gth, i, turn[i], accel[i], noise, speed_lo, speed_hi,
-                  v_g, sigma_sqrt_dt, dt)
+            _move(px, py, pth, pv, gx, gy, gth, gw, i, turn[i], accel[i], noise, speed_lo,
+                  speed_hi, v_g, steering, dt)
 
 
 @njit(cache=True, nogil=True)
-def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, start, size, lo, step, n,
+def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n,
               periodic, U, turn, accel, target_lo, target_hi, span, tol, linear, speed_lo, speed_hi,
-              v_g, sigma_sqrt_dt, rng, p, threshold, enabled, running, capture, captured_by, active,
+              v_g, steering, rng, p, threshold, enabled, running, capture, captured_by, active,
               reference, times, turns, accels, noise, events, event_U, rec, record, record_U):
     """Steps ``k0 .. k_stop - 1`` of the whole simulation, rule (8) of Theorem 1 included.
 
@@ -153,7 +162,7 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, start, size, 
             hit = -1
             for j in range(N):
                 a = start[j]
-                _relative(px, py, pth, pv, gx, gy, gth, i, j, X)
+                _relative(px, py, pth, pv, gx, gy, gth, gw, i, j, X)
                 if hit < 0 and in_box(X, i, target_lo[j], target_hi[j], periodic[j], span[j], tol[j]):
                     hit = j
                 if linear:  # the tables from one set of corner weights, summed as grid_lookup does
@@ -236,6 +245,6 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, start, size, 
                 noise[i, j] = rng.standard_normal()
         for i in range(runs):
             if running[i]:
-                _move(px, py, pth, pv, gx, gy, gth, i, turns[i, active[i]], accels[i, active[i]],
-                      noise, speed_lo, speed_hi, v_g, sigma_sqrt_dt, dt)
+                _move(px, py, pth, pv, gx, gy, gth, gw, i, turns[i, active[i]],
+                      accels[i, active[i]], noise, speed_lo, speed_hi, v_g, steering, dt)
     return k_stop, RUNNING, n_events, n_record

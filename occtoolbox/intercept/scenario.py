@@ -39,7 +39,13 @@ MAX_WORK = 1e11
 
 @dataclass(frozen=True)
 class SimulationOptions:
-    """Time step, runs and lookup. Paper mode: ``dt=1``, explicit Euler, nearest lookup."""
+    """Time step, runs and lookup. Paper mode: ``dt=1``, explicit Euler, nearest lookup.
+
+    ``steering_tau``, where given, makes every ground vehicle steer with a turn rate that is an
+    Ornstein-Uhlenbeck process of that correlation time, whatever its segment problem models, with
+    ``sigma_omega = sigma / steering_tau`` so that its long-run heading diffusion stays ``sigma``:
+    a controller made for white steering can then be flown against correlated steering.
+    """
 
     dt: float = 1.0
     runs: int = 1000
@@ -47,6 +53,7 @@ class SimulationOptions:
     max_time: float = 5000.0
     lookup: str = "nearest"
     record_run: int | None = 0
+    steering_tau: float | None = None
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "dt", real("dt", self.dt, positive=True))
@@ -54,6 +61,9 @@ class SimulationOptions:
         object.__setattr__(self, "seed", seed("seed", self.seed))
         object.__setattr__(self, "max_time", real("max_time", self.max_time, positive=True))
         choice("lookup", self.lookup, LOOKUPS)
+        if self.steering_tau is not None:
+            object.__setattr__(self, "steering_tau", real("steering_tau", self.steering_tau,
+                                                          positive=True))
         if self.record_run is not None:
             object.__setattr__(self, "record_run", integer("record_run", self.record_run, minimum=0))
         if self.steps < MIN_STEPS:
@@ -123,7 +133,7 @@ SCENARIO_KEYS = {"problem", "description", "pursuer", "vehicle", "switching", "s
 POSE_KEYS = {"x", "y", "heading_deg"}
 VEHICLE_KEYS = POSE_KEYS | {"problem"}
 SWITCHING_KEYS = {"p", "threshold", "enabled"}
-SIMULATION_KEYS = {"dt", "runs", "seed", "max_time", "lookup"}
+SIMULATION_KEYS = {"dt", "runs", "seed", "max_time", "lookup", "steering_tau"}
 
 
 def _pose(path, key, table, allowed=POSE_KEYS) -> Pose:
@@ -183,7 +193,7 @@ def load_scenario(path: str | Path) -> Scenario:
         raise ProblemFileError(path, "simulation", "expected a table")
     check_keys(path, "simulation", sim, SIMULATION_KEYS)
     kwargs = {}
-    for key in ("dt", "max_time"):
+    for key in ("dt", "max_time", "steering_tau"):
         if key in sim:
             kwargs[key] = number(path, f"simulation.{key}", sim[key], positive=True)
     for key in ("runs", "seed"):

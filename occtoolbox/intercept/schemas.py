@@ -38,6 +38,10 @@ def scenario_schema() -> dict:
         "dt": POSITIVE, "max_time": POSITIVE,
         "runs": {"type": "integer", "minimum": 1}, "seed": NATURAL,
         "lookup": {"enum": list(LOOKUPS)},
+        "steering_tau": {**POSITIVE, "description": "every vehicle steers with an "
+                         "Ornstein-Uhlenbeck turn rate of this correlation time, sigma_omega = "
+                         "sigma / steering_tau (the same long-run heading diffusion), whatever its "
+                         "segment models"},
     }, scenario.SIMULATION_KEYS)
     vehicle = _pose({"problem": {**FILE, "description": "this vehicle's own segment problem "
                                  "file, relative to this one"}}, scenario.VEHICLE_KEYS)

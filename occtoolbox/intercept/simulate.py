@@ -1,8 +1,11 @@
 """Monte Carlo of the multi-vehicle intercept: a Dubins pursuer switching among segment controllers.
 
 The pursuer follows eqs. (1)-(3) with the active controller's heading rate; each ground vehicle
-follows (4)-(6) with a random-walk heading. Relative coordinates are (19)-(21). Runs are vectorised
-and seeded. Parameters ``v_A``, ``v_G`` and ``sigma`` come from the segment problem's parameters.
+follows (4)-(6) with a random-walk heading, or, for a 5-D segment (axis ``omega``) or with
+``SimulationOptions.steering_tau``, with a turn rate that is an Ornstein-Uhlenbeck process.
+Relative coordinates are (19)-(21). Runs are vectorised and seeded. Parameters ``v_A``, ``v_G`` and
+``sigma`` (and ``tau``, ``sigma_omega`` for correlated steering) come from the segment problem's
+parameters.
 """
 
 from __future__ import annotations
@@ -26,6 +29,11 @@ from .kernels import BAD_TIMES, DONE, advance, observe, run_steps
 from .scenario import MAX_WORK, Scenario, SimulationOptions
 
 REQUIRED_PARAMETERS = ("v_A", "v_G", "sigma")
+#: The axes a segment may have, in order: the paper's, then the pursuer's speed, then the
+#: vehicle's turn rate (correlated steering).
+AXES = ("r", "phi", "alpha", "v", "omega")
+#: Parameters a segment with a turn-rate axis needs: the turn rate's correlation time and noise.
+CORRELATED_PARAMETERS = ("tau", "sigma_omega")
 
 
 def wrap_angle(a: np.ndarray) -> np.ndarray:
@@ -116,6 +124,10 @@ class Fleet:
     With 4-D speed segments (axes r, phi, alpha, v) the pursuer's speed is a state: it starts at
     ``v_a`` and follows the acceleration ``a`` within the v axis, ``[speed_lo, speed_hi]``. With 3-D
     segments it stays ``v_a`` (``accel`` is zero, the bounds infinite).
+
+    A vehicle whose segment has a turn-rate axis (``omega``, 5-D) steers with that turn rate, an
+    Ornstein-Uhlenbeck process of correlation time ``tau`` and noise ``sigma_omega``; the others
+    steer by white noise of ``sigma`` (``tau`` infinite).
     """
 
     v_a: float
@@ -124,6 +136,41 @@ class Fleet:
     tables: tuple
     speed_lo: float = -math.inf
     speed_hi: float = math.inf
+    tau: np.ndarray | None = None
+    sigma_omega: np.ndarray | None = None
+
+    def steering(self, dt: float, steering_tau: float | None = None) -> np.ndarray:
+        """Per vehicle ``(sigma sqrt(dt), dt / tau, sigma_omega sqrt(dt))`` for the kernels' Euler
+        step: white steering has only the first, correlated steering only the others. With
+        ``steering_tau`` every vehicle steers correlated with that time and ``sigma_omega = sigma /
+        steering_tau``, which keeps each vehicle's long-run heading diffusion."""
+        tau, sigma_omega = self.correlation(steering_tau)
+        correlated = np.isfinite(tau)
+        root = math.sqrt(dt)
+        return np.ascontiguousarray(np.stack([
+            np.where(correlated, 0.0, self.sigma * root),
+            np.where(correlated, dt / np.where(correlated, tau, 1.0), 0.0),
+            np.where(correlated, sigma_omega * root, 0.0)], axis=1))
+
+    def correlation(self, steering_tau: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Each vehicle's turn-rate correlation time (``inf``: white steering) and noise."""
+        if steering_tau is not None:
+            tau = np.full(self.v_g.shape, float(steering_tau))
+            return tau, self.sigma / tau
+        none = np.full(self.v_g.shape, math.inf)
+        return (none if self.tau is None else self.tau,
+                np.zeros(self.v_g.shape) if self.sigma_omega is None else self.sigma_omega)
+
+    def initial_turn_rates(self, runs: int, seed: int, steering_tau: float | None = None):
+        """Turn rates at the start, ``(runs, N)``: drawn from each correlated vehicle's stationary
+        law ``N(0, sigma_omega^2 tau / 2)`` (0 for white steering), from a stream of their own, so
+        that the heading noise is the same draws as with white steering."""
+        tau, sigma_omega = self.correlation(steering_tau)
+        std = np.where(np.isfinite(tau), sigma_omega * np.sqrt(np.where(np.isfinite(tau), tau, 0.0)
+                                                                / 2.0), 0.0)
+        if not std.any():
+            return np.zeros((runs, std.size))
+        return np.random.default_rng([seed, 1]).standard_normal((runs, std.size)) * std
 
     @classmethod
     def from_controllers(cls, controllers: Sequence[SegmentController]) -> Fleet:
@@ -139,14 +186,18 @@ class Fleet:
         turn = np.concatenate([_control_table(c, 0) for c in unique])
         accel = np.concatenate([_control_table(c, 1) for c in unique])
         params = [c.problem.sde.params for c in controllers]
-        speed = controllers[0].grid.axes[3] if controllers[0].grid.ndim == 4 else None
+        speed = controllers[0].grid.axes[3] if controllers[0].grid.ndim >= 4 else None
+        correlated = controllers[0].grid.ndim == 5
         return cls(v_a=float(params[0]["v_A"]),
                    v_g=np.array([float(p["v_G"]) for p in params]),
                    sigma=np.array([float(p["sigma"]) for p in params]),
                    tables=(starts[which], sizes[which], *per_vehicle[:4], U, turn, accel,
                            *per_vehicle[4:]),
                    speed_lo=-math.inf if speed is None else speed.lo,
-                   speed_hi=math.inf if speed is None else speed.hi)
+                   speed_hi=math.inf if speed is None else speed.hi,
+                   tau=np.array([float(p["tau"]) if correlated else math.inf for p in params]),
+                   sigma_omega=np.array([float(p["sigma_omega"]) if correlated else 0.0
+                                         for p in params]))
 
 
 def _control_table(controller: SegmentController, column: int) -> np.ndarray:
@@ -193,18 +244,24 @@ def check_fleet(problems: Sequence) -> None:
             raise ArgumentError(f"{_label(problem)}: the intercept simulator needs parameters "
                                 f"{list(REQUIRED_PARAMETERS)} in the problem's [parameters]; "
                                 f"missing {missing}")
-        if problem.grid.names not in (("r", "phi", "alpha"), ("r", "phi", "alpha", "v")):
+        if problem.grid.names not in (AXES[:3], AXES[:4], AXES):
             raise ArgumentError(f"{_label(problem)}: the intercept simulator needs axes (r, phi, "
-                                f"alpha), or (r, phi, alpha, v) with the pursuer's speed v, in that "
-                                f"order; got {problem.grid.names}")
-        if problem.grid.ndim == 4 and problem.controls.values.shape[1] != 2:
+                                f"alpha), or (r, phi, alpha, v) with the pursuer's speed v, or "
+                                f"(r, phi, alpha, v, omega) with the vehicle's turn rate omega as "
+                                f"well, in that order; got {problem.grid.names}")
+        missing = [k for k in CORRELATED_PARAMETERS if k not in problem.sde.params]
+        if problem.grid.ndim == 5 and missing:
+            raise ArgumentError(f"{_label(problem)}: a segment with the turn-rate axis omega needs "
+                                f"its Ornstein-Uhlenbeck parameters {list(CORRELATED_PARAMETERS)} "
+                                f"in [parameters]; missing {missing}")
+        if problem.grid.ndim >= 4 and problem.controls.values.shape[1] != 2:
             raise ArgumentError(f"{_label(problem)}: a speed segment (axis v) needs two controls, "
                                 f"the turn rate and then the acceleration; got "
                                 f"{list(problem.controls.names)}")
         if problem.target is None:
             raise ArgumentError(f"{_label(problem)}: the intercept needs a [target]")
     first = problems[0]
-    if first.grid.ndim == 4:
+    if first.grid.ndim >= 4:
         speed = first.grid.axes[3]
         if not speed.lo <= float(first.sde.params["v_A"]) <= speed.hi:
             raise ArgumentError(f"{_label(first)}: the pursuer's initial speed v_A = "
@@ -212,12 +269,12 @@ def check_fleet(problems: Sequence) -> None:
                                 f"[{speed.lo:g}, {speed.hi:g}]; set [parameters] v_A inside it")
     for other in problems[1:]:
         if other.grid.ndim != first.grid.ndim or (
-                first.grid.ndim == 4 and (other.grid.axes[3].lo, other.grid.axes[3].hi) !=
+                first.grid.ndim >= 4 and (other.grid.axes[3].lo, other.grid.axes[3].hi) !=
                 (first.grid.axes[3].lo, first.grid.axes[3].hi)):
             raise ArgumentError(
-                f"{_label(first)} and {_label(other)} differ in the pursuer's speed: one has a speed "
-                "axis v and the other not, or their speed ranges differ; one pursuer pursues every "
-                "vehicle, so give all problems the same axes")
+                f"{_label(first)} and {_label(other)} differ in their axes: one has a speed axis v "
+                "and the other not, or a turn-rate axis omega, or their speed ranges differ; one "
+                "pursuer pursues every vehicle, so give all problems the same axes")
         if float(other.sde.params["v_A"]) != float(first.sde.params["v_A"]):
             raise ArgumentError(
                 f"the pursuer's speed differs between {_label(first)} (v_A = "
@@ -303,6 +360,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     if len(controllers) != n_vehicles:
         raise ArgumentError(f"got {len(controllers)} controllers for {n_vehicles} vehicles")
     fleet = Fleet.from_controllers(controllers)
+    _check_steering(fleet, options)
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
     runs, steps = options.runs, options.steps
@@ -317,6 +375,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         gx=np.tile([v.x for v in scenario.vehicles], (runs, 1)).astype(float),
         gy=np.tile([v.y for v in scenario.vehicles], (runs, 1)).astype(float),
         gth=np.tile([v.heading for v in scenario.vehicles], (runs, 1)).astype(float),
+        gw=fleet.initial_turn_rates(runs, options.seed, options.steering_tau),
         pv=np.full(runs, fleet.v_a),
         capture=np.full(runs, np.nan), captured_by=np.full(runs, -1),
         running=np.ones(runs, dtype=bool))
@@ -329,6 +388,17 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record)
 
 
+def _check_steering(fleet: Fleet, options: SimulationOptions) -> None:
+    """Refuse a time step the Euler step of a correlated turn rate cannot follow: ``dt < tau``."""
+    tau = fleet.correlation(options.steering_tau)[0]
+    if np.isfinite(tau).any() and options.dt >= float(tau.min()):
+        where = ("[simulation] steering_tau" if options.steering_tau is not None else
+                 "the segment's [parameters] tau")
+        raise ArgumentError(f"{where} = {float(tau.min()):g} is not above the simulation's dt = "
+                            f"{options.dt:g}: the Euler step of the vehicles' turn rate needs dt < "
+                            "tau (and a few steps per tau to be accurate); lower [simulation] dt")
+
+
 @dataclass
 class _State:
     """Positions and headings of every run, and which runs are still running."""
@@ -339,6 +409,7 @@ class _State:
     gx: np.ndarray
     gy: np.ndarray
     gth: np.ndarray
+    gw: np.ndarray
     pv: np.ndarray
     capture: np.ndarray
     captured_by: np.ndarray
@@ -346,8 +417,9 @@ class _State:
 
     @property
     def poses(self) -> tuple:
-        """Pursuer position, heading and speed, then the vehicles' positions and headings."""
-        return self.px, self.py, self.pth, self.pv, self.gx, self.gy, self.gth
+        """Pursuer position, heading and speed, then the vehicles' positions, headings and turn
+        rates."""
+        return self.px, self.py, self.pth, self.pv, self.gx, self.gy, self.gth, self.gw
 
 
 #: Steps per compiled call: the progress bar and Ctrl-C are served between calls.
@@ -377,6 +449,7 @@ def _run_compiled(state: _State, fleet: Fleet, supervisor: SwitchingSupervisor,
     record_rows = np.empty((_CHUNK, 5 + 2 * n_vehicles))
     record_U = np.empty((_CHUNK, n_vehicles))
     threshold = -math.inf if supervisor.threshold is None else supervisor.threshold
+    steering = fleet.steering(dt, options.steering_tau)
     kept, kept_U = [], []
     k = 0
     started = False
@@ -385,7 +458,7 @@ def _run_compiled(state: _State, fleet: Fleet, supervisor: SwitchingSupervisor,
         stop = 1 if k == 0 else min(k + _CHUNK, steps + 1)
         k, status, n_events, n_record = run_steps(
             k, stop, steps, dt, *state.poses, *fleet.tables, options.lookup == "linear",
-            fleet.speed_lo, fleet.speed_hi, fleet.v_g, fleet.sigma * math.sqrt(dt), rng,
+            fleet.speed_lo, fleet.speed_hi, fleet.v_g, steering, rng,
             supervisor.p, threshold, supervisor.enabled, state.running, state.capture,
             state.captured_by, active, reference, times, turns, accels, noise, events, event_U,
             -1 if rec is None else rec, record_rows, record_U)
@@ -421,7 +494,8 @@ def _run_python(state: _State, fleet: Fleet, supervisor, options: SimulationOpti
     ``start``, ``update``, ``active`` and ``log`` (the reference form of :func:`_run_compiled`)."""
     runs, n_vehicles = state.gx.shape
     steps, dt = options.steps, options.dt
-    px, py, pth, pv, gx, gy, gth = state.poses
+    px, py, pth, pv, gx, gy, gth, gw = state.poses
+    steering = fleet.steering(dt, options.steering_tau)
     running, capture, captured_by = state.running, state.capture, state.captured_by
     record = None if rec is None else {"t": [], "pursuer": [], "vehicles": [], "active": [], "U": []}
     rows = np.arange(runs)
@@ -432,7 +506,7 @@ def _run_python(state: _State, fleet: Fleet, supervisor, options: SimulationOpti
     linear = options.lookup == "linear"
     for k in range(steps + 1):
         t = k * dt
-        observe(px, py, pth, pv, gx, gy, gth, *fleet.tables, linear, running, times_all, ctrl_all,
+        observe(px, py, pth, pv, gx, gy, gth, gw, *fleet.tables, linear, running, times_all, ctrl_all,
                 accel_all, inside)
         new = running & inside.any(axis=1)
         capture[new] = t
@@ -452,9 +526,9 @@ def _run_python(state: _State, fleet: Fleet, supervisor, options: SimulationOpti
         if not running.any() or k == steps:
             break
         noise = rng.standard_normal((runs, n_vehicles))
-        advance(px, py, pth, pv, gx, gy, gth, ctrl_all[rows, active], accel_all[rows, active],
-                noise, running, fleet.speed_lo, fleet.speed_hi, fleet.v_g,
-                fleet.sigma * math.sqrt(dt), dt)
+        advance(px, py, pth, pv, gx, gy, gth, gw, ctrl_all[rows, active],
+                accel_all[rows, active], noise, running, fleet.speed_lo, fleet.speed_hi, fleet.v_g,
+                steering, dt)
         bar.update(k, float(running.sum()))
     bar.close(k, float(running.sum()))
     if record is None:

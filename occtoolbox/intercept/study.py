@@ -336,8 +336,10 @@ def _accepted(conditions, relative, r_max, controller) -> bool:
     if "first_outside_rmax" in conditions:
         # the supervisor's first choice: argmin U over the vehicles, from the pursuer at the origin
         x = np.array([[r, _wrap(b), _wrap(h)] for r, b, h in relative]).T
-        if controller.grid.ndim == 4:  # a speed segment: the pursuer starts at v_A
+        if controller.grid.ndim >= 4:  # a speed segment: the pursuer starts at v_A
             x = np.vstack([x, np.full(x.shape[1], float(controller.problem.sde.params["v_A"]))])
+        if controller.grid.ndim == 5:  # correlated steering: judged at the mean turn rate, 0
+            x = np.vstack([x, np.zeros(x.shape[1])])
         first = int(np.argmin(controller.expected_time(x)))
         if inside[first]:
             return False
