@@ -18,9 +18,10 @@ from occtoolbox.solving.result import CONVERGED, SolveResult
 
 from . import kernels
 
-__all__ = ["TIE_FACTOR", "SolveOptions", "chain_for", "checked_chain", "checked_policy",
-           "error_bound", "final_policy", "finish", "greedy_residual", "initial_value",
-           "linear_tolerance", "policy_outcome", "sweep_orders", "value_iteration"]
+__all__ = ["STALL_UPDATES", "TIE_FACTOR", "SolveOptions", "StallWatch", "chain_for",
+           "checked_chain", "checked_policy", "error_bound", "final_policy", "finish",
+           "greedy_residual", "initial_value", "linear_tolerance", "policy_outcome",
+           "sweep_orders", "value_iteration"]
 
 #: Controls whose values differ by less than this times the requested tolerance count as tied.
 TIE_FACTOR = 4.0
@@ -45,6 +46,30 @@ def error_bound(rate: np.ndarray, value: np.ndarray, free: np.ndarray, min_cost:
     if rho == 0.0:
         return 0.0
     return rho * horizon
+
+
+#: Policy updates without a better error bound after which policy iteration gives up. Where some
+#: policy never reaches the target (deterministic chains have them), its evaluation can accept an
+#: exploding value and cycle with an infinite bound forever; value iteration has no such failure.
+STALL_UPDATES = 25
+
+
+class StallWatch:
+    """Whether policy iteration has gone :data:`STALL_UPDATES` updates without a better bound."""
+
+    def __init__(self, bound: float):
+        self.best, self.at = bound, 0
+
+    def stalled(self, bound: float, updates: int) -> bool:
+        if bound < self.best:
+            self.best, self.at = bound, updates
+            return False
+        return updates - self.at >= STALL_UPDATES
+
+    @staticmethod
+    def message(bound: float, instead: str) -> str:
+        return (f"policy iteration stalled: no better error bound in {STALL_UPDATES} policy "
+                f"updates (bound {bound:.3g}); {instead}.")
 
 
 def linear_tolerance(V: np.ndarray, free: np.ndarray, rho: float, bound: float, chain,

@@ -17,6 +17,7 @@ from occtoolbox.solving.registry import HJBSolver, register
 
 from . import kernels
 from .common import (
+    StallWatch,
     chain_for,
     error_bound,
     finish,
@@ -59,10 +60,6 @@ COARSEST_STATES = 10_000
 #: When a policy evaluation fails, this many value-iteration sweeps run before the next try.
 FALLBACK_SWEEPS = 50
 MAX_FALLBACKS = 20
-#: Policy updates without a better error bound after which policy iteration gives up. Where some
-#: policy never reaches the target (deterministic chains have them), its evaluation can accept an
-#: exploding value and cycle with an infinite bound forever; value iteration has no such failure.
-STALL_UPDATES = 25
 #: The coarse levels of the cascade stop at an error bound of this fraction of max |V|: they only
 #: have to give a good first policy. On the paper grid, 1e-3 instead of an absolute 1e-2 cut the
 #: cascade from 1.7 s to 1.2 s with the same fine-level iterations (10 updates, 26 Krylov).
@@ -175,15 +172,12 @@ class PolicyIteration(HJBSolver):
         message = ""
         repaired = 0
         fallbacks = 0
-        best_bound, best_at = bound, 0
+        watch = StallWatch(bound)
         while bound > options.limit(V, free) and updates < options.max_iterations:
             adapt_threads()
-            if bound < best_bound:
-                best_bound, best_at = bound, updates
-            elif updates - best_at >= STALL_UPDATES:
-                message = (f"policy iteration stalled: no better error bound in {STALL_UPDATES} "
-                           f"policy updates (bound {bound:.3g}); a policy that never reaches the "
-                           "target makes its evaluation singular: use method='mca-vi'.")
+            if watch.stalled(bound, updates):
+                message = watch.message(bound, "a policy that never reaches the target makes its "
+                                        "evaluation singular: use method='mca-vi'")
                 break
             if chain.discount == 0:  # with discounting every policy has a finite cost
                 repaired += make_proper(chain, policy, free)

@@ -1,15 +1,17 @@
-"""``mca-vi-otf``, ``mca-mpi-otf`` and ``kolmogorov-otf``: value iteration, modified policy
-iteration and the Kolmogorov equation on the on-the-fly chain (``[scheme] storage =
-"on-the-fly"``), which stores nothing per control.
+"""The backends of the on-the-fly chain (``[scheme] storage = "on-the-fly"``), which stores nothing
+per control.
 
-Both sweep Gauss-Seidel, alternating forward and backward, with the transitions computed inside the
-kernels (:mod:`occtoolbox.chains.on_the_fly_kernels`). ``mca-vi-otf`` is ``mca-vi`` on that chain,
-sweep for sweep, with the same stopping rule. ``kolmogorov-otf`` iterates ``U = dt + P U`` of the
-fixed policy until the relative residual ``max |(dt + P U - U) / dt|`` is below ``tol``, the rule of
-``kolmogorov``, and reports the same bound ``rho max U / (1 - rho)``. Policy iteration and GMRES
-would need the policy's matrix, ``2 ndim`` weights a state: more than this storage is for.
+- ``mca-vi-otf``, ``mca-mpi-otf`` and ``kolmogorov-otf`` sweep Gauss-Seidel, alternating forward and
+  backward, with the transitions computed inside the kernels
+  (:mod:`occtoolbox.chains.on_the_fly_kernels`): about 60 bytes a state. ``mca-vi-otf`` is
+  ``mca-vi`` on that chain, sweep for sweep, with the same stopping rule; ``mca-mpi-otf`` adds
+  sweeps of the policy alone. ``kolmogorov-otf`` iterates ``U = dt + P U`` of the fixed policy until
+  the relative residual ``max |(dt + P U - U) / dt|`` is below ``tol``, the rule of ``kolmogorov``,
+  and reports the same bound ``rho max U / (1 - rho)``.
+- ``mca-pi-otf`` and ``kolmogorov-otf-gmres`` hold the rows of one policy at a time
+  (:class:`PolicyRows`, ``2 ndim + 2`` numbers a state) and solve its linear system with the stored
+  solvers' multigrid GMRES: a few hundred bytes a state, for far fewer passes over the dynamics.
 """
-
 from __future__ import annotations
 
 import time
@@ -30,6 +32,7 @@ from occtoolbox.solving.registry import HJBSolver, PolicySolver, register
 from . import linear
 from .common import (
     TIE_FACTOR,
+    StallWatch,
     checked_chain,
     checked_policy,
     error_bound,
@@ -237,7 +240,6 @@ RESTART = 10
 #: Bellman sweeps when a policy's evaluation fails, before the next policy is tried.
 FALLBACK_SWEEPS = 4
 MAX_FALLBACKS = 20
-STALL_UPDATES = 25
 
 
 def _stored(problem):
@@ -280,15 +282,12 @@ class OnTheFlyPolicyIteration(HJBSolver):
         bound = error_bound(rate, V, free, chain.min_running_cost, chain.discount)
         rho = float(np.abs(rate[free]).max()) if free.any() else 0.0
         updates = krylov = fallbacks = 0
-        best_bound, best_at = bound, 0
+        watch = StallWatch(bound)
         message = ""
         while bound > options.limit(V, free) and updates < options.max_iterations:
             adapt_threads()
-            if bound < best_bound:
-                best_bound, best_at = bound, updates
-            elif updates - best_at >= STALL_UPDATES:
-                message = (f"policy iteration stalled: no better error bound in {STALL_UPDATES} "
-                           f"policy updates (bound {bound:.3g}); use method='mca-mpi-otf'.")
+            if watch.stalled(bound, updates):
+                message = watch.message(bound, "use method='mca-mpi-otf'")
                 break
             system = rows.system(policy, free, boundary, hjb=True)
             V_new, info = system.solve(V, linear_tolerance(V, free, rho, bound, chain, options),
