@@ -12,6 +12,7 @@ per control.
   (:class:`PolicyRows`, ``2 ndim + 2`` numbers a state) and solve its linear system with the stored
   solvers' multigrid GMRES: a few hundred bytes a state, for far fewer passes over the dynamics.
 """
+
 from __future__ import annotations
 
 import time
@@ -22,10 +23,10 @@ import numpy as np
 from occtoolbox.chains.chain import MarkovChain
 from occtoolbox.chains.on_the_fly import OnTheFlyChain, can_build
 from occtoolbox.chains.states import INTERIOR, TARGET
-from occtoolbox.core.checks import format_count, require_memory
+from occtoolbox.core.checks import MEMORY_FRACTION, available_memory, format_count, require_memory
 from occtoolbox.core.progress import NO_PROGRESS, Progress
 from occtoolbox.core.threads import adaptive_threads
-from occtoolbox.definition.problem import ON_THE_FLY_BYTES
+from occtoolbox.definition.problem import ON_THE_FLY_BYTES, solve_bytes
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import HJBSolver, PolicySolver, register
 
@@ -41,7 +42,7 @@ from .common import (
     policy_outcome,
     value_iteration,
 )
-from .mca_pi import cascade_start
+from .mca_pi import CASCADE_REL_TOL, cascade_start, coarser_problem
 
 STORAGE = ("on-the-fly",)
 
@@ -194,7 +195,7 @@ class PolicyRows:
     With the multigrid levels of the first policy (they depend on the free states and the stencil,
     not on the policy), each :meth:`system` is a :class:`solvers.linear.PolicySystem` that takes the
     probabilities in place. About ``(2 ndim + 2) 8 + 2 ndim 4`` bytes a state: on the 5-D intercept
-    128 against the stored chain's 900.
+    136 against the stored chain's 872.
     """
 
     def __init__(self, chain: OnTheFlyChain):
@@ -242,9 +243,18 @@ FALLBACK_SWEEPS = 4
 MAX_FALLBACKS = 20
 
 
-def _stored(problem):
-    """The problem with stored transitions: the cascade's coarse levels fit in memory."""
-    return problem.with_(scheme=replace(problem.scheme, storage="stored"))
+def _cascade(problem, options: SolveOptions) -> np.ndarray | None:
+    """``mca-pi``'s coarse-to-fine start, its levels stored; None where the grid cannot be halved
+    or its first coarse level's stored solve would not fit in memory (the 5-D intercept's, 33 x 36
+    x 36 x 3 x 5, needs about 1.1 GB by :func:`~occtoolbox.definition.problem.solve_bytes`)."""
+    stored = problem.with_(scheme=replace(problem.scheme, storage="stored"))
+    coarse = coarser_problem(stored)
+    if coarse is None:
+        return None
+    needed = solve_bytes(coarse.grid.size, coarse.grid.ndim, coarse.controls.size)
+    if needed > MEMORY_FRACTION * available_memory():
+        return None
+    return cascade_start(stored, options)
 
 
 @register
@@ -252,9 +262,10 @@ class OnTheFlyPolicyIteration(HJBSolver):
     """Policy iteration on the on-the-fly chain: each policy is improved greedily from the computed
     transitions and evaluated by multigrid GMRES on its own rows (:class:`PolicyRows`), which are a
     K-th of the stored chain. It starts from ``mca-pi``'s coarse-to-fine cascade, whose coarse
-    levels are stored (each a ``2^ndim``-th of the grid), and stops on value iteration's error
-    bound, as ``mca-pi`` does. Memory is the policy's rows, the multigrid and the Krylov basis:
-    about 400 bytes a state in 5-D, against 60 for ``mca-mpi-otf``, for far fewer sweeps."""
+    levels are stored (each a ``2^ndim``-th of the grid; where there is none, or it does not fit,
+    from a rough ``mca-mpi-otf`` solve), and stops on value iteration's error bound, as ``mca-pi``
+    does. Memory is the policy's rows, the multigrid and the Krylov basis: about 400 bytes a state
+    in 5-D, against 60 for ``mca-mpi-otf``, for far fewer sweeps."""
 
     name = "mca-pi-otf"
     kind = "hjb"
@@ -268,7 +279,11 @@ class OnTheFlyPolicyIteration(HJBSolver):
         options = options or SolveOptions()
         start = time.perf_counter()  # the cascade is part of the solve's time
         if value0 is None:
-            value0 = cascade_start(_stored(problem), options)
+            value0 = _cascade(problem, options)
+        if value0 is None:  # no coarse level: a rough start by modified PI, as the cascade's own
+            rough = SolveOptions(tol=max(options.tol, 1e-2), max_iterations=200_000,
+                                 on_failure="ignore", check_every=50, rel_tol=CASCADE_REL_TOL)
+            value0 = OnTheFlyModifiedPolicyIteration().solve(problem, chain, options=rough).value
         with adaptive_threads() as adapt_threads:
             return self._solve(chain, options, value0, adapt_threads, start)
 
@@ -328,7 +343,8 @@ class OnTheFlyPolicyIteration(HJBSolver):
 class OnTheFlyKolmogorovGMRES(PolicySolver):
     """Expected time to the target of a fixed policy on the on-the-fly chain, by ``kolmogorov``'s
     multigrid GMRES on the policy's own rows (:class:`PolicyRows`): ``kolmogorov-otf``'s answer in
-    a few dozen Krylov iterations instead of thousands of sweeps, for about 300 bytes a state."""
+    a few dozen Krylov iterations instead of thousands of sweeps, for :func:`row_bytes` a state
+    (400 in 5-D)."""
 
     name = "kolmogorov-otf-gmres"
     kind = "policy"

@@ -136,6 +136,20 @@ def test_policy_iteration_on_the_fly_gives_the_stored_policy_iterations_values(n
     assert b.iterations <= a.iterations + 2
 
 
+def test_policy_iteration_on_the_fly_starts_without_a_coarse_level():
+    """A grid that cannot be halved (12 x 6 x 6) has no cascade: ``mca-pi-otf`` starts from a rough
+    ``mca-mpi-otf`` value instead (from the boundary values PI stalls with an infinite bound), and
+    gives ``mca-pi``'s V and policy."""
+    stored, on_the_fly = _pair("multi_vehicle_intercept", r={"n": 12}, phi={"step": 60},
+                               alpha={"step": 60})
+    options = SolveOptions(tol=1e-7)
+    a = get_solver("mca-pi").solve(stored, build_chain(stored), options=options)
+    b = get_solver("mca-pi-otf").solve(on_the_fly, options=options)
+    assert a.success and b.success, b.message
+    assert np.max(np.abs(b.value - a.value)) <= a.error_bound + b.error_bound
+    np.testing.assert_array_equal(b.policy, a.policy)
+
+
 def test_the_numbers_are_the_same_at_every_thread_count():
     """The sweeps run in one thread in a fixed order; the residual and greedy kernels write each
     state's entry from that state alone: V, the policy and U do not depend on the thread count."""
