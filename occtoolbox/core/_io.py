@@ -13,6 +13,8 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+import numpy as np
+
 from occtoolbox._version import __version__
 from occtoolbox.errors import OutputExistsError, OutputPathError
 
@@ -21,6 +23,23 @@ from occtoolbox.errors import OutputExistsError, OutputPathError
 #: JSON ``occtoolbox_version`` key.
 SOFTWARE = f"occtoolbox {__version__}"
 _SNIFF = 1 << 16  # bytes read to recognise a file: the PNG text chunks and HDF5 root attributes
+
+
+#: zlib level of the controller archive: level 1 writes it in about 0.6 of the time of
+#: numpy.savez_compressed's 6 (0.20 s against 0.34 s on the paper controller), 0.6% larger.
+ARCHIVE_LEVEL = 1
+
+
+def npz_bytes(arrays: dict) -> bytes:
+    """The ``.npz`` archive of ``arrays`` (names to ndarrays) that ``numpy.savez_compressed``
+    writes, deflated at :data:`ARCHIVE_LEVEL`; ``numpy.load`` and ``zipfile`` read it as usual."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED,
+                         compresslevel=ARCHIVE_LEVEL, allowZip64=True) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+    return buffer.getvalue()
 
 
 def is_own_file(path: str | Path) -> bool:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import zipfile
 from collections.abc import Mapping
@@ -14,7 +13,7 @@ import numpy as np
 
 from occtoolbox.chains.chain import MarkovChain, build_chain
 from occtoolbox.core._html import html_table
-from occtoolbox.core._io import check_output_file, write_atomic
+from occtoolbox.core._io import check_output_file, npz_bytes, write_atomic
 from occtoolbox.core.checks import choice, require_memory
 from occtoolbox.definition.dynamics import ControlSet, wrap_angle
 from occtoolbox.definition.grid import Axis, Grid
@@ -336,10 +335,8 @@ class SegmentController:
             "stages": _jsonable({k: dict(v) for k, v in self.stages.items()}),
         }
         meta["digest"] = _digest(meta, arrays)
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, **arrays,
-                            meta=np.frombuffer(_canonical(meta), dtype=np.uint8))
-        return write_atomic(path, buffer.getvalue(), overwrite=overwrite)
+        content = npz_bytes({**arrays, "meta": np.frombuffer(_canonical(meta), dtype=np.uint8)})
+        return write_atomic(path, content, overwrite=overwrite)
 
     @classmethod
     def load(cls, path: str | Path, problem: SegmentProblem | None = None) -> SegmentController:
