@@ -111,6 +111,23 @@ def test_the_turn_rate_is_observed_as_the_fifth_axis(correlated_controller):
             np.testing.assert_allclose(accel[:, j], control[:, 1], rtol=1e-12, atol=1e-12)
 
 
+def test_a_5d_segment_without_its_turn_rate_parameters_is_refused(correlated_controller,
+                                                                  small_intercept):
+    """check_fleet: a segment with the omega axis needs tau and sigma_omega (the simulator steers
+    its vehicles with them), and 5-D cannot share one pursuer with 3-D; each one line."""
+    from occtoolbox import ArgumentError
+    from occtoolbox.intercept import check_fleet
+
+    problem = correlated_controller.problem
+    check_fleet([problem, problem])
+    params = {k: v for k, v in problem.sde.params.items() if k != "tau"}
+    with pytest.raises(ArgumentError, match=r"turn-rate axis omega needs .*\['tau', "
+                                            r"'sigma_omega'\] in \[parameters\]; missing \['tau'\]"):
+        check_fleet([replace(problem, sde=replace(problem.sde, params=params))])
+    with pytest.raises(ArgumentError, match="differ in their axes"):
+        check_fleet([problem, small_intercept])
+
+
 def _scenario_5d():
     from occtoolbox.intercept import load_scenario
 

@@ -150,6 +150,8 @@ def _load(kind: str, file):
     ("scenario", {"switching": {"p": 1.5}}, ["switching", "p"], "switching.p"),
     ("scenario", {"simulation": {"lookup": "cubic"}}, ["simulation", "lookup"], "simulation.lookup"),
     ("scenario", {"simulation": {"runs": 0}}, ["simulation", "runs"], "simulation.runs"),
+    ("scenario", {"simulation": {"steering_tau": 0.0}}, ["simulation", "steering_tau"],
+     "simulation.steering_tau"),
     ("scenario", {"switching": {"enabled": "yes"}}, ["switching", "enabled"], "switching.enabled"),
     ("scenario", {"vehicle": [{"x": 100.0, "y": 0.0}]}, ["vehicle", 0], "vehicle[0].heading_deg"),
     ("scenario", {"pursuer": {"x": 0.0, "y": 0.0, "heading_deg": 0.0, "speed": 1.0}}, ["pursuer"],
