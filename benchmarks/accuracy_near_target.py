@@ -9,7 +9,11 @@ many the a posteriori error estimate covers, and the median bias; the solve's se
 closed loops' are printed too. About 5 minutes on 2 cores for the accurate file.
 
     python benchmarks/accuracy_near_target.py [--problem FILE] [--accuracy fast|accurate]
-        [--runs 4000] [--dt 0.05] [--lookup nearest|linear] [--edges free|reflect] [--json]
+        [--controller FILE.npz] [--runs 4000] [--dt 0.05] [--lookup nearest|linear]
+        [--edges free|reflect] [--json]
+
+``--controller`` flies a controller that ``occtoolbox solve`` saved instead of solving the problem
+again (the 5-D file takes about 9 minutes to solve).
 
 ``--accuracy`` solves the file with that preset instead of its own scheme and U keys (the "before"
 and "after" of docs/validation.md). The random seed-1 set is also flown at dt / 2: the median
@@ -22,6 +26,7 @@ import argparse
 import json
 import time
 import warnings
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -40,14 +45,19 @@ def main() -> None:
     parser.add_argument("--accuracy", choices=("fast", "accurate"))
     parser.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
     parser.add_argument("--edges", choices=("free", "reflect"), default="free")
+    parser.add_argument("--controller", help="a saved controller of the problem, flown as it is")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
     problem = _problem(args.problem, args.accuracy)
     start = time.perf_counter()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", occt.AccuracyWarning)
-        controller, hjb, bk = occt.solve_segment(problem)
+    if args.controller:
+        controller = occt.SegmentController.load(args.controller, problem=problem)
+        hjb = bk = SimpleNamespace(status=f"loaded from {args.controller}")
+    else:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", occt.AccuracyWarning)
+            controller, hjb, bk = occt.solve_segment(problem)
     solve_seconds = time.perf_counter() - start
     free = ~(problem.target_mask | problem.avoid_mask)
     cells = cells_outside(problem.target, problem.grid, problem.coordinates)
