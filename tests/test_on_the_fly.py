@@ -150,6 +150,22 @@ def test_policy_iteration_on_the_fly_starts_without_a_coarse_level():
     np.testing.assert_array_equal(b.policy, a.policy)
 
 
+def test_the_policy_row_solvers_refuse_a_grid_whose_rows_do_not_fit(monkeypatch):
+    """``mca-pi-otf`` and ``kolmogorov-otf-gmres`` hold a policy's rows (400 bytes a state in 5-D):
+    where those do not fit they refuse before any work, in one line naming the lean backends."""
+    from occtoolbox import ResourceError
+
+    _, on_the_fly = _pair("multi_vehicle_intercept", **PROBLEMS["multi_vehicle_intercept"])
+    chain = build_chain(on_the_fly)
+    n = chain.n_states
+    monkeypatch.setenv("OCCTOOLBOX_MEMORY_LIMIT", str(100 * n))  # the chain's 64 B fit, rows not
+    with pytest.raises(ResourceError, match=r"policy iteration on the fly .* use "
+                                            r"method='mca-mpi-otf' and bk='kolmogorov-otf'"):
+        get_solver("kolmogorov-otf-gmres").solve(on_the_fly, np.zeros(n, dtype=np.int64), chain)
+    with pytest.raises(ResourceError, match="OCCTOOLBOX_MEMORY_LIMIT"):
+        get_solver("mca-pi-otf").solve(on_the_fly, chain, value0=np.zeros(n))
+
+
 def test_the_numbers_are_the_same_at_every_thread_count():
     """The sweeps run in one thread in a fixed order; the residual and greedy kernels write each
     state's entry from that state alone: V, the policy and U do not depend on the thread count."""
