@@ -41,14 +41,16 @@ def cmd_solve(args) -> int:
     out = Path(args.out) if args.out else Path(args.problem).with_suffix(".npz")
     check_output_file(out, args.force)  # before the solve, not after it
     loaded = time.perf_counter()
-    chain = build_chain(problem)  # built here so that its time is reported apart from the solvers'
+    # built here so that its time is reported apart from the solvers'; popped from a list as it is
+    # handed on, so that solve_segment holds the only reference and can free the chain early
+    chain = [build_chain(problem)]
     built = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         # a solve that did not converge is reported once, below, as the error or in the JSON
         warnings.simplefilter("ignore", ConvergenceWarning)
         warnings.simplefilter("always")
         controller, hjb, bk = solve_segment(problem, method=args.method, progress=not args.quiet,
-                                            chain=chain)
+                                            chain=chain.pop())
     solved = time.perf_counter()
     reasons = unusable_reasons(controller, hjb, bk)
     if reasons and not args.allow_unconverged:

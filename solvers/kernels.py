@@ -275,23 +275,30 @@ def line_gs_sweep(weights, nbr, b, x, line_start, stride, length, col, lower, in
                             upper_c, sm_q, sm_corner[L], sm_denom[L], y)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, parallel=True, nogil=True)
 def blocks_are_adjacent(block_of, nbr, n_blocks, weights):
     """True if every neighbour of every cell lies in the cell's block or a cyclically adjacent one.
 
     Jumps of weight 0 are skipped where ``weights`` has the shape of ``nbr`` (the semi-Lagrangian
-    chain points its target jump at one fixed, non-free state); pass an empty array to test all."""
+    chain points its target jump at one fixed, non-free state); pass an empty array to test all.
+    Checked in a fixed number of chunks in parallel (a chunk stops at its first far neighbour)."""
     n, J = nbr.shape
     weighted = weights.shape[0] == n
-    for s in range(n):
-        b = block_of[s]
-        for j in range(J):
-            if weighted and weights[s, j] == 0.0:
-                continue
-            step = (block_of[nbr[s, j]] - b) % n_blocks
-            if step != 0 and step != 1 and step != n_blocks - 1:
-                return False
-    return True
+    chunks = 64
+    far = np.zeros(chunks, dtype=np.bool_)
+    for c in prange(chunks):
+        for s in range(c * n // chunks, (c + 1) * n // chunks):
+            b = block_of[s]
+            for j in range(J):
+                if weighted and weights[s, j] == 0.0:
+                    continue
+                step = (block_of[nbr[s, j]] - b) % n_blocks
+                if step != 0 and step != 1 and step != n_blocks - 1:
+                    far[c] = True
+                    break
+            if far[c]:
+                break
+    return not far.any()
 
 
 @njit(cache=True, nogil=True)
@@ -551,26 +558,32 @@ def rows_by_aggregate(agg, starts, order):
             fill[a] += 1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, parallel=True, nogil=True)
 def galerkin_radius(weights, nbr, agg, cmulti, cshape, periodic, radius):
     """Largest coarse offset per axis, ``radius[d]``, of the aggregated stencil: the window
-    :func:`galerkin_wide` collects each coarse row in."""
+    :func:`galerkin_wide` collects each coarse row in. Each of a fixed number of chunks of rows
+    keeps its own maxima (a maximum does not depend on the order it is taken in)."""
     n, J = weights.shape
-    radius[:] = 0
-    for s in range(n):
-        a = agg[s]
-        if a < 0:
-            continue
-        for j in range(J):
-            if weights[s, j] == 0.0:
+    ndim = cmulti.shape[0]
+    chunks = 64
+    local = np.zeros((chunks, ndim), dtype=np.int64)
+    for c in prange(chunks):
+        for s in range(c * n // chunks, (c + 1) * n // chunks):
+            a = agg[s]
+            if a < 0:
                 continue
-            b = agg[nbr[s, j]]
-            if b < 0 or b == a:
-                continue
-            for d in range(cmulti.shape[0]):
-                delta = abs(_coarse_offset(a, b, d, cmulti, cshape, periodic))
-                if delta > radius[d]:
-                    radius[d] = delta
+            for j in range(J):
+                if weights[s, j] == 0.0:
+                    continue
+                b = agg[nbr[s, j]]
+                if b < 0 or b == a:
+                    continue
+                for d in range(ndim):
+                    delta = abs(_coarse_offset(a, b, d, cmulti, cshape, periodic))
+                    if delta > local[c, d]:
+                        local[c, d] = delta
+    for d in range(ndim):
+        radius[d] = local[:, d].max()
 
 
 @njit(cache=True, parallel=True, nogil=True)

@@ -18,6 +18,7 @@ import numpy as np
 from occtoolbox.chains.chain import TARGET, policy_chain
 from occtoolbox.chains.edges import derive_margins
 from occtoolbox.core.progress import Progress
+from occtoolbox.core.table_kernels import nearest_indices
 from occtoolbox.definition.expressions import Expression
 from occtoolbox.definition.problem import AUTO_MARGIN
 from occtoolbox.definition.sets import Box, cells_outside
@@ -30,16 +31,42 @@ from .common import chain_for, checked_policy, finish, policy_outcome
 from .linear import PolicySystem, hierarchy_for
 
 
+class FlownLookup:
+    """``policy`` as the controller flies it, as a function of the state: the control of the nearest
+    node of the problem's grid (clipped at its edges, periodic axes wrapped), target face nodes
+    holding the control of the node just outside them (``SegmentProblem.flown_policy``). The index
+    is the closed loop's own (:func:`occtoolbox.core.table_kernels.nearest_index`)."""
+
+    def __init__(self, problem, policy):
+        grid = problem.grid
+        self._axes = (np.array([a.lo for a in grid.axes]), grid.steps,
+                      np.array([a.n for a in grid.axes], dtype=np.int64), grid.periodic)
+        self.table = np.ascontiguousarray(
+            problem.controls.values[problem.flown_policy(np.asarray(policy, dtype=np.int64))].T)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = np.ascontiguousarray(x, dtype=float)
+        index = np.empty(x.shape[1], dtype=np.int64)
+        nearest_indices(x, *self._axes, index)
+        return self.table[:, index]
+
+
 def flown_chain(problem, policy, grid):
-    """The problem on ``grid`` and the chain of ``policy`` as it is flown there with nearest lookup:
-    every node takes the control of its nearest node of the problem's grid, clipped at the grid's
-    edges, so that nodes beyond them keep the edge's controls as the closed loop does, and target
-    face nodes hold the control of the node outside them, as the controller's table does
-    (``SegmentProblem.flown_policy``): refined nodes half a cell outside a face read it."""
+    """The problem on ``grid`` and the chain of ``policy`` as it is flown there (:class:`FlownLookup`):
+    nodes beyond the problem's edges keep the edge's controls, as the closed loop does, and nodes
+    half a cell outside a target face read the face's control, as the controller's table does.
+
+    On the semi-Lagrangian chain the drift reads the lookup at every point of the path it follows,
+    so a step that crosses into another lookup cell flies that cell's control from there on, as the
+    closed loop does. Held for the whole step instead (the HJB's chain), every switching surface
+    would sit where the nodes' steps end, up to ``courant`` cells from where it is flown; on a
+    refined grid, whose nodes lie on the lookup cells' boundaries, it would sit on one side or the
+    other as the coordinates' last bits fall."""
     on_grid = problem.with_(grid=grid)
-    flown = problem.flown_policy(np.asarray(policy, dtype=np.int64))[
-        problem.grid.nearest_index(on_grid.coordinates)]
-    return on_grid, policy_chain(on_grid, problem.controls.values[flown].T)
+    lookup = FlownLookup(problem, policy)
+    chain = policy_chain(on_grid, lookup(on_grid.coordinates), along_path=lookup)
+    on_grid.__dict__.pop("coordinates", None)  # 8 ndim bytes a state, not needed again
+    return on_grid, chain
 
 
 def _policy_solve(chain, policy, options: SolveOptions, value0, name: str,
@@ -86,16 +113,19 @@ def _checked_policy(problem, policy) -> np.ndarray:
     return checked_policy(policy, problem.grid.size, problem.controls.size)
 
 
-def _solve_on(problem, policy, chain, grid, options: SolveOptions, value0, name: str):
+def _solve_on(problem, policy, chain, grid, options: SolveOptions, value0, name: str,
+              as_flown: bool = False):
     """U of ``policy`` on ``grid`` (the problem's, or one extended beyond its edges), read back at
-    the problem's nodes: ``(U, converged, iterations, residual, bound, message)``."""
-    if grid is problem.grid:
+    the problem's nodes: ``(U, converged, iterations, residual, bound, message)``. On the problem's
+    own grid that is the HJB's chain, each node's control held for its whole step, unless
+    ``as_flown`` asks for the policy's chain as it is flown (:func:`flown_chain`)."""
+    if grid is problem.grid and not as_flown:
         chain = chain_for(problem, chain)
         _require_target(chain)
         return _policy_solve(chain, policy, options, value0, name)
     on_grid, flown = flown_chain(problem, policy, grid)
     _require_target(flown)
-    guess = None if value0 is None else problem.grid.interpolate(value0, on_grid.coordinates)
+    guess = None if value0 is None else problem.grid.interpolate_onto(value0, on_grid.grid)
     U, *rest = _policy_solve(flown, np.zeros(grid.size, dtype=np.int64), options, guess, name,
                              overwrite_chain=True)
     return (U[grid.nearest_index(problem.coordinates)], *rest)
@@ -215,6 +245,10 @@ class RichardsonKolmogorov(PolicySolver):
     def can_solve(self, problem) -> tuple[bool, str]:
         return _needs_expressions(problem)
 
+    def reads_chain(self, problem) -> bool:
+        # both grids' chains are built here, flown along their paths (flown_chain)
+        return False
+
     def solve(self, problem, policy, chain=None, *, options: SolveOptions | None = None,
               value0=None):
         """U for ``policy`` (a control index per state of ``problem``'s grid), extrapolated."""
@@ -231,15 +265,16 @@ class RichardsonKolmogorov(PolicySolver):
         if chain is not None:
             chain = chain_for(problem, chain)  # refuses a chain of another problem
         grid, edge_info = _evaluation(problem, policy, self.name)
-        # on the extended grid where there is a margin (the chain is then not needed)
+        # both grids fly the policy as the controller does (flown_chain), so that the two values
+        # are one sequence in h; on the extended grid where there is a margin
         U_coarse, coarse_ok, coarse_iterations, coarse_residual, coarse_bound, coarse_message = (
-            _solve_on(problem, policy, chain, grid, quiet, value0, self.name))
+            _solve_on(problem, policy, chain, grid, quiet, value0, self.name, as_flown=True))
         coarse_ok = coarse_ok and bool(np.all(np.isfinite(U_coarse)))
         fine_problem, fine_chain = flown_chain(problem, policy, grid.refined())
-        x_fine = fine_problem.coordinates
         fine_U, fine_ok, fine_iterations, fine_residual, fine_bound, fine_message = _policy_solve(
             fine_chain, np.zeros(fine_problem.grid.size, dtype=np.int64), quiet,
-            problem.grid.interpolate(U_coarse, x_fine), self.name, overwrite_chain=True)
+            problem.grid.interpolate_onto(U_coarse, fine_problem.grid), self.name,
+            overwrite_chain=True)
         del fine_chain  # spent: its probabilities now hold the system's weights
         U_fine = fine_U[fine_problem.grid.nearest_index(problem.coordinates)]
         extrapolated = 2.0 * U_fine - U_coarse

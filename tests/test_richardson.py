@@ -119,3 +119,51 @@ def test_uncertain_states_are_those_whose_two_grids_disagree():
     # phi = -pi at r = 5: 5 cells of pi/6 from the face at -pi/6, across the wrap as well
     assert _cells_from_target(problem, np.isclose(x[r], 5.0) & np.isclose(x[phi], -np.pi)
                               & (np.abs(x[alpha]) < 0.1)) == 5
+
+
+def _switching_line():
+    """x' = -u to a target at x <= 0.05, on 11 nodes of [0, 1], u in {0.5, 1}, no noise."""
+    return problem_from_dict({
+        "name": "switching line", "axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 11}],
+        "control": [{"name": "u", "lo": 0.5, "hi": 1.0, "n": 2}], "drift": {"x": "-u"},
+        "target": {"x": [0.0, 0.05]}, "costs": {"running": 1, "penalty": 0},
+        "scheme": {"name": "semi-lagrangian", "courant": 1.5}})
+
+
+def test_the_flown_chain_switches_control_where_its_path_crosses_into_another_cell():
+    """The policy u = 1 at x <= 0.3 and u = 0.5 beyond, flown with nearest lookup, switches at
+    x = 0.35. From the node x = 0.4 the chain's step (0.3 time, courant 1.5 cells at u = 0.5) runs
+    at 0.5 to x = 0.35, then at 1 for 0.2: it ends at 0.15, not at 0.25 where holding the node's
+    control would end it. The chain follows it by the midpoint rule in 4 substeps of 0.075, each
+    reading the control at its midpoint: 0.4 -> 0.3625 -> 0.2875 -> 0.2125 -> 0.1375 (worked by
+    hand; the exact path ends at 0.15)."""
+    from occtoolbox.solvers.kolmogorov import FlownLookup, flown_chain
+
+    problem = _switching_line()
+    x = problem.coordinates[0]
+    policy = np.where(x <= 0.3 + 1e-9, 1, 0)
+    lookup = FlownLookup(problem, policy)
+    np.testing.assert_array_equal(lookup(problem.coordinates)[0], np.where(x <= 0.3 + 1e-9, 1.0, 0.5))
+    np.testing.assert_array_equal(lookup(np.array([[0.349, 0.351, 1.7]]))[0], [1.0, 0.5, 0.5])
+    _, chain = flown_chain(problem, policy, problem.grid)
+    node = 4  # x = 0.4
+    row = chain.prob[node, 0]
+    ends = x[chain.neighbours[node, 0]]
+    assert math.isclose(row.sum(), 1.0)
+    assert math.isclose(chain.dt[node, 0], 0.3)
+    assert math.isclose(float(row @ ends), 0.1375)
+    held = policy_chain(problem, problem.controls.values[policy].T)
+    assert math.isclose(float(held.prob[node, 0] @ x[held.neighbours[node, 0]]), 0.25)
+
+
+def test_a_flown_chain_of_one_control_is_the_chain_of_that_control():
+    """Where every lookup cell holds the same control, reading it along the path changes nothing:
+    the flown chain equals build_chain's part for that control, bit for bit."""
+    from occtoolbox.solvers.kolmogorov import flown_chain
+
+    problem = coarse_intercept(12, "flown constant", 30).with_(scheme=SEMI_LAGRANGIAN)
+    full = build_chain(problem)
+    for k in range(problem.controls.size):
+        _, one = flown_chain(problem, np.full(problem.grid.size, k), problem.grid)
+        np.testing.assert_array_equal(one.prob[:, 0], full.prob[:, k])
+        np.testing.assert_array_equal(one.control_neighbours(0), full.control_neighbours(k))

@@ -255,7 +255,8 @@ def build_chain(problem: SegmentProblem, dtype=None):
         problem.sde, grid.names, problem.controls.names, x, problem.controls.values[k]))
 
 
-def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None) -> MarkovChain:
+def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None,
+                 along_path=None) -> MarkovChain:
     """The chain of one feedback law: a single "control" per state, ``controls[:, s]`` at state ``s``.
 
     For the Kolmogorov equation of a policy on a grid other than the one it was solved on (see
@@ -267,6 +268,11 @@ def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None) -> M
     ----------
     controls : ndarray, shape (m, n)
         The control vector at every grid state.
+    along_path : callable, optional
+        The feedback law as a function of the state, ``(ndim, n) -> (m, n)``, equal to ``controls``
+        at the grid states. The semi-Lagrangian chain's drift then reads it at every point of the
+        path it follows, as a flown lookup table is read; the holding time and the noise still come
+        from ``controls`` at the state. The upwind chain takes no path, and ignores it.
     """
     x = problem.coordinates
     controls = np.asarray(controls, dtype=float)
@@ -278,8 +284,10 @@ def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None) -> M
                                      controls)
     _check_fields(problem, "under the policy", b, sigma, c)
     dtype = problem.scheme.dtype if dtype is None else dtype
+    follow = along_path if along_path is not None and problem.scheme.name == "semi-lagrangian" \
+        else controls
     prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, [(b, sigma, c)], dtype,
-                                                            controls=[controls])
+                                                            controls=[follow])
     return _assemble(problem, prob, neighbours, dt, lambda k: c)
 
 

@@ -263,7 +263,9 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
     ``i 2^ndim ... (i + 1) 2^ndim - 1`` are the corners of branch ``i``; the last jump goes to the
     target and carries what the branches took there. Each control is held for the whole step.
     ``controls`` (default: the problem's control values) gives the control of each field: a vector,
-    or one value per state (shape ``(m, n)``, for the chain of one feedback law).
+    one value per state (shape ``(m, n)``, for the chain of one feedback law), or a function of the
+    states, ``(ndim, n) -> (m, n)``, that the drift reads at every point of the path it follows
+    (a lookup table as it is flown: the control changes where the path crosses into another cell).
     """
     fields = list(fields)  # every control's noise decides the branches, so all are needed at once
     grid = problem.grid
@@ -290,14 +292,16 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
     x = problem.coordinates
     blocks = [slice(lo, min(lo + BLOCK, n)) for lo in range(0, n, BLOCK)]
     for k, (u, (b, sigma, _)) in enumerate(zip(controls, fields, strict=True)):
-        per_state = np.ndim(u) > 1
+        along_path = callable(u)
+        per_state = along_path or np.ndim(u) > 1
         what = "under the policy" if per_state else f"with control {u.tolist()}"
 
-        def block_step(sl, u=u, b=b, sigma=sigma, per_state=per_state, what=what, k=k):
-            u_sl = u[:, sl] if per_state else u
+        def block_step(sl, u=u, b=b, sigma=sigma, per_state=per_state, what=what, k=k,
+                       along_path=along_path):
+            u_sl = u if along_path else u[:, sl] if per_state else u
 
             def drift(y):
-                return problem.sde.evaluate(y, u_sl)[0]
+                return problem.sde.evaluate(y, u_sl(y) if along_path else u_sl)[0]
 
             prob[sl, k], nbr[sl, k], dt[sl, k] = _step(problem, setup, drift, x[:, sl], b[:, sl],
                                                        sigma[:, sl], setup.in_avoid[sl], what)

@@ -89,6 +89,11 @@ class PolicySolver(Solver):
     def solve(self, problem, policy, chain=None, *, options=None, value0=None):
         """U under ``policy`` (a control index per grid state)."""
 
+    def reads_chain(self, problem) -> bool:
+        """Whether :meth:`solve` reads the chain it is handed. A backend that builds its own chains
+        says no, and ``solve_segment`` lets the HJB's chain go before calling it."""
+        return True
+
 
 class MinTimeSolver(Solver):
     """Deterministic (sigma = 0) minimum time from one initial state."""

@@ -551,6 +551,8 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
         max_iterations=settings.max_iterations if problem.scheme.on_the_fly else 5000)
     chain = chain if chain is not None else build_chain(problem)
     hjb_result = hjb.solve(problem, chain, options=options)
+    if not bk.reads_chain(problem):
+        chain = None  # freed before a backend that builds its own (0.3 GB on the accurate intercept)
     if problem.target is not None:
         # Gauss-Seidel on the on-the-fly chain starts from V, which is U wherever the avoid set is
         # out of reach in a minimum-time problem; GMRES on the stored chain starts from 0, as always
