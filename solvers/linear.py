@@ -507,6 +507,7 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
     g[0] = beta
     kernels.scale_into(r0, 1.0 / beta, basis[0])
     z = np.empty_like(r0)
+    scratch = None  # the residual vector of the max-norm test, then the combined update
     h = np.empty(steps + 1)
     h2 = np.empty(steps + 1)
     k = 0
@@ -544,16 +545,17 @@ def gmres_cycle(apply, precondition, r0: np.ndarray, basis: np.ndarray, target: 
             y = _least_squares(H, g, k)
             coeffs = -raw[: k + 1, :k] @ y
             coeffs[0] += beta
-            res = np.empty_like(r0)
-            kernels.basis_combine(basis, coeffs, res)
-            worst = float(np.abs(res).max())
+            scratch = np.empty_like(r0) if scratch is None else scratch
+            kernels.basis_combine(basis, coeffs, scratch)
+            worst = float(np.abs(scratch).max())
             if worst <= max_tol:
                 break
             target = estimate * max(max_tol / worst, 1e-3)
     y = _least_squares(H, g, k)
-    combined = np.empty_like(r0)
+    combined = np.empty_like(r0) if scratch is None else scratch
     kernels.basis_combine(basis, y, combined)
-    return precondition(combined), k, estimate
+    # into z, which the cycle no longer needs: one vector fewer at the moment the basis is fullest
+    return precondition(combined, z), k, estimate
 
 
 def _least_squares(H: np.ndarray, g: np.ndarray, k: int) -> np.ndarray:
