@@ -261,11 +261,12 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
 
     ``fields`` holds ``(b, sigma, cost)`` per control, already checked to be finite. Jumps
     ``i 2^ndim ... (i + 1) 2^ndim - 1`` are the corners of branch ``i``; the last jump goes to the
-    target and carries what the branches took there. Each control is held for the whole step.
-    ``controls`` (default: the problem's control values) gives the control of each field: a vector,
-    one value per state (shape ``(m, n)``, for the chain of one feedback law), or a function of the
-    states, ``(ndim, n) -> (m, n)``, that the drift reads at every point of the path it follows
-    (a lookup table as it is flown: the control changes where the path crosses into another cell).
+    target and carries what the branches took there. Each control is held for the whole step,
+    except one given as a function (below). ``controls`` (default: the problem's control values)
+    gives the control of each field: a vector, one value per state (shape ``(m, n)``, for the chain
+    of one feedback law), or a function of the states, ``(ndim, n) -> (m, n)``, that the drift
+    reads at every point of the path it follows (a lookup table as it is flown: the control changes
+    where the path crosses into another cell).
     """
     fields = list(fields)  # every control's noise decides the branches, so all are needed at once
     grid = problem.grid
