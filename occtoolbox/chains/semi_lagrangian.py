@@ -138,6 +138,20 @@ def _log_normal_expectation(kappa, centre, mean, var):
 
 def bridge_hit(problem, d: int, start: np.ndarray, end: np.ndarray, tau: np.ndarray,
                since: np.ndarray, rate: np.ndarray) -> np.ndarray:
+    """:func:`_bridge_hit`, computed only at the states whose drift path was inside the target on
+    the other axes during the step (``since < tau``): elsewhere it is 0, and on the paper grid
+    those are nearly all states (the special functions cost 0.2 s a million states)."""
+    candidates = np.flatnonzero(np.isfinite(since) & (since < tau) & (tau > 0))
+    hit = np.zeros(start.shape[1])
+    if candidates.size:
+        hit[candidates] = _bridge_hit(
+            problem, d, start[:, candidates], end[:, candidates], tau[candidates],
+            since[candidates], rate[candidates] if np.ndim(rate) else rate)
+    return hit
+
+
+def _bridge_hit(problem, d: int, start: np.ndarray, end: np.ndarray, tau: np.ndarray,
+                since: np.ndarray, rate: np.ndarray) -> np.ndarray:
     """Probability that the path touched the target within one step, through noise along axis ``d``.
 
     Conditioned on its end points ``start`` and ``end``, the path along a noisy axis is a Brownian
