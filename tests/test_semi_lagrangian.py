@@ -171,29 +171,22 @@ def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
     assert np.abs(sl).max() < 0.06, biases  # 2000 runs: the Monte Carlo CI alone is about 2%
 
 
-#: Since the target-face fix the order-1 extrapolation overshoots on the accurate file (U(h) and
-#: U(h/2) converge at about order 1.5 to the faster controller): 15 and 11 of 20 within on the two
-#: samples, with the closed loop seeded 23 (docs/validation.md, "Target faces"). The bound stays;
-#: both cases are expected to fail until the extrapolation's order is estimated.
-OVERSHOOTS = pytest.mark.xfail(strict=False, reason="order-1 extrapolation overshoots since the "
-                               "target-face fix: 15 and 11 of 20 measured")
-
-
 @pytest.mark.slow
-@pytest.mark.parametrize("sample_seed, measured", [pytest.param(1, 15, marks=OVERSHOOTS),
-                                                   pytest.param(2, 11, marks=OVERSHOOTS)])
-def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed, measured):
-    """The trust issue's measure at 20 random grid states, 4000 runs each, dt = 0.05, the closed loop
-    as flown (free edges: r beyond R_max is clipped for the lookup only, which bk_margin models):
-    |U - MC| <= max(2% of MC, CI95) at >= 18 of 20 (measured since the target-face fix, with the
-    closed loop seeded 23: 15 and 11 on two samples; 19 and 18 before it)."""
+@pytest.mark.parametrize("sample_seed", [1, 2])
+def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed):
+    """The accuracy issue's measure at 20 random grid states, 4000 runs each, the closed loop as
+    flown (free edges: r beyond R_max is clipped for the lookup only, which bk_margin models) at
+    dt = 0.025, where Euler's bias is about 0.2% (docs/validation.md, "The policy as flown"):
+    |U - MC| <= max(2% of MC, CI95) at >= 19 of 20. Measured with `occtoolbox check`, which seeds
+    the sample and the closed loop alike: 20 and 20 of 20 (15 and 11 at dt 0.05 before the chains
+    read the policy along their paths)."""
     from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
     controller, hjb, bk = _accurate()
     assert hjb.success and bk.success and bk.method == "kolmogorov-richardson"
-    result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=4000, dt=0.05,
-                         seed=sample_seed, edges="free")
-    assert sum(s.within for s in result.states) >= 18, (measured, result)
+    result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=4000,
+                         dt=0.025, seed=sample_seed, edges="free")
+    assert sum(s.within for s in result.states) >= 19, result
 
 
 @pytest.mark.slow
@@ -214,15 +207,20 @@ def test_accurate_file_error_estimate_covers_the_closed_loop(sample_seed):
 def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
     """The states that kolmogorov-richardson flags as uncertain lie next to the target, and there U
     is far from the closed loop: at >= 4 of 6 of them (seeded) |U - MC| > 10% of MC (measured:
-    9 of 10 with 16,000 runs, -56% to +20%), where the 40 unflagged states checked are within 1.4%
-    but one."""
+    9 of 10 with 16,000 runs, -56% to +20%, and 6 of 6 at 4000 runs, -20% to -53%, since the
+    chains read the policy along their paths), where the 40 unflagged states checked are within
+    1.4% but one."""
     from occtoolbox.verification.closed_loop import closed_loop
 
     controller, hjb, bk = _accurate()
     assert hjb.success and bk.success
     flagged = bk.info["uncertain_index"]
     assert 0 < flagged.size < 0.01 * controller.problem.grid.size
-    assert bk.info["uncertain_cells_from_target"] <= 12
+    # next to the target in range and bearing, the heading possibly far from the tail sector
+    # (measured: 366 states, r in [7, 21], phi in [-40, 35] deg, within 16 cells counting alpha;
+    # 803 within 12 cells before the chains read the policy along their paths)
+    assert controller.problem.coordinates[0, flagged].max() <= 25.0
+    assert bk.info["uncertain_cells_from_target"] <= 16
     pick = np.random.default_rng(3).choice(flagged, 6, replace=False)
     result = closed_loop(controller, controller.problem.coordinates[:, pick], runs=4000, dt=0.05,
                          seed=3)
