@@ -38,9 +38,7 @@ class FlownLookup:
     is the closed loop's own (:func:`occtoolbox.core.table_kernels.nearest_index`)."""
 
     def __init__(self, problem, policy):
-        grid = problem.grid
-        self._axes = (np.array([a.lo for a in grid.axes]), grid.steps,
-                      np.array([a.n for a in grid.axes], dtype=np.int64), grid.periodic)
+        self._axes = problem.grid.lookup_arrays()
         self.table = np.ascontiguousarray(
             problem.controls.values[problem.flown_policy(np.asarray(policy, dtype=np.int64))].T)
 

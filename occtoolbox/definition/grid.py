@@ -211,6 +211,12 @@ class Grid:
     def periodic(self) -> np.ndarray:
         return np.array([a.periodic for a in self.axes], dtype=bool)
 
+    def lookup_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(lo, step, n, periodic)`` per axis, the arrays the compiled table reads of
+        :mod:`occtoolbox.core.table_kernels` take the grid as."""
+        return (np.array([a.lo for a in self.axes]), self.steps,
+                np.array([a.n for a in self.axes], dtype=np.int64), self.periodic)
+
     def refined(self) -> Grid:
         """The grid with every step halved; it contains every node of this one (a bounded axis of
         ``n`` nodes gets ``2n - 1``, a periodic one ``2n``)."""

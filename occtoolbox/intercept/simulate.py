@@ -218,9 +218,8 @@ def _grid_rows(controller: SegmentController) -> tuple:
     for name, a, b in controller.problem.target.bounds:
         d = grid.index(name)
         t_lo[d], t_hi[d] = a, b
-    step = np.array([a.step for a in axes])
-    return (np.array([a.lo for a in axes]), step, np.array([a.n for a in axes], dtype=np.int64),
-            np.array([a.periodic for a in axes]), t_lo, t_hi,
+    lo, step, n, periodic = grid.lookup_arrays()
+    return (lo, step, n, periodic, t_lo, t_hi,
             np.array([a.hi - a.lo if a.periodic else np.inf for a in axes]),
             BOUNDARY_TOLERANCE * step)
 

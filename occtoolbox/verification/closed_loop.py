@@ -386,10 +386,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     start = time.perf_counter()
     kernel = compile_step(problem)
     axes = grid.axes
-    lo = np.array([a.lo for a in axes])
-    step = grid.steps.astype(float)
-    n = np.array([a.n for a in axes], dtype=np.int64)
-    periodic = grid.periodic
+    lo, step, n, periodic = grid.lookup_arrays()
     # one contiguous row per control, so that each lookup reads a flat table
     table = np.ascontiguousarray(controller.controls.values[controller.policy_grid].T, dtype=float)
     edge_lo = np.array([a.lo for a in axes])
