@@ -17,6 +17,8 @@ user runs it (wall time from start to file written, and that process's peak RSS)
 from __future__ import annotations
 
 import argparse
+import compileall
+import importlib.util
 import json
 import resource
 import subprocess
@@ -28,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
+import occtoolbox
 from occtoolbox import SolveOptions, build_chain, get_solver, load_problem
 from occtoolbox.chains.chain import MarkovChain
 from occtoolbox.problems import path as shipped
@@ -53,8 +56,22 @@ def reference_sweeps(chain, sweeps: int) -> float:
     return (time.perf_counter() - start) / sweeps
 
 
+def bytecode_as_installed() -> bool:
+    """Write the bytecode of every occtoolbox module, as ``pip install`` does when it installs them.
+
+    An editable install has none where ``PYTHONDONTWRITEBYTECODE`` is set (this project's machines
+    set it): every fresh process then compiles about 55 modules from source, about 0.1 s (the
+    solve's imports took 0.82 s against 0.72 s, medians of 5) that a user of a regular install
+    never waits for. Returns whether every module compiled."""
+    folders = {Path(occtoolbox.__file__).parent,
+               *map(Path, importlib.util.find_spec("occtoolbox.solvers").submodule_search_locations)}
+    return all(compileall.compile_dir(folder, quiet=1) for folder in sorted(folders))
+
+
 def fresh_process(problem_file: str, method: str) -> dict:
-    """Wall seconds and peak RSS of ``occtoolbox solve`` in a new process (numba cache warm)."""
+    """Wall seconds and peak RSS of ``occtoolbox solve`` in a new process (numba cache warm, the
+    modules' bytecode written as a regular install has it)."""
+    compiled = bytecode_as_installed()
     with tempfile.TemporaryDirectory() as folder:
         out = Path(folder) / "controller.npz"
         cmd = [sys.executable, "-m", "occtoolbox", "solve", problem_file, "--out", str(out),
@@ -68,7 +85,8 @@ def fresh_process(problem_file: str, method: str) -> dict:
         stages = json.loads(proc.stdout)["seconds"]
         # what the command does not time itself: the interpreter, imports, numba cache loading
         stages["startup"] = round(wall - stages["total"], 3)
-        return {"wall_seconds": round(wall, 2), "peak_rss_mb": round(child, 1), "stages": stages}
+        return {"wall_seconds": round(wall, 2), "peak_rss_mb": round(child, 1), "stages": stages,
+                "bytecode_written": compiled}
 
 
 def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:

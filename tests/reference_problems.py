@@ -96,6 +96,31 @@ def boat_current_time(x, current=(0.5, 0.0), half: float = 0.5, points: int = 40
     return out
 
 
+def double_integrator_time(x, half: float = 0.05, points: int = 2001) -> np.ndarray:
+    """Exact minimum time of ``x'' = u``, ``|u| <= 1``, from the states ``x`` (rows position and
+    velocity, shape ``(2, n)``) to the box ``[-half, half]^2`` (0 inside it).
+
+    Between two states the optimal control is bang-bang with at most one switch. Up then down
+    (u = +1, then -1): ``x - v^2/2`` is constant on the first arc and ``x + v^2/2`` on the second,
+    so the peak velocity solves ``v_m^2 = x_1 - x_0 + (v_0^2 + v_1^2)/2`` with ``v_m >= v_0, v_1``,
+    and the time is ``2 v_m - v_0 - v_1``; down then up is its mirror image. The box is first
+    reached on its boundary, sampled at ``points`` per side.
+    """
+    s = np.linspace(-half, half, points)
+    edge = np.full_like(s, half)
+    px = np.concatenate([s, s, -edge, edge])[None]
+    pv = np.concatenate([-edge, edge, s, s])[None]
+    x0, v0 = x[0][:, None], x[1][:, None]
+    best = np.full((x.shape[1], px.shape[1]), np.inf)
+    for sign in (1.0, -1.0):  # the peak (sign +1) or the trough (-1) of the velocity
+        square = sign * (px - x0) + 0.5 * (v0**2 + pv**2)
+        peak = sign * np.sqrt(np.maximum(square, 0.0))
+        feasible = (square >= 0) & (sign * (peak - v0) >= -1e-12) & (sign * (peak - pv) >= -1e-12)
+        best = np.minimum(best, np.where(feasible, sign * (2 * peak - v0 - pv), np.inf))
+    inside = np.all(np.abs(x) <= half, axis=0)
+    return np.where(inside, 0.0, best.min(axis=1))
+
+
 def pure_drift(n: int = 51, speed: float = 0.8, length: float = 3.0) -> SegmentProblem:
     """dx = u dt, u in {0.4, 0.8}; the minimum time (L - x)/0.8 is exact on the chain."""
     return SegmentProblem(

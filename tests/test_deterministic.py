@@ -7,9 +7,11 @@ import numpy as np
 import pytest
 
 from occtoolbox import closed_loop, load_problem, problem_from_dict, solve_segment
+from occtoolbox.definition.problem import SegmentProblem
+from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
 
-from reference_problems import boat_current_time
+from reference_problems import boat_current_time, double_integrator_time
 
 
 def test_the_boats_closed_form_gives_the_hand_worked_times():
@@ -116,3 +118,62 @@ def test_check_flies_two_runs_of_a_problem_without_noise(boat, tmp_path, capsys)
     assert boat.problem.deterministic
     assert main(["check", str(saved), "--sample", "3", "--dt", "0.01"]) == 0
     assert "2 runs per state (no noise: every run is the same)" in capsys.readouterr().out
+
+
+def test_the_double_integrators_closed_form_is_the_best_one_switch_path():
+    """Against a search over every bang-bang path with at most one switch (2 ms steps in both arcs,
+    each path's first entry into the box found along it), from a state on either side of the
+    switching curve, one just outside a face, and one moving away from the box."""
+    x = np.array([[0.5, -0.3, 0.06, 0.3], [0.2, 0.4, -0.05, 0.5]])
+    exact = double_integrator_time(x)
+    t = np.arange(0.0, 3.0, 0.002)
+    for i in range(x.shape[1]):
+        best = np.inf
+        for sign in (1.0, -1.0):
+            # first arc u = sign for t1, then u = -sign: the state along the second arc
+            x1 = x[0, i] + x[1, i] * t + sign * t**2 / 2
+            v1 = x[1, i] + sign * t
+            xs = x1[:, None] + v1[:, None] * t[None] - sign * t[None] ** 2 / 2
+            vs = v1[:, None] - sign * t[None]
+            inside = (np.abs(xs) <= 0.05) & (np.abs(vs) <= 0.05)
+            hit = inside.any(axis=1)
+            first = (t[:, None] + t[None])[hit, np.argmax(inside[hit], axis=1)]
+            best = min(best, float(first.min(initial=np.inf)))
+        assert abs(best - exact[i]) <= 0.005, (x[:, i], best, exact[i])
+
+
+def _double_integrator(n: int) -> SegmentProblem:
+    data = read_toml(path("double_integrator_2d.toml"))
+    data["parameters"]["sigma"] = 0.0
+    data["axis"][0]["n"] = data["axis"][1]["n"] = n
+    del data["scheme"]  # the default, accurate, configuration
+    return problem_from_dict(data)
+
+
+def test_the_double_integrator_without_noise_converges_at_half_order():
+    """V of the box-target double integrator without noise (the default configuration) on 101^2,
+    201^2 and 401^2 grids, against the closed form at 100 seeded random states: the median error
+    falls at an order of about 1/2, not 1. The minimum time is only Holder-1/2 at the box's corners
+    and along the switching curves that end there, which every optimal path rides into the box, so
+    the error made there is paid from every state (docs/validation.md, "The double integrator without noise").
+    The policy is better than its value: flown from the same states, it is within 2% of T* at more
+    of them than V is."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-0.8, 0.8, (2, 400))
+    x = x[:, ~np.all(np.abs(x) <= 0.05, axis=0)][:, :100]
+    exact = double_integrator_time(x)
+    errors, steps = [], []
+    for n in (101, 201, 401):
+        problem = _double_integrator(n)
+        controller, hjb, bk = solve_segment(problem)
+        assert hjb.success and bk.success
+        errors.append(float(np.median(controller.value(x, "linear") / exact - 1.0)))
+        steps.append(problem.grid.steps[0])
+    assert errors[0] > errors[1] > errors[2] > 0, errors
+    order = float(np.polyfit(np.log(steps), np.log(errors), 1)[0])
+    assert 0.3 <= order <= 0.8, (order, errors)
+    flown = np.array([s.mc_mean for s in closed_loop(controller, x, runs=2, dt=5e-4,
+                                                     seed=1).states])
+    within_flown = np.mean(np.abs(flown / exact - 1.0) <= 0.02)
+    within_V = np.mean(np.abs(controller.value(x, "linear") / exact - 1.0) <= 0.02)
+    assert within_flown > within_V, (within_flown, within_V)
