@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import zipfile
 
@@ -60,6 +61,25 @@ def test_save_load_roundtrip(tmp_path, small_intercept_controller, small_interce
     assert d.problem_hash == small_intercept.hash
     with pytest.raises(OutputExistsError, match="overwrite=True"):
         c.save(f)
+
+
+def test_the_archive_deflates_what_shrinks_and_stores_doubles_as_they_are():
+    """A table of few distinct values (a policy) is deflated; random doubles, which deflate would
+    not halve, are stored; numpy.load reads both back bit for bit."""
+    from occtoolbox.core._io import npz_bytes
+
+    rng = np.random.default_rng(3)
+    arrays = {"policy": rng.integers(0, 3, 300_000).astype(np.int8).repeat(4),
+              "U": rng.uniform(10.0, 500.0, 300_000), "small": np.arange(5.0)}
+    content = npz_bytes(arrays)
+    with zipfile.ZipFile(io.BytesIO(content)) as archive:
+        kinds = {i.filename: i.compress_type for i in archive.infolist()}
+    assert kinds["policy.npy"] == zipfile.ZIP_DEFLATED
+    assert kinds["U.npy"] == zipfile.ZIP_STORED
+    with np.load(io.BytesIO(content)) as data:
+        for name, array in arrays.items():
+            np.testing.assert_array_equal(data[name], array)
+            assert data[name].dtype == array.dtype
 
 
 def _rewrite(path, mutate):

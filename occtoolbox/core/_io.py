@@ -11,6 +11,7 @@ import os
 import sys
 import tempfile
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -28,17 +29,40 @@ _SNIFF = 1 << 16  # bytes read to recognise a file: the PNG text chunks and HDF5
 #: zlib level of the controller archive: level 1 writes it in about 0.6 of the time of
 #: numpy.savez_compressed's 6 (0.20 s against 0.34 s on the paper controller), 0.6% larger.
 ARCHIVE_LEVEL = 1
+#: A member is deflated only where deflating samples of it saves at least this fraction: the
+#: policy, U_error and other tables of few distinct values (the paper controller's policy and
+#: U_error shrink by 98% and more, in 3 and 6 ms), not tables of doubles (V and U shrink by 24% and
+#: 9%, in 83 and 100 ms). Stored, those cost 20% more file (8.4 MB against 7.0 MB) and save 0.18 s.
+DEFLATE_GAIN = 0.5
+#: Four samples of this many bytes, spread over the member, decide.
+SAMPLE_BYTES = 1 << 16
+
+
+def _worth_deflating(data: bytes) -> bool:
+    if len(data) <= 4 * SAMPLE_BYTES:
+        samples = [data]
+    else:
+        step = (len(data) - SAMPLE_BYTES) // 3
+        samples = [data[i * step:i * step + SAMPLE_BYTES] for i in range(4)]
+    raw = sum(len(sample) for sample in samples)
+    packed = sum(len(zlib.compress(sample, ARCHIVE_LEVEL)) for sample in samples)
+    return packed <= (1.0 - DEFLATE_GAIN) * raw
 
 
 def npz_bytes(arrays: dict) -> bytes:
-    """The ``.npz`` archive of ``arrays`` (names to ndarrays) that ``numpy.savez_compressed``
-    writes, deflated at :data:`ARCHIVE_LEVEL`; ``numpy.load`` and ``zipfile`` read it as usual."""
+    """The ``.npz`` archive of ``arrays`` (names to ndarrays), as ``numpy.savez_compressed`` writes
+    it except that a member deflating would not shrink by :data:`DEFLATE_GAIN` is stored as it is
+    (a table of doubles, say); ``numpy.load`` and ``zipfile`` read both kinds as usual."""
     buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED,
-                         compresslevel=ARCHIVE_LEVEL, allowZip64=True) as archive:
+    with zipfile.ZipFile(buffer, "w", allowZip64=True) as archive:
         for name, array in arrays.items():
-            with archive.open(f"{name}.npy", "w", force_zip64=True) as member:
-                np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
+            data = member.getbuffer().tobytes()
+            deflate = _worth_deflating(data)
+            archive.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), data,
+                             compress_type=zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED,
+                             compresslevel=ARCHIVE_LEVEL if deflate else None)
     return buffer.getvalue()
 
 
