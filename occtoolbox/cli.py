@@ -311,6 +311,9 @@ def cmd_check(args) -> int:
     if covered is not None:
         rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "
                     f"{len(result.states)} states (! not covered)")
+    note = result.wall_note()
+    if note:
+        rows.append(note)
     _emit(args, result.to_dict(), "\n".join(rows))
     return 0
 

@@ -59,6 +59,34 @@ def test_free_edges_differ_from_the_reflected_chain(brownian):
     assert not result.states[0].within and result.states[0].mc_mean > result.states[0].U
 
 
+def test_check_says_where_u_and_the_flight_model_an_avoid_wall_differently():
+    """dx = 0.5 dt + 0.5 dw on [0, 1] to the target [0.9, 1], with the avoid set x <= 0 on the
+    grid's lower edge. U's chain holds a path at x = 0, as a reflecting wall would: from x = 0.05 the
+    reflected time is 0.85 / 0.5 - (exp(-4 * 0.05) - exp(-4 * 0.9)) / 2 = 1.304 (k = 2 mu / sigma^2
+    = 4). The flight with avoid="pass" goes on below it, and takes the free time 0.85 / 0.5 = 1.7.
+    The check names the wall and says why U is off there; flown with the wall, U is within."""
+    from occtoolbox import problem_from_dict
+
+    problem = problem_from_dict({
+        "axis": [{"name": "x", "lo": 0.0, "hi": 1.0, "n": 41}],
+        "control": [{"name": "u", "lo": 0.0, "hi": 0.0, "n": 1}],
+        "drift": {"x": "0.5 + u"}, "diffusion": {"x": 0.5}, "target": {"x": [0.9, 1.0]},
+        "avoid": [{"x": {"le": 0.0}}], "scheme": {"accuracy": "fast"}})
+    controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    x = np.array([[0.05]])
+    reflected = 0.85 / 0.5 - (np.exp(-0.2) - np.exp(-3.6)) / 2.0
+    assert abs(controller.expected_time(x)[0] / reflected - 1.0) <= 0.02
+    free = closed_loop(controller, x, runs=4000, dt=0.001, seed=6)
+    state = free.states[0]
+    assert free.avoid_walls == ("x below",)
+    assert abs(state.mc_mean - 1.7) <= 0.5 * (state.ci95[1] - state.ci95[0]) + 0.01
+    assert not state.within and state.avoided > 0.5
+    assert "x below" in free.wall_note() and free.to_dict()["wall_note"] == free.wall_note()
+    walled = closed_loop(controller, x, runs=4000, dt=0.001, seed=6, edges="reflect")
+    assert walled.states[0].within and walled.wall_note() is None
+
+
 def test_results_depend_on_the_seed_only(brownian):
     a = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
     b = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)

@@ -35,6 +35,9 @@ from occtoolbox.definition.sets import BGK, Box, HalfSpace
 from occtoolbox.errors import ArgumentError, DynamicsError, ResourceError
 
 EDGES = ("free", "reflect")
+#: The fraction of a state's paths touching an avoid wall from which ``check`` says that U and the
+#: flight model that edge differently (:meth:`ClosedLoopResult.wall_note`).
+WALL_TOUCHED = 0.05
 AVOID_MODES = ("pass", "stop")
 #: Path status codes.
 RUNNING, REACHED, STOPPED, NONFINITE = 0, 1, 2, 3
@@ -253,6 +256,9 @@ class ClosedLoopResult:
     max_time: float
     seconds: float
     options: dict = field(default_factory=dict)
+    #: Bounded grid edges that lie in the avoid set ("r below"): U's chains hold a path there (see
+    #: :meth:`wall_note`), while a flight with ``avoid="pass"`` goes on beyond them.
+    avoid_walls: tuple[str, ...] = ()
     #: The recorded paths (``closed_loop(record=N)``): shape ``(N, ndim, steps + 1)``, internal units.
     paths: np.ndarray | None = field(default=None, repr=False, compare=False)
 
@@ -277,7 +283,26 @@ class ClosedLoopResult:
                 "settings": {"dt": self.dt, "lookup": self.lookup, "edges": self.edges,
                              "avoid": self.avoid, "seed": self.seed, "max_time": self.max_time},
                 "within": sum(s.within for s in self.states), "covered": self.covered,
+                "avoid_walls": list(self.avoid_walls), "wall_note": self.wall_note(),
                 "seconds": round(self.seconds, 3)}
+
+    def wall_note(self, touched: float = WALL_TOUCHED) -> str | None:
+        """One line on the states outside the target whose paths crossed an avoid wall, or None.
+
+        Where the avoid set lies on a bounded edge of the grid (the paper's r <= 5), the chains of U
+        end there and hold a path that reaches the edge on it, while this flight, with
+        ``avoid="pass"`` and free edges, goes on beyond it. At states from which at least
+        ``touched`` of the paths touched the avoid set, U and the flight then differ in what they
+        model, not only in accuracy (docs/validation.md, "Near the target")."""
+        if not self.avoid_walls or self.avoid != "pass" or self.edges == "reflect":
+            return None
+        crossed = [s for s in self.states if not s.within and s.avoided >= touched]
+        if not crossed:
+            return None
+        return (f"{len(crossed)} of the states outside have at least {touched:.0%} of their paths "
+                f"touching the avoid set, which lies on the grid's edge ({', '.join(self.avoid_walls)}):"
+                " U's chains hold a path on that edge, this flight goes on beyond it; "
+                "--edges reflect flies them as the chains do")
 
     def __repr__(self) -> str:
         inside = sum(s.within for s in self.states)
@@ -477,7 +502,25 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j])))
     recorded = None if trace is None else np.stack(trace, axis=-1).transpose(1, 0, 2)
     return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
-                            time.perf_counter() - start, {"correction": correction}, recorded)
+                            time.perf_counter() - start, {"correction": correction},
+                            avoid_walls(problem), recorded)
+
+
+def avoid_walls(problem) -> tuple[str, ...]:
+    """The bounded edges of the problem's grid whose nodes lie in its avoid set, as
+    ``"<axis> below"`` / ``"<axis> above"``: where U's chains end at the avoid set."""
+    if not problem.avoid:
+        return ()
+    grid, x, avoid = problem.grid, problem.coordinates, problem.avoid_mask
+    walls = []
+    for d, axis in enumerate(grid.axes):
+        if axis.periodic:
+            continue
+        for label, edge in (("below", axis.lo), ("above", axis.hi)):
+            on_edge = np.isclose(x[d], edge, rtol=0.0, atol=1e-9 * axis.step)
+            if (avoid & on_edge).any():
+                walls.append(f"{axis.name} {label}")
+    return tuple(walls)
 
 
 def closed_loop_paths(controller, state, count: int, *, dt: float | None = None, seed_: int = 0,
