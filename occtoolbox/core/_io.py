@@ -32,7 +32,7 @@ ARCHIVE_LEVEL = 1
 #: A member is deflated only where deflating samples of it saves at least this fraction: the
 #: policy, U_error and other tables of few distinct values (the paper controller's policy and
 #: U_error shrink by 98% and more, in 3 and 6 ms), not tables of doubles (V and U shrink by 24% and
-#: 9%, in 83 and 100 ms). Stored, those cost 20% more file (8.4 MB against 7.0 MB) and save 0.18 s.
+#: 9%, in 83 and 100 ms). Stored, those cost 19% more file (8.3 MB against 7.0 MB) and save 0.18 s.
 DEFLATE_GAIN = 0.5
 #: Four samples of this many bytes, spread over the member, decide.
 SAMPLE_BYTES = 1 << 16

@@ -287,22 +287,25 @@ class ClosedLoopResult:
                 "seconds": round(self.seconds, 3)}
 
     def wall_note(self, touched: float = WALL_TOUCHED) -> str | None:
-        """One line on the states outside the target whose paths crossed an avoid wall, or None.
+        """One line on the states outside max(2%, CI95) whose paths crossed an avoid wall, or None.
 
         Where the avoid set lies on a bounded edge of the grid (the paper's r <= 5), the chains of U
         end there and hold a path that reaches the edge on it, while this flight, with
         ``avoid="pass"`` and free edges, goes on beyond it. At states from which at least
         ``touched`` of the paths touched the avoid set, U and the flight then differ in what they
-        model, not only in accuracy (docs/validation.md, "Near the target")."""
+        model, not only in accuracy. That difference can be most of the error (the accurate
+        intercept's near-target states) or none of it (docs/validation.md, "Near the target")."""
         if not self.avoid_walls or self.avoid != "pass" or self.edges == "reflect":
             return None
         crossed = [s for s in self.states if not s.within and s.avoided >= touched]
         if not crossed:
             return None
-        return (f"{len(crossed)} of the states outside have at least {touched:.0%} of their paths "
-                f"touching the avoid set, which lies on the grid's edge ({', '.join(self.avoid_walls)}):"
-                " U's chains hold a path on that edge, this flight goes on beyond it; "
-                "--edges reflect flies them as the chains do")
+        walls = ", ".join(self.avoid_walls)
+        return (f"{len(crossed)} of the states outside max(2%, CI95) have at least {touched:.0%} of "
+                f"their paths touching the avoid set, which lies on the grid's edge ({walls}): U's "
+                "chains hold a path on that edge, this flight goes on beyond it, so part of the "
+                "difference there may be that; --edges reflect (edges='reflect') flies with walls "
+                "at the grid's edges, closer to what the chains model, to tell the two apart")
 
     def __repr__(self) -> str:
         inside = sum(s.within for s in self.states)
