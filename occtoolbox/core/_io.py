@@ -38,7 +38,7 @@ DEFLATE_GAIN = 0.5
 SAMPLE_BYTES = 1 << 16
 
 
-def _worth_deflating(data: bytes) -> bool:
+def _worth_deflating(data: memoryview) -> bool:
     if len(data) <= 4 * SAMPLE_BYTES:
         samples = [data]
     else:
@@ -58,11 +58,11 @@ def npz_bytes(arrays: dict) -> bytes:
         for name, array in arrays.items():
             member = io.BytesIO()
             np.lib.format.write_array(member, np.asanyarray(array), allow_pickle=False)
-            data = member.getbuffer().tobytes()
-            deflate = _worth_deflating(data)
-            archive.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)), data,
-                             compress_type=zipfile.ZIP_DEFLATED if deflate else zipfile.ZIP_STORED,
-                             compresslevel=ARCHIVE_LEVEL if deflate else None)
+            with member.getbuffer() as data:  # a view, not a copy: a 5-D table is 120 MB
+                deflate = _worth_deflating(data)
+                archive.writestr(zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0)),
+                                 data, compress_type=zipfile.ZIP_DEFLATED if deflate else
+                                 zipfile.ZIP_STORED, compresslevel=ARCHIVE_LEVEL if deflate else None)
     return buffer.getvalue()
 
 
