@@ -17,7 +17,9 @@ again (the 5-D file takes about 9 minutes to solve).
 
 ``--accuracy`` solves the file with that preset instead of its own scheme and U keys (the "before"
 and "after" of docs/validation.md). The random seed-1 set is also flown at dt / 2: the median
-change of the Monte Carlo mean (``dt_bias``) says whether dt is small enough.
+change of the Monte Carlo mean (``dt_bias``) says whether dt is small enough. Where the avoid set
+lies on an edge of the grid (the intercept's r <= 5), the near set is flown again with walls at the
+edges (``near_walled``), as U's chains hold a path there, and ``wall_note`` is check's line on it.
 """
 
 from __future__ import annotations
@@ -72,8 +74,15 @@ def main() -> None:
               "bk": bk.status, "runs": args.runs, "dt": args.dt, "lookup": args.lookup,
               "edges": args.edges, "sets": {}}
     fly = {"runs": args.runs, "seed": 23, "lookup": args.lookup, "edges": args.edges}
-    for name, (states, tol) in sets.items():
-        result = closed_loop(controller, states, dt=args.dt, **fly)
+    flights = {name: (closed_loop(controller, states, dt=args.dt, **fly), tol)
+               for name, (states, tol) in sets.items()}
+    if args.edges == "free" and flights["near"][0].avoid_walls:
+        # the near set again with walls at the grid's edges, where an avoid set on an edge makes
+        # U's chains hold a path (docs/validation.md, "Near the target")
+        flights["near_walled"] = (closed_loop(controller, sets["near"][0], dt=args.dt,
+                                              **{**fly, "edges": "reflect"}), sets["near"][1])
+        report["wall_note"] = flights["near"][0].wall_note(0.05)
+    for name, (result, tol) in flights.items():
         rows = result.states
         within = sum(abs(s.U - s.mc_mean) <= max(tol * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
                      for s in rows)
