@@ -28,15 +28,9 @@ from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
 
 from _machine import machine, peak_rss_mb
-from reference_problems import boat_current_time, double_integrator_time
+from reference_problems import boat_current_time, double_integrator_time, states_outside_box
 
 FLOWN = 60
-
-
-def _states(half_width: float, box: float, count: int, seed: int = 1) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    x = rng.uniform(-half_width, half_width, (2, 4 * count))
-    return x[:, ~np.all(np.abs(x) <= box, axis=0)][:, :count]
 
 
 def _row(label: str, problem, x: np.ndarray, exact: np.ndarray, dt: float) -> dict:
@@ -63,7 +57,7 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     rows = []
-    x = _states(0.8, 0.05, args.states)
+    x = states_outside_box(0.8, 0.05, args.states, seed=1)
     exact = double_integrator_time(x)
     for n in args.sizes:
         data = read_toml(path("double_integrator_2d.toml"))
@@ -72,7 +66,7 @@ def main() -> None:
         del data["scheme"]
         rows.append(_row(f"double integrator, {n} x {n}", problem_from_dict(data), x, exact, 5e-4))
     boat = problem_from_dict(read_toml(path("boat_current_2d.toml")))
-    xb = _states(3.5, 0.5, args.states)
+    xb = states_outside_box(3.5, 0.5, args.states, seed=1)
     rows.append(_row("boat in a current, shipped", boat, xb, boat_current_time(xb), 2e-3))
     report = {"machine": machine(), "rows": rows, "peak_rss_mb": peak_rss_mb()}
     if args.json:

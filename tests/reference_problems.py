@@ -96,6 +96,14 @@ def boat_current_time(x, current=(0.5, 0.0), half: float = 0.5, points: int = 40
     return out
 
 
+def states_outside_box(half_width: float, box: float, count: int, seed: int) -> np.ndarray:
+    """``count`` seeded states uniform in ``[-half_width, half_width]^2`` outside the box
+    ``[-box, box]^2`` (the targets of the boat and the double integrator), shape ``(2, count)``."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-half_width, half_width, (2, 4 * count))
+    return x[:, ~np.all(np.abs(x) <= box, axis=0)][:, :count]
+
+
 def double_integrator_time(x, half: float = 0.05, points: int = 2001) -> np.ndarray:
     """Exact minimum time of ``x'' = u``, ``|u| <= 1``, from the states ``x`` (rows position and
     velocity, shape ``(2, n)``) to the box ``[-half, half]^2`` (0 inside it).

@@ -85,6 +85,10 @@ def test_check_says_where_u_and_the_flight_model_an_avoid_wall_differently():
     assert "x below" in free.wall_note() and free.to_dict()["wall_note"] == free.wall_note()
     walled = closed_loop(controller, x, runs=4000, dt=0.001, seed=6, edges="reflect")
     assert walled.states[0].within and walled.wall_note() is None
+    with pytest.raises(ArgumentError, match="touched must be >= 0"):
+        free.wall_note(-0.1)
+    with pytest.raises(ArgumentError, match="touched must be a number"):
+        free.wall_note("5%")
 
 
 def test_results_depend_on_the_seed_only(brownian):

@@ -11,7 +11,7 @@ from occtoolbox.definition.problem import SegmentProblem
 from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
 
-from reference_problems import boat_current_time, double_integrator_time
+from reference_problems import boat_current_time, double_integrator_time, states_outside_box
 
 
 def test_the_boats_closed_form_gives_the_hand_worked_times():
@@ -31,9 +31,7 @@ def boat():
 
 
 def _random_free_states(count: int, seed: int) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    x = rng.uniform(-3.5, 3.5, (2, 4 * count))
-    return x[:, ~np.all(np.abs(x) <= 0.5, axis=0)][:, :count]
+    return states_outside_box(3.5, 0.5, count, seed)
 
 
 @pytest.mark.parametrize("seed", [1, 2])
@@ -158,9 +156,7 @@ def test_the_double_integrator_without_noise_converges_at_half_order():
     the error made there is paid from every state (docs/validation.md, "The double integrator without noise").
     The policy is better than its value: flown from the same states, it is within 2% of T* at more
     of them than V is."""
-    rng = np.random.default_rng(5)
-    x = rng.uniform(-0.8, 0.8, (2, 400))
-    x = x[:, ~np.all(np.abs(x) <= 0.05, axis=0)][:, :100]
+    x = states_outside_box(0.8, 0.05, 100, seed=5)
     exact = double_integrator_time(x)
     errors, steps = [], []
     for n in (101, 201, 401):

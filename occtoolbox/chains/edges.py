@@ -96,9 +96,8 @@ def derive_margins(problem, policy: np.ndarray) -> EdgeEstimate:
     outside_target = ~(problem.target_mask | problem.avoid_mask)
     starts = np.zeros(grid.size, dtype=bool)
     for d in bounded:
-        axis = grid.axes[d]
-        for side, edge in ((-1.0, axis.lo), (1.0, axis.hi)):
-            on_edge = outside_target & np.isclose(x_all[d], edge, rtol=0.0, atol=1e-9 * axis.step)
+        for side in (-1.0, 1.0):
+            on_edge = outside_target & grid.on_edge(x_all, d, upper=side > 0)
             index = np.flatnonzero(on_edge)
             if index.size:
                 b, _ = problem.sde.evaluate(x_all[:, index], controls[flown[index]].T)

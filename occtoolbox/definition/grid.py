@@ -310,6 +310,12 @@ class Grid:
             out[lo:lo + flat.size] = self.interpolate(values, grid.coordinates_of(flat))
         return out
 
+    def on_edge(self, x: np.ndarray, d: int, upper: bool) -> np.ndarray:
+        """Whether each point of ``x`` (internal units, ``(ndim, n)``) lies on the lower (or, with
+        ``upper``, the upper) edge of axis ``d``, to 1e-9 of a step."""
+        axis = self.axes[d]
+        return np.isclose(x[d], axis.hi if upper else axis.lo, rtol=0.0, atol=1e-9 * axis.step)
+
     def require_inside(self, x, what: str = "state") -> np.ndarray:
         """``x`` (internal units, shape ``(ndim,)`` or ``(ndim, n)``) as points, refused with an
         :class:`ArgumentError` naming the axis where a state lies beyond a bounded edge.

@@ -295,6 +295,7 @@ class ClosedLoopResult:
         ``touched`` of the paths touched the avoid set, U and the flight then differ in what they
         model, not only in accuracy. That difference can be most of the error (the accurate
         intercept's near-target states) or none of it (docs/validation.md, "Near the target")."""
+        touched = real("touched", touched, nonnegative=True)
         if not self.avoid_walls or self.avoid != "pass" or self.edges == "reflect":
             return None
         crossed = [s for s in self.states if not s.within and s.avoided >= touched]
@@ -519,9 +520,8 @@ def avoid_walls(problem) -> tuple[str, ...]:
     for d, axis in enumerate(grid.axes):
         if axis.periodic:
             continue
-        for label, edge in (("below", axis.lo), ("above", axis.hi)):
-            on_edge = np.isclose(x[d], edge, rtol=0.0, atol=1e-9 * axis.step)
-            if (avoid & on_edge).any():
+        for label in ("below", "above"):
+            if (avoid & grid.on_edge(x, d, upper=label == "above")).any():
                 walls.append(f"{axis.name} {label}")
     return tuple(walls)
 
