@@ -1,6 +1,7 @@
 """Deterministic problems against their closed-form minimum time, grid by grid (issue 23, item 3).
 
-    python benchmarks/deterministic.py [--sizes 101 201 401 801] [--states 200] [--json]
+    python benchmarks/deterministic.py [--sizes 101 201 401 801] [--states 200]
+                                       [--graded-width 0.1] [--graded-courant 3] [--json]
 
 The double integrator ``x'' = u``, ``|u| <= 1``, to the box ``[-0.05, 0.05]^2`` (the shipped
 ``double_integrator_2d.toml`` with ``sigma = 0`` and the default, accurate, configuration) on
@@ -8,7 +9,9 @@ The double integrator ``x'' = u``, ``|u| <= 1``, to the box ``[-0.05, 0.05]^2`` 
 and the fraction of seeded random states where V, U (linear lookup) and the controller as flown
 (``closed_loop``, two runs, dt 5e-4 for the double integrator and 2e-3 for the boat, on the first 60
 states) are within 2% of the exact time T* (``tests/reference_problems.py``), with the median
-relative error. Peak memory is that of this process.
+relative error. Each double-integrator size is solved a second time on a grid graded toward the
+box (``occtoolbox.definition.grading.graded``, both axes, ``--graded-width``) at ``courant =
+--graded-courant``; its states are mapped onto that grid. Peak memory is that of this process.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).parent))
 sys.path.insert(0, str(Path(__file__).parents[1] / "tests"))
 from occtoolbox import closed_loop, problem_from_dict, solve_segment
+from occtoolbox.definition.grading import graded
 from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.problems import path
 
@@ -33,7 +37,9 @@ from reference_problems import boat_current_time, double_integrator_time, states
 FLOWN = 60
 
 
-def _row(label: str, problem, x: np.ndarray, exact: np.ndarray, dt: float) -> dict:
+def _row(label: str, problem, x: np.ndarray, exact: np.ndarray, dt: float, grading=None) -> dict:
+    """One solve against the exact times; ``grading`` maps the states onto a graded grid."""
+    x = x if grading is None else grading.to_grid(x)
     start = time.perf_counter()
     controller, hjb, bk = solve_segment(problem)
     seconds = time.perf_counter() - start
@@ -54,6 +60,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[101, 201, 401, 801])
     parser.add_argument("--states", type=int, default=200)
+    parser.add_argument("--graded-width", type=float, default=0.1)
+    parser.add_argument("--graded-courant", type=float, default=3.0)
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     rows = []
@@ -65,6 +73,11 @@ def main() -> None:
         data["axis"][0]["n"] = data["axis"][1]["n"] = n
         del data["scheme"]
         rows.append(_row(f"double integrator, {n} x {n}", problem_from_dict(data), x, exact, 5e-4))
+        data["scheme"] = {"accuracy": "accurate", "courant": args.graded_courant}
+        width = args.graded_width
+        data, grading = graded(data, {"x": (0.0, width), "v": (0.0, width)})
+        rows.append(_row(f"  graded {width:g}, courant {args.graded_courant:g}",
+                         problem_from_dict(data), x, exact, 5e-4, grading))
     boat = problem_from_dict(read_toml(path("boat_current_2d.toml")))
     xb = states_outside_box(3.5, 0.5, args.states, seed=1)
     rows.append(_row("boat in a current, shipped", boat, xb, boat_current_time(xb), 2e-3))

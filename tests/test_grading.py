@@ -1,0 +1,106 @@
+"""Grids graded toward a point by a change of variables (occtoolbox.definition.grading)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from occtoolbox import problem_from_dict, solve_segment
+from occtoolbox.definition.grading import graded
+from occtoolbox.definition.problem_file import read_toml
+from occtoolbox.errors import ArgumentError
+from occtoolbox.problems import path
+
+from reference_problems import brownian_exact, double_integrator_time, states_outside_box
+
+
+def _solve(data):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return solve_segment(problem_from_dict(data))
+
+
+def test_a_graded_noisy_axis_converges_to_the_closed_form_at_first_order():
+    """dx = (mu + u) dt + dw on [0, 2], reflecting at 0, target x = 2, graded toward the target:
+    the rewritten drift carries Ito's term -psi''(x)/2, as large as the drift itself near x = 2,
+    so without it U would stay 0.8 off (measured); with it U converges to the closed form at first
+    order in the nodes, like the uniform grid."""
+    x = np.linspace(0.0, 1.95, 40)[None]
+    errors = []
+    for n in (41, 81):
+        data = read_toml(path("brownian_exit_1d.toml"))
+        data["axis"][0]["n"] = n
+        rewritten, grading = graded(data, {"x": (2.0, 0.3)})
+        controller, hjb, bk = _solve(rewritten)
+        assert hjb.success and bk.success
+        U = controller.expected_time(grading.to_grid(x), "linear")
+        errors.append(float(np.max(np.abs(U - brownian_exact(x[0])))))
+    order = np.log2(errors[0] / errors[1])
+    assert 0.8 <= order <= 1.2, errors
+    assert errors[1] <= 0.03, errors
+
+
+def _double_integrator(n: int, width: float | None):
+    data = read_toml(path("double_integrator_2d.toml"))
+    data["parameters"]["sigma"] = 0.0
+    data["axis"][0]["n"] = data["axis"][1]["n"] = n
+    data["scheme"] = {"accuracy": "accurate", "courant": 3}
+    if width is None:
+        return data, None
+    return graded(data, {"x": (0.0, width), "v": (0.0, width)})
+
+
+def test_grading_toward_the_box_brings_the_double_integrator_closer_to_the_exact_time():
+    """Without noise the double integrator's minimum time is Holder-1/2 at the box, and the error
+    made there is paid from every state. Nodes crowded toward the box (width 0.1: cells 0.3 times
+    the uniform ones there) put V within 2% of the closed form at far more of 200 seeded states at 401^2
+    than the uniform grid with as many nodes (measured 70% against 36%, median errors 1.4% and
+    2.4%); the controller's U agrees with V."""
+    x = states_outside_box(0.8, 0.05, 200, seed=1)
+    exact = double_integrator_time(x)
+    within = {}
+    for width in (None, 0.1):
+        data, grading = _double_integrator(401, width)
+        controller, hjb, bk = _solve(data)
+        assert hjb.success and bk.success
+        y = x if grading is None else grading.to_grid(x)
+        V = controller.value(y, "linear")
+        within[width] = float(np.mean(np.abs(V / exact - 1.0) <= 0.02))
+        assert np.median(V / exact - 1.0) > 0  # from above, as the chain's diffusion delays
+    assert within[0.1] >= 0.6 and within[0.1] >= within[None] + 0.2, within
+    U = controller.expected_time(y, "linear")
+    assert np.median(np.abs(U / V - 1.0)) <= 0.005
+
+
+def test_grading_maps_states_and_sets_both_ways():
+    data = read_toml(path("brownian_exit_1d.toml"))
+    rewritten, grading = graded(data, {"x": (2.0, 0.3)})
+    x = np.array([[0.0, 0.7, 2.0]])
+    np.testing.assert_allclose(grading.to_state(grading.to_grid(x)), x, atol=1e-14)
+    axis = rewritten["axis"][0]
+    assert axis["lo"] == pytest.approx(np.arcsinh(-2.0 / 0.3)) and axis["hi"] == 0.0
+    assert rewritten["target"]["x"] == [0.0, 0.0]
+    assert data["axis"][0]["lo"] == 0.0  # the input is left as it was
+
+
+@pytest.mark.parametrize("axes, match", [
+    ({"y": (0.0, 1.0)}, "no axis named 'y'"),
+    ({"x": (0.0, 0.0)}, "width must be > 0"),
+    ({"x": (0.0,)}, "needs \\(centre, width\\)"),
+    ({"x": ("a", 1.0)}, "centre must be a finite number"),
+])
+def test_bad_grading_names_the_axis(axes, match):
+    with pytest.raises(ArgumentError, match=match):
+        graded(read_toml(path("brownian_exit_1d.toml")), axes)
+
+
+def test_periodic_axes_and_steps_are_refused():
+    data = read_toml(path("multi_vehicle_intercept.toml"))
+    with pytest.raises(ArgumentError, match="axis 'phi' is periodic or has units"):
+        graded(data, {"phi": (0.0, 1.0)})
+    data = read_toml(path("brownian_exit_1d.toml"))
+    data["axis"][0] = {k: v for k, v in data["axis"][0].items() if k != "n"} | {"step": 0.05}
+    with pytest.raises(ArgumentError, match="gives a step"):
+        graded(data, {"x": (2.0, 0.3)})
