@@ -104,3 +104,15 @@ def test_periodic_axes_and_steps_are_refused():
     data["axis"][0] = {k: v for k, v in data["axis"][0].items() if k != "n"} | {"step": 0.05}
     with pytest.raises(ArgumentError, match="gives a step"):
         graded(data, {"x": (2.0, 0.3)})
+
+
+def test_one_sided_avoid_sets_and_boxes_are_mapped_on_the_graded_axis():
+    data = read_toml(path("multi_vehicle_intercept.toml"))
+    rewritten, grading = graded(data, {"r": (5.0, 10.0)})
+    assert rewritten["avoid"] == [{"r": {"le": 0.0}}]
+    assert rewritten["target"]["r"] == pytest.approx([0.0, np.arcsinh(1.0)])
+    assert rewritten["target"]["phi"] == data["target"]["phi"]  # other axes as they were
+    problem = problem_from_dict(rewritten)
+    x = np.array([[5.0, 60.0], [0.0, 0.5], [0.0, -1.0]])
+    inside = problem.target.contains(problem.grid, grading.to_grid(x))
+    assert inside.tolist() == [True, False]
