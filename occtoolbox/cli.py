@@ -193,7 +193,7 @@ def cmd_mintime(args) -> int:
         for k, t in enumerate(tr["t"]):
             point = {"t": float(t)}
             for axis, value in zip(problem.grid.axes, tr["x"][:, k], strict=True):
-                point[axis.name] = float(value / axis.scale)
+                point[axis.name] = float(axis.to_display(value))
             u = tr["u"][:, min(k, tr["u"].shape[1] - 1)]
             point.update({name: float(v) for name, v in zip(problem.controls.names, u, strict=True)})
             trajectory.append(point)

@@ -219,7 +219,7 @@ def _refuse_start_in_sets(problem, x0: np.ndarray) -> None:
     """A start in the avoid set has no minimum time that avoids it (the path constraints would be
     violated at t = 0, and IPOPT can still report a solution); one in the target has T* = 0."""
     point = x0.reshape(-1, 1)
-    where = ", ".join(f"{a.name}={x0[d] / a.scale:.6g}{' ' + a.units if a.units else ''}"
+    where = ", ".join(f"{a.name}={float(a.to_display(x0[d])):.6g}{' ' + a.units if a.units else ''}"
                       for d, a in enumerate(problem.grid.axes))
     if problem.target is not None and problem.target.contains(problem.grid, point)[0]:
         raise ArgumentError(f"the start {where} lies in the target: its minimum time is 0; give a "

@@ -10,7 +10,7 @@ import numpy as np
 from occtoolbox.chains.chain import build_chain
 from occtoolbox.core.progress import NO_PROGRESS, Progress
 from occtoolbox.core.threads import adaptive_threads
-from occtoolbox.definition.grid import Axis, Grid
+from occtoolbox.definition.grid import Grid
 from occtoolbox.errors import DynamicsError
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import HJBSolver, register
@@ -74,7 +74,7 @@ def coarser_problem(problem):
             n = a.n // 2 if a.n % 2 == 0 and a.n >= 8 else a.n
         else:
             n = (a.n - 1) // 2 + 1 if (a.n - 1) % 2 == 0 and a.n >= 5 else a.n
-        axes.append(Axis(a.name, a.lo, a.hi, n, a.periodic, a.units))
+        axes.append(replace(a, n=n))
     grid = Grid(tuple(axes))
     if grid.size == problem.grid.size:
         return None

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import warnings
 
 import numpy as np
@@ -116,3 +117,84 @@ def test_one_sided_avoid_sets_and_boxes_are_mapped_on_the_graded_axis():
     x = np.array([[5.0, 60.0], [0.0, 0.5], [0.0, -1.0]])
     inside = problem.target.contains(problem.grid, grading.to_grid(x))
     assert inside.tolist() == [True, False]
+
+
+GRADED_FILE = """
+name = "graded_double_integrator"
+[[axis]]
+name = "x"
+lo = -1.0
+hi = 1.0
+n = 101
+grade = { centre = 0.0, width = 0.1 }
+[[axis]]
+name = "v"
+lo = -1.0
+hi = 1.0
+n = 101
+grade = { centre = 0.0, width = 0.1 }
+[[control]]
+name = "u"
+lo = -1.0
+hi = 1.0
+n = 3
+[drift]
+x = "v"
+v = "u"
+[target]
+x = [-0.05, 0.05]
+v = [-0.05, 0.05]
+[scheme]
+accuracy = "accurate"
+courant = 3
+"""
+
+
+def test_a_problem_file_grades_an_axis_and_its_states_stay_in_the_file_units(tmp_path, capsys):
+    """``[[axis]] grade`` rewrites the file as graded() does; states given to the CLI, the plots
+    and check stay in the file's units (x, not asinh(x / w)), and a saved controller reloads."""
+    from occtoolbox import load_problem
+    from occtoolbox.cli import main
+
+    file = tmp_path / "graded.toml"
+    file.write_text(GRADED_FILE)
+    problem = load_problem(file)
+    assert [a.grade for a in problem.grid.axes] == [(0.0, 0.1), (0.0, 0.1)]
+    x = problem.grid.parse_state("x=0.5,v=0.2")
+    np.testing.assert_allclose(x, np.arcsinh(np.array([0.5, 0.2]) / 0.1))
+    # the same problem as the Python rewrite of the same contents
+    data = read_toml(file)
+    for axis in data["axis"]:
+        del axis["grade"]
+    rewritten, _ = graded(data, {"x": (0.0, 0.1), "v": (0.0, 0.1)})
+    assert problem_from_dict(rewritten).grid.axes[0].points.tolist() == \
+        problem.grid.axes[0].points.tolist()
+    out = tmp_path / "c.npz"
+    assert main(["solve", str(file), "--out", str(out), "--quiet", "--json"]) == 0
+    capsys.readouterr()
+    assert main(["query", str(out), "--state", "x=0.5,v=0.2", "--json"]) == 0
+    V = json.loads(capsys.readouterr().out)["V"]
+    exact = double_integrator_time(np.array([[0.5], [0.2]]))[0]
+    assert abs(V / exact - 1.0) <= 0.05, (V, exact)
+    assert main(["check", str(out), "--state", "x=0.5,v=0.2", "--runs", "2", "--json"]) == 0
+    state = json.loads(capsys.readouterr().out)["states"][0]["state"]
+    assert state == pytest.approx({"x": 0.5, "v": 0.2})
+    assert main(["export", str(out), "--format", "c", "--out", str(tmp_path / "c")]) == 2
+    assert "graded" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("grade, match", [
+    ("{ centre = 0.0 }", "give both centre and width"),
+    ("{ centre = 0.0, width = -1.0 }", "axis\\[0\\].grade.width"),
+    ("{ centre = 0.0, width = 0.1, power = 2 }", "power"),
+    ("0.1", "expected \\{ centre"),
+])
+def test_bad_grade_keys_name_the_key(tmp_path, grade, match):
+    from occtoolbox import load_problem
+    from occtoolbox.errors import ProblemFileError
+
+    file = tmp_path / "bad.toml"
+    file.write_text(GRADED_FILE.replace("grade = { centre = 0.0, width = 0.1 }", f"grade = {grade}",
+                                        1))
+    with pytest.raises(ProblemFileError, match=match):
+        load_problem(file)

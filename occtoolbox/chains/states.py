@@ -39,6 +39,6 @@ def describe_state(problem: SegmentProblem, s: int) -> str:
     x = problem.grid.coordinates_of(np.array([s]))[:, 0]
     parts = []
     for axis, value in zip(problem.grid.axes, x, strict=True):
-        shown = value / axis.scale
+        shown = float(axis.to_display(value))
         parts.append(f"{axis.name}={shown:.6g}{(' ' + axis.units) if axis.units else ''}")
     return ", ".join(parts)

@@ -9,11 +9,14 @@ file's contents in ``y``: by Ito's lemma, with ``psi(x) = asinh((x - c) / w)``,
 
 ``k`` the generator's coefficient of ``g^2`` (1/2 for ``"ito"``, 1 for ``"paper"``). The target and
 avoid sets are mapped through ``psi`` (it increases, so a box stays a box) and the axis bounds too.
-Every solver, the closed loop and the exporters then run on the rewritten problem unchanged, since
-they read the same expressions.
+Every solver and the closed loop then run on the rewritten problem unchanged, since they read the
+same expressions.
 
 States of the rewritten problem are in ``y`` on the graded axes: :meth:`Grading.to_grid` maps states
-``x`` there and :meth:`Grading.to_state` back. Where the value changes fastest near one point (a
+``x`` there and :meth:`Grading.to_state` back. A problem file asks for the same with ``[[axis]]
+grade = { centre = c, width = w }``; its axes then keep their grade
+(:attr:`occtoolbox.definition.grid.Axis.grade`), so that states given to the CLI, the plots and
+``check``'s report are in ``x``. Where the value changes fastest near one point (a
 target's corners, where a deterministic minimum time is only Holder-1/2), the cells there are
 smaller at the same number of nodes (docs/validation.md, "The double integrator without noise").
 """

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import difflib
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -62,6 +62,11 @@ class Axis:
         Whether ``hi`` wraps to ``lo``.
     units : str
         Display units. ``"deg"`` values are converted to radians once, by :meth:`from_units`.
+    grade : (float, float), optional
+        ``(centre, width)`` of a graded axis (``[[axis]] grade`` of a problem file,
+        :mod:`occtoolbox.definition.grading`): its internal coordinate is
+        ``asinh((x - centre) / width)`` of the displayed ``x``, uniform in the former and crowded
+        toward ``centre`` in the latter. Bounded axes without units only.
     """
 
     name: str
@@ -70,6 +75,7 @@ class Axis:
     n: int
     periodic: bool = False
     units: str = ""
+    grade: tuple[float, float] | None = None
 
     def __post_init__(self) -> None:
         check_name(self.name, "axis")
@@ -91,6 +97,16 @@ class Axis:
                     f"axis '{self.name}': a periodic angle must span a full turn "
                     f"(360 deg), got {span / ANGLE_UNITS[self.units]:g} {self.units}"
                 )
+        if self.grade is not None:
+            if self.periodic or self.units:
+                raise ArgumentError(f"axis '{self.name}': only a bounded axis without units can be "
+                                    "graded")
+            if not (isinstance(self.grade, (tuple, list)) and len(self.grade) == 2):
+                raise ArgumentError(f"axis '{self.name}': grade is (centre, width), got "
+                                    f"{self.grade!r}")
+            centre = real(f"axis '{self.name}': grade centre", self.grade[0])
+            width = real(f"axis '{self.name}': grade width", self.grade[1], positive=True)
+            object.__setattr__(self, "grade", (centre, width))
 
     @classmethod
     def from_units(
@@ -136,8 +152,22 @@ class Axis:
 
     @property
     def scale(self) -> float:
-        """Factor from display units to internal units."""
+        """Factor from display units to internal units (of an axis that is not graded)."""
         return UNITS[self.units]
+
+    def from_display(self, value):
+        """Internal coordinates of ``value`` in display units (degrees, or a graded axis's ``x``)."""
+        if self.grade is None:
+            return value * self.scale
+        centre, width = self.grade
+        return np.arcsinh((np.asarray(value, dtype=float) - centre) / width)
+
+    def to_display(self, value):
+        """Display units of internal coordinates ``value``: the inverse of :meth:`from_display`."""
+        if self.grade is None:
+            return value / self.scale
+        centre, width = self.grade
+        return centre + width * np.sinh(np.asarray(value, dtype=float))
 
     def wrap(self, x: np.ndarray) -> np.ndarray:
         """Map coordinates of a periodic axis into ``[lo, hi)``; identity otherwise."""
@@ -155,10 +185,13 @@ class Axis:
         return np.mod(a + 0.5 * span, span) - 0.5 * span
 
     def to_dict(self) -> dict:
-        return {
+        out = {
             "name": self.name, "lo": self.lo, "hi": self.hi, "n": self.n,
             "periodic": self.periodic, "units": self.units,
         }
+        if self.grade is not None:  # only then: the hashes of other problems stay as they were
+            out["grade"] = list(self.grade)
+        return out
 
 
 @dataclass(frozen=True, repr=False)
@@ -171,8 +204,8 @@ class Grid:
     def __repr__(self) -> str:
         parts = []
         for a in self.axes:
-            lo, hi = a.lo / a.scale, a.hi / a.scale
-            units = f" {a.units}" if a.units else ""
+            lo, hi = a.to_display(a.lo), a.to_display(a.hi)
+            units = f" {a.units}" if a.units else " graded" if a.grade else ""
             parts.append(f"{a.name} [{lo:.4g}, {hi:.4g}{')' if a.periodic else ']'}{units} x{a.n}")
         return f"Grid({'; '.join(parts)}: {self.size:,} states)"
 
@@ -220,8 +253,8 @@ class Grid:
     def refined(self) -> Grid:
         """The grid with every step halved; it contains every node of this one (a bounded axis of
         ``n`` nodes gets ``2n - 1``, a periodic one ``2n``)."""
-        return Grid(tuple(Axis(a.name, a.lo, a.hi, 2 * a.n if a.periodic else 2 * a.n - 1,
-                               a.periodic, a.units) for a in self.axes))
+        return Grid(tuple(replace(a, n=2 * a.n if a.periodic else 2 * a.n - 1)
+                          for a in self.axes))
 
     def extended(self, margins) -> Grid:
         """The grid with whole cells added beyond bounded edges: ``margins`` holds ``(axis, below,
@@ -236,8 +269,8 @@ class Grid:
             if a.periodic:
                 raise ArgumentError(f"axis {a.name!r} is periodic; it has no edge to extend")
             below, above = (math.ceil(m / a.step - 1e-9) for m in extra[a.name])
-            axes.append(Axis(a.name, a.lo - below * a.step, a.hi + above * a.step,
-                             a.n + below + above, False, a.units))
+            axes.append(replace(a, lo=a.lo - below * a.step, hi=a.hi + above * a.step,
+                                n=a.n + below + above))
         return Grid(tuple(axes))
 
     def index(self, name: str) -> int:
@@ -329,11 +362,12 @@ class Grid:
             tol = 1e-9 * axis.step
             bad = (points[d] < axis.lo - tol) | (points[d] > axis.hi + tol)
             if bad.any():
-                v = points[d, int(np.argmax(bad))] / axis.scale
+                v = float(axis.to_display(points[d, int(np.argmax(bad))]))
                 units = f" {axis.units}" if axis.units else ""
                 raise ArgumentError(
                     f"{what} component {axis.name}={v:.6g}{units} is outside the grid's "
-                    f"[{axis.lo / axis.scale:.6g}, {axis.hi / axis.scale:.6g}]{units}; give a state "
+                    f"[{float(axis.to_display(axis.lo)):.6g}, {float(axis.to_display(axis.hi)):.6g}]"
+                    f"{units}; give a state "
                     "inside the grid (U and V are not known beyond it)")
         return points
 
@@ -367,7 +401,7 @@ class Grid:
         values = []
         for a in self.axes:
             v = real(f"state component '{a.name}'", items[a.name])  # refuses nan, inf, 1e400
-            values.append(v * a.scale)
+            values.append(float(a.from_display(v)))
         return np.array(values)
 
     def to_dict(self) -> list[dict]:

@@ -242,7 +242,7 @@ class SegmentProblem:
                 f"{self.generator} generator{source})")
 
     def _repr_html_(self) -> str:
-        axes = ", ".join(f"{a.name} [{a.lo / a.scale:g}, {a.hi / a.scale:g}]"
+        axes = ", ".join(f"{a.name} [{float(a.to_display(a.lo)):g}, {float(a.to_display(a.hi)):g}]"
                          f"{' ' + a.units if a.units else ''} ({a.n}"
                          f"{', periodic' if a.periodic else ''})" for a in self.grid.axes)
         target = ("none" if self.target is None else

@@ -37,7 +37,8 @@ TOP_KEYS = {
     "name", "description", "generator", "parameters", "axis", "control", "drift", "diffusion",
     "target", "avoid", "costs", "solver", "scheme",
 }
-AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units"}
+AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units", "grade"}
+GRADE_KEYS = {"centre", "width"}
 CONTROL_KEYS = {"name", "lo", "hi", "n", "periodic"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin"}
@@ -152,8 +153,12 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
         if key in data and not isinstance(data[key], str):
             raise ProblemFileError(path, key, f"must be a string, got {data[key]!r}")
 
+    definition = data  # as written: a saved controller parses it again
+    data, grades = _graded(path, data)
     params = _parameters(path, _section(path, data, "parameters", dict, required=False))
     grid = _grid(path, _section(path, data, "axis", list), params)
+    if grades:
+        grid = Grid(tuple(replace(a, grade=grades.get(a.name)) for a in grid.axes))
     controls = _controls(path, _section(path, data, "control", list), grid, params,
                          _storage(path, data))
     names = set(grid.names) | set(controls.names) | set(params)
@@ -184,7 +189,7 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
     try:
         problem = SegmentProblem(
             grid, sde, controls, target, avoid, costs, generator, settings,
-            name=str(data.get("name", Path(str(path)).stem)), source=str(path), definition=data,
+            name=str(data.get("name", Path(str(path)).stem)), source=str(path), definition=definition,
             scheme=scheme,
         )
     except ArgumentError as exc:
@@ -285,6 +290,42 @@ def _parameter(path, key: str, value, params: dict, pending: Mapping) -> bool:
                                "by zero); fix the expression")
     params[key] = float(result)
     return True
+
+
+def _graded(path, data: dict) -> tuple[dict, dict]:
+    """``data`` rewritten in the graded coordinates of the axes that set ``grade`` (with the
+    ``grade`` keys removed), and axis name -> ``(centre, width)`` of those axes
+    (:mod:`occtoolbox.definition.grading`)."""
+    from occtoolbox.definition.grading import graded
+
+    entries = data.get("axis")
+    if not isinstance(entries, list) or not any(isinstance(e, dict) and "grade" in e
+                                                for e in entries):
+        return data, {}
+    grades, plain = {}, []
+    for i, entry in enumerate(entries):
+        if not (isinstance(entry, dict) and "grade" in entry):
+            plain.append(entry)
+            continue
+        key = f"axis[{i}].grade"
+        spec = entry["grade"]
+        if not isinstance(spec, dict):
+            raise ProblemFileError(path, key, "expected { centre = ..., width = ... }")
+        check_keys(path, key, spec, GRADE_KEYS)
+        if set(spec) != GRADE_KEYS:
+            raise ProblemFileError(path, key, "give both centre and width: the nodes crowd toward "
+                                   "centre, where their spacing is width times that of the "
+                                   "uniform grid of asinh((x - centre) / width)")
+        grades[entry.get("name")] = (number(path, f"{key}.centre", spec["centre"]),
+                                     number(path, f"{key}.width", spec["width"], positive=True))
+        plain.append({k: v for k, v in entry.items() if k != "grade"})
+    try:
+        rewritten, _ = graded({**data, "axis": plain}, grades)
+    except ArgumentError as exc:
+        raise ProblemFileError(path, "axis.grade", str(exc)) from None
+    if "name" in data:
+        rewritten["name"] = data["name"]
+    return rewritten, grades
 
 
 def _grid(path, entries: list, params: Mapping) -> Grid:

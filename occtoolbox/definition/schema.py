@@ -57,6 +57,11 @@ def problem_schema() -> dict:
         "step": {**POSITIVE, "description": "grid step, in the axis' units (instead of n)"},
         "periodic": {"type": "boolean", "description": "hi wraps to lo (an angle)"},
         "units": {"enum": sorted(UNITS), "description": "'deg' axes are written in degrees"},
+        "grade": {"type": "object", "additionalProperties": False,
+                  "required": ["centre", "width"],
+                  "properties": {"centre": NUMBER, "width": POSITIVE},
+                  "description": "nodes crowded toward centre: the uniform grid of "
+                                 "asinh((x - centre) / width); bounded axes without units, n given"},
     }, AXIS_KEYS, ("name", "lo", "hi"),
         anyOf=[{"required": ["n"]}, {"required": ["step"]}])
     control = object_schema({

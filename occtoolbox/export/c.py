@@ -252,6 +252,11 @@ def export_c(controller, path: str | Path, overwrite: bool = False,
     """
     if lookup not in ("nearest", "linear"):
         raise ArgumentError(f"lookup must be 'nearest' or 'linear', got {lookup!r}")
+    graded = [a.name for a in controller.grid.axes if a.grade is not None]
+    if graded:
+        raise ArgumentError(f"the C export reads states through one scale per axis, and axes "
+                            f"{graded} are graded (asinh); export --format npz or netcdf, whose "
+                            "coordinates carry the graded nodes")
     folder = check_output_folder(path, (HEADER, SOURCE), overwrite)
     grid, controls = controller.grid, controller.controls
     values = np.asarray(controls.values, dtype=float)

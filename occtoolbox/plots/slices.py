@@ -65,7 +65,7 @@ def slice_index(grid, slices: Mapping[str, float] | None) -> tuple[tuple, list[i
         d = grid.index(name)
         axis = grid.axes[d]
         try:
-            internal = float(value) * axis.scale
+            internal = float(axis.from_display(float(value)))
         except (TypeError, ValueError):
             raise ArgumentError(f"slice {name}: expected a number, got {value!r}") from None
         point = np.zeros((grid.ndim, 1))
@@ -74,7 +74,7 @@ def slice_index(grid, slices: Mapping[str, float] | None) -> tuple[tuple, list[i
         grid.require_inside(point, what=f"slice {name}={value}")
         k = int(np.unravel_index(grid.nearest_index(point)[0], grid.shape)[d])
         index[d] = k
-        at[name] = float(axis.points[k] / axis.scale)
+        at[name] = float(axis.to_display(axis.points[k]))
     return tuple(index), free, at
 
 
@@ -86,13 +86,14 @@ def _sliced_box(region: Box, grid, free: list[int], at: Mapping[str, float]):
             axis = grid.axes[grid.index(name)]
             lo, hi = bounds[name]
             centre = 0.5 * (lo + hi)
-            if abs(axis.offset(np.array([value * axis.scale]), centre)[0]) > 0.5 * (hi - lo) + 1e-9:
+            if abs(axis.offset(np.array([axis.from_display(value)]), centre)[0]) > 0.5 * (hi - lo) + 1e-9:
                 return None
     extent = []
     for d in free:
         axis = grid.axes[d]
         lo, hi = bounds.get(axis.name, (axis.lo, axis.hi))
-        extent.append((max(lo, axis.lo) / axis.scale, min(hi, axis.hi) / axis.scale))
+        extent.append((float(axis.to_display(max(lo, axis.lo))),
+                       float(axis.to_display(min(hi, axis.hi)))))
     return extent
 
 
@@ -113,8 +114,8 @@ def _outline(ax, problem, grid, free: list[int], at) -> None:
         elif isinstance(region, HalfSpace):
             d = grid.index(region.axis)
             axis = grid.axes[d]
-            edge = region.value / axis.scale
-            lo, hi = axis.lo / axis.scale, axis.hi / axis.scale
+            edge = float(axis.to_display(region.value))
+            lo, hi = float(axis.to_display(axis.lo)), float(axis.to_display(axis.hi))
             span = (lo, min(edge, hi)) if region.side == "le" else (max(edge, lo), hi)
             if d in free:
                 k = free.index(d)
@@ -137,7 +138,7 @@ def _path_segments(paths: np.ndarray, grid, free: list[int]) -> list[np.ndarray]
     """Each path on the free axes, in file units, split where it wraps a periodic axis."""
     out = []
     for path in paths:
-        xy = np.stack([path[d] / grid.axes[d].scale for d in free])
+        xy = np.stack([grid.axes[d].to_display(path[d]) for d in free])
         breaks = np.zeros(xy.shape[1], dtype=bool)
         for k, d in enumerate(free):
             axis = grid.axes[d]
@@ -196,7 +197,7 @@ def controller_figure(controller, what: str = "U", slices: Mapping[str, float] |
     fig, ax = new_figure(figsize=(6.4, 5.0))  # no backend chosen: a notebook shows it inline
     if len(free) == 1:
         axis = grid.axes[free[0]]
-        ax.plot(axis.points / axis.scale, data, color="tab:blue")
+        ax.plot(axis.to_display(axis.points), data, color="tab:blue")
         ax.set_xlabel(_label(axis))
         ax.set_ylabel(what)
     else:
@@ -209,7 +210,7 @@ def controller_figure(controller, what: str = "U", slices: Mapping[str, float] |
                                 "the policy" if no_target else
                                 f"{what} is NaN or infinite everywhere on the slice {where}")
         vmin, vmax = float(finite.min()), float(finite.max())
-        mesh = ax.pcolormesh(a.points / a.scale, b.points / b.scale, data.T, shading="nearest",
+        mesh = ax.pcolormesh(a.to_display(a.points), b.to_display(b.points), data.T, shading="nearest",
                              cmap=WHAT[what], vmin=vmin, vmax=vmax)
         fig.colorbar(mesh, ax=ax, label=what)
         ax.set_xlabel(_label(a))
@@ -222,7 +223,7 @@ def controller_figure(controller, what: str = "U", slices: Mapping[str, float] |
                                 f"{paths.shape}")
         for segment in _path_segments(paths, grid, free):
             ax.plot(segment[0], segment[1], color="black", linewidth=0.8, alpha=0.8)
-        start = np.array([paths[0, d, 0] / grid.axes[d].scale for d in free])
+        start = np.array([grid.axes[d].to_display(paths[0, d, 0]) for d in free])
         ax.plot(*start, "o", color="black", markersize=6, label="start")
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper right", fontsize=8)

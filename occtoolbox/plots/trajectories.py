@@ -13,7 +13,7 @@ def mintime_plot(problem, result, path: Path) -> Path:
     n = problem.grid.ndim
     fig, axes = new_figure(n + 1, 1, figsize=(6, 1.8 * (n + 1)), sharex=True)
     for d, axis in enumerate(problem.grid.axes):
-        axes[d].plot(tr["t"], tr["x"][d] / axis.scale, color="tab:blue")
+        axes[d].plot(tr["t"], axis.to_display(tr["x"][d]), color="tab:blue")
         axes[d].set_ylabel(f"{axis.name}{' [' + axis.units + ']' if axis.units else ''}")
         axes[d].grid(alpha=0.3)
     for c, name in enumerate(problem.controls.names):

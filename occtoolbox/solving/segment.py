@@ -244,7 +244,7 @@ class SegmentController:
         shape = self.grid.shape
         coords = {}
         for axis in self.grid.axes:
-            coords[axis.name] = (axis.name, axis.points / axis.scale,
+            coords[axis.name] = (axis.name, axis.to_display(axis.points),
                                  {"units": axis.units, "periodic": int(axis.periodic),
                                   "long_name": f"{axis.name} grid coordinate"})
         data = {

@@ -475,7 +475,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         if bad[: active.size].any():
             q = int(np.argmax(bad[: active.size]))
             i = active[q]
-            where = ", ".join(f"{a.name}={X[d, i] / a.scale:.6g}{' ' + a.units if a.units else ''}"
+            where = ", ".join(f"{a.name}={float(a.to_display(X[d, i])):.6g}{' ' + a.units if a.units else ''}"
                               for d, a in enumerate(axes))
             raise DynamicsError(f"the drift or diffusion is NaN or infinite at {where} (t = {t:g}) "
                                 "in the closed loop; fix the dynamics there")
@@ -498,7 +498,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             half = 1.96 * float(times.std(ddof=1)) / math.sqrt(times.size)
         else:
             mean, half = (float(times.mean()) if times.size else math.nan), math.inf
-        state = {a.name: float(x0[d, j] / a.scale) for d, a in enumerate(axes)}
+        state = {a.name: float(a.to_display(x0[d, j])) for d, a in enumerate(axes)}
         results.append(StateCheck(
             state, float(U[j]), mean, (mean - half, mean + half),
             (float(U[j]) - mean) / mean if mean > 0 else math.nan,

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from occtoolbox.core.checks import integer, real
-from occtoolbox.definition.grid import Axis, Grid
+from occtoolbox.definition.grid import Grid
 from occtoolbox.definition.problem import SegmentProblem
 from occtoolbox.errors import ArgumentError, OcctError, ResourceError
 from occtoolbox.solving.segment import solve_segment
@@ -53,7 +53,7 @@ def scaled_problem(problem: SegmentProblem, factor: float) -> SegmentProblem:
         if n < 3:
             raise ArgumentError(f"a step {factor:g} times the file's leaves axis '{axis.name}' with "
                                 f"{n} points; use a finer coarsest level")
-        axes.append(Axis(axis.name, axis.lo, axis.hi, n, axis.periodic, axis.units))
+        axes.append(replace(axis, n=n))
     scaled = replace(problem, grid=Grid(tuple(axes)))
     if scaled.target is not None and not scaled.target_mask.any():
         raise ArgumentError(f"at {factor:g} times the file's step the target holds no grid point; "
@@ -243,7 +243,7 @@ def grid_convergence(problem: SegmentProblem, states, levels: int = 3, coarsest:
     for j in range(x.shape[1]):
         U = [float(lv.U[j]) for lv in solved]
         order, value, unc, note = extrapolate(U, h)
-        state = {a.name: float(x[d, j] / a.scale) for d, a in enumerate(problem.grid.axes)}
+        state = {a.name: float(a.to_display(x[d, j])) for d, a in enumerate(problem.grid.axes)}
         results.append(StateConvergence(state, tuple(U), order, value, unc, note))
     return ConvergenceStudy(problem.name, problem.scheme.name, tuple(solved), tuple(results),
                             tuple(skipped), time.perf_counter() - start,
