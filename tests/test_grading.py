@@ -88,9 +88,9 @@ def test_grading_maps_states_and_sets_both_ways():
 
 @pytest.mark.parametrize("axes, match", [
     ({"y": (0.0, 1.0)}, "no axis named 'y'"),
-    ({"x": (0.0, 0.0)}, "width must be > 0"),
+    ({"x": (0.0, 0.0)}, "grade.width: must be > 0"),
     ({"x": (0.0,)}, "needs \\(centre, width\\)"),
-    ({"x": ("a", 1.0)}, "centre must be a finite number"),
+    ({"x": ("a", 1.0)}, "grade.centre: must be a finite number"),
 ])
 def test_bad_grading_names_the_axis(axes, match):
     with pytest.raises(ArgumentError, match=match):
@@ -197,4 +197,19 @@ def test_bad_grade_keys_name_the_key(tmp_path, grade, match):
     file.write_text(GRADED_FILE.replace("grade = { centre = 0.0, width = 0.1 }", f"grade = {grade}",
                                         1))
     with pytest.raises(ProblemFileError, match=match):
+        load_problem(file)
+
+
+def test_a_graded_file_names_the_key_at_fault(tmp_path):
+    """The rewrite runs before the loader's own checks, so its errors name the file's keys."""
+    from occtoolbox import load_problem
+    from occtoolbox.errors import ProblemFileError
+
+    file = tmp_path / "bad.toml"
+    file.write_text(GRADED_FILE.replace('x = "v"', 'x = "v + w"'))
+    with pytest.raises(ProblemFileError, match=r"key 'drift\.x'.*unknown name 'w'"):
+        load_problem(file)
+    file.write_text(GRADED_FILE.replace("hi = 1.0\nn = 101", "hi = 1.0\nperiodic = true\nn = 101",
+                                        1))
+    with pytest.raises(ProblemFileError, match=r"key 'axis\[0\]\.grade'.*periodic"):
         load_problem(file)

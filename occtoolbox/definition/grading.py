@@ -31,11 +31,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from occtoolbox.definition.expressions import parse
+from occtoolbox.definition.expressions import ExpressionError, parse
 from occtoolbox.errors import ArgumentError
 
 #: Generator name -> coefficient of g^2 in the generator (SegmentProblem.diffusion_factor).
 _DIFFUSION_FACTOR = {"ito": 0.5, "paper": 1.0}
+
+
+class GradingError(ArgumentError):
+    """What :func:`graded` cannot rewrite; ``key`` is the problem-file key at fault."""
+
+    def __init__(self, key: str, message: str):
+        super().__init__(f"graded: {key}: {message}")
+        self.key = key
+        self.reason = message
 
 
 @dataclass(frozen=True)
@@ -86,41 +95,45 @@ def graded(data: Mapping, axes: Mapping[str, tuple[float, float]]) -> tuple[dict
         Naming the axis or key that cannot be graded, and why.
     """
     if "extends" in data:
-        raise ArgumentError("graded: resolve 'extends' first (give the full contents of the file)")
+        raise GradingError("extends", "resolve it first (give the full contents of the file)")
     out = copy.deepcopy(dict(data))
     names = [a.get("name") for a in out.get("axis", [])]
     generator = out.get("generator", "ito")
     if generator not in _DIFFUSION_FACTOR:
-        raise ArgumentError(f"graded: generator must be one of {list(_DIFFUSION_FACTOR)}, got "
-                            f"{generator!r}")
+        raise GradingError("generator", f"must be one of {list(_DIFFUSION_FACTOR)}, got "
+                           f"{generator!r}")
     factor = _DIFFUSION_FACTOR[generator]
     if "bk_margin" in out.get("solver", {}) and out["solver"]["bk_margin"] != "auto":
-        raise ArgumentError("graded: [solver] bk_margin is in the axes' units, which grading changes; "
-                            "remove it (the derived margin is computed on the graded grid)")
+        raise GradingError("solver.bk_margin", "is in the axes' units, which grading changes; "
+                           "remove it (the derived margin is computed on the graded grid)")
     graded_axes = []
     for name, spec in axes.items():
         if name not in names:
-            raise ArgumentError(f"graded: no axis named {name!r}; axes are {names}")
-        centre, width = _centre_width(name, spec)
+            raise GradingError("axis", f"no axis named {name!r}; axes are {names}")
         d = names.index(name)
+        centre, width = _centre_width(f"axis[{d}].grade", name, spec)
         axis = out["axis"][d]
         if axis.get("periodic") or axis.get("units"):
-            raise ArgumentError(f"graded: axis {name!r} is periodic or has units; only bounded axes "
-                                "in plain units can be graded")
+            raise GradingError(f"axis[{d}].grade", f"axis {name!r} is periodic or has units; only "
+                               "bounded axes in plain units can be graded")
         if "n" not in axis:
-            raise ArgumentError(f"graded: axis {name!r} gives a step; give its number of nodes n")
+            raise GradingError(f"axis[{d}].step", f"axis {name!r} gives a step; give its number of "
+                               "nodes n")
         for key in ("lo", "hi"):
-            axis[key] = _psi(_number(f"axis {name!r} {key}", axis[key]), centre, width)
+            axis[key] = _psi(_number(f"axis[{d}].{key}", axis[key]), centre, width)
         graded_axes.append((d, centre, width))
     grading = Grading(tuple(graded_axes))
     known = set(names) | {c.get("name") for c in out.get("control", [])} | set(out.get("parameters", {}))
     state = {names[d]: _state_of(names[d], centre, width) for d, centre, width in graded_axes}
 
-    def rewrite(source):
-        return _substitute(parse(source, known).tree.body, state)
+    def rewrite(key: str, source):
+        try:
+            return _substitute(parse(source, known).tree.body, state)
+        except ExpressionError as exc:
+            raise GradingError(key, str(exc)) from None
 
-    drift = {k: rewrite(v) for k, v in out.get("drift", {}).items()}
-    diffusion = {k: rewrite(v) for k, v in out.get("diffusion", {}).items()}
+    drift = {k: rewrite(f"drift.{k}", v) for k, v in out.get("drift", {}).items()}
+    diffusion = {k: rewrite(f"diffusion.{k}", v) for k, v in out.get("diffusion", {}).items()}
     for d, _, width in graded_axes:
         name = names[d]
         slope = f"(1/({width!r}*{_cosh(name)}))"  # psi'(x) = 1 / (w cosh y)
@@ -137,7 +150,7 @@ def graded(data: Mapping, axes: Mapping[str, tuple[float, float]]) -> tuple[dict
         out["diffusion"] = diffusion
     costs = out.get("costs", {})
     if isinstance(costs.get("running"), str):
-        costs["running"] = rewrite(costs["running"])
+        costs["running"] = rewrite("costs.running", costs["running"])
     if "target" in out:
         out["target"] = _mapped_box(out["target"], names, graded_axes, "target")
     out["avoid"] = [_mapped_avoid(entry, names, graded_axes) for entry in out.get("avoid", [])]
@@ -148,19 +161,19 @@ def graded(data: Mapping, axes: Mapping[str, tuple[float, float]]) -> tuple[dict
     return out, grading
 
 
-def _centre_width(name: str, spec) -> tuple[float, float]:
+def _centre_width(key: str, name: str, spec) -> tuple[float, float]:
     if not (isinstance(spec, (tuple, list)) and len(spec) == 2):
-        raise ArgumentError(f"graded: axis {name!r} needs (centre, width), got {spec!r}")
-    centre = _number(f"axis {name!r} centre", spec[0])
-    width = _number(f"axis {name!r} width", spec[1])
+        raise GradingError(key, f"axis {name!r} needs (centre, width), got {spec!r}")
+    centre = _number(f"{key}.centre", spec[0])
+    width = _number(f"{key}.width", spec[1])
     if width <= 0:
-        raise ArgumentError(f"graded: axis {name!r} width must be > 0, got {width:g}")
+        raise GradingError(f"{key}.width", f"must be > 0, got {width:g}")
     return centre, width
 
 
-def _number(what: str, value) -> float:
+def _number(key: str, value) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ArgumentError(f"graded: {what} must be a finite number, got {value!r}")
+        raise GradingError(key, f"must be a finite number, got {value!r}")
     return float(value)
 
 
@@ -202,7 +215,7 @@ def _mapped_box(table: Mapping, names, graded_axes, what: str) -> dict:
         if name in out:
             value = out[name]
             if not (isinstance(value, list) and len(value) == 2):
-                raise ArgumentError(f"graded: {what}.{name} must be [lo, hi], got {value!r}")
+                raise GradingError(f"{what}.{name}", f"must be [lo, hi], got {value!r}")
             out[name] = [_psi(_number(f"{what}.{name}", v), centre, width) for v in value]
     return out
 

@@ -296,7 +296,7 @@ def _graded(path, data: dict) -> tuple[dict, dict]:
     """``data`` rewritten in the graded coordinates of the axes that set ``grade`` (with the
     ``grade`` keys removed), and axis name -> ``(centre, width)`` of those axes
     (:mod:`occtoolbox.definition.grading`)."""
-    from occtoolbox.definition.grading import graded
+    from occtoolbox.definition.grading import GradingError, graded
 
     entries = data.get("axis")
     if not isinstance(entries, list) or not any(isinstance(e, dict) and "grade" in e
@@ -321,8 +321,8 @@ def _graded(path, data: dict) -> tuple[dict, dict]:
         plain.append({k: v for k, v in entry.items() if k != "grade"})
     try:
         rewritten, _ = graded({**data, "axis": plain}, grades)
-    except ArgumentError as exc:
-        raise ProblemFileError(path, "axis.grade", str(exc)) from None
+    except GradingError as exc:
+        raise ProblemFileError(path, exc.key, exc.reason) from None
     if "name" in data:
         rewritten["name"] = data["name"]
     return rewritten, grades
