@@ -15,6 +15,11 @@ closed loops' are printed too. About 5 minutes on 2 cores for the accurate file.
 ``--controller`` flies a controller that ``occtoolbox solve`` saved instead of solving the problem
 again (the 5-D file takes about 9 minutes to solve).
 
+``--states-from OTHER.toml`` draws the near and random states from the grid of another file of the
+same problem (its nodes, in its units) instead of this one's: a graded grid's nodes crowd where it
+is graded, so that its own "3 cells" and random nodes would not be the states the other file is
+measured at.
+
 ``--accuracy`` solves the file with that preset instead of its own scheme and U keys (the "before"
 and "after" of docs/validation.md). The random seed-1 set is also flown at dt / 2: the median
 change of the Monte Carlo mean (``dt_bias``) says whether dt is small enough. Where the avoid set
@@ -48,6 +53,7 @@ def main() -> None:
     parser.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
     parser.add_argument("--edges", choices=("free", "reflect"), default="free")
     parser.add_argument("--controller", help="a saved controller of the problem, flown as it is")
+    parser.add_argument("--states-from", help="a problem file whose grid the states are drawn from")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -61,14 +67,18 @@ def main() -> None:
             warnings.simplefilter("ignore", occt.AccuracyWarning)
             controller, hjb, bk = occt.solve_segment(problem)
     solve_seconds = time.perf_counter() - start
-    free = ~(problem.target_mask | problem.avoid_mask)
-    cells = cells_outside(problem.target, problem.grid, problem.coordinates)
+    drawn = occt.load_problem(args.states_from) if args.states_from else problem
+    free = ~(drawn.target_mask | drawn.avoid_mask)
+    cells = cells_outside(drawn.target, drawn.grid, drawn.coordinates)
     near = np.flatnonzero(free & (cells <= args.cells + 1e-9))
     chosen = np.random.default_rng(23).choice(near, min(20, near.size), replace=False)
-    sets = {"near": (problem.coordinates[:, np.sort(chosen)], 0.05)}  # fewer in 1-D
+    sets = {"near": (drawn.coordinates[:, np.sort(chosen)], 0.05)}  # fewer in 1-D
     for seed in (1, 2):
-        sets[f"random_seed{seed}"] = (sample_states(controller, 20, seed), 0.02)
-    report = {"problem": args.problem, "accuracy": args.accuracy or "as the file says",
+        sets[f"random_seed{seed}"] = (sample_states(SimpleNamespace(problem=drawn), 20, seed), 0.02)
+    if drawn is not problem:
+        sets = {name: (_onto(drawn.grid, problem.grid, x), tol) for name, (x, tol) in sets.items()}
+    report = {"problem": args.problem, "states_from": args.states_from or args.problem,
+              "accuracy": args.accuracy or "as the file says",
               "scheme": problem.scheme.name, "bk_method": problem.settings.bk_method,
               "states": problem.grid.size, "solve_seconds": solve_seconds, "hjb": hjb.status,
               "bk": bk.status, "runs": args.runs, "dt": args.dt, "lookup": args.lookup,
@@ -111,6 +121,13 @@ def main() -> None:
               f"estimate covers: {r['covered']} / {r['of']}, median bias "
               f"{100 * r['median_bias']:+.2f}% "
               f"({r['seconds']:.0f} s)")
+
+
+def _onto(source, grid, x: np.ndarray) -> np.ndarray:
+    """States ``x`` of the grid ``source`` in the internal coordinates of ``grid`` (the same axes,
+    perhaps graded or in other units)."""
+    return np.stack([b.from_display(a.to_display(x[d]))
+                     for d, (a, b) in enumerate(zip(source.axes, grid.axes, strict=True))])
 
 
 def _problem(path_: str, accuracy: str | None):

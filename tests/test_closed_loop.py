@@ -59,6 +59,27 @@ def test_free_edges_differ_from_the_reflected_chain(brownian):
     assert not result.states[0].within and result.states[0].mc_mean > result.states[0].U
 
 
+def test_the_wall_note_counts_paths_past_the_edge_not_paths_in_the_avoid_set():
+    """The same line, its grid going on to x = -1.5 below the avoid set's face x = 0 (as the graded
+    intercept file does below r = 5): most paths from x = 0.05 enter the avoid set, about 0.2%
+    reach the grid's edge (exp(-4 * 1.55)), U is the free time 1.7, and there is no note."""
+    from occtoolbox import problem_from_dict
+
+    problem = problem_from_dict({
+        "axis": [{"name": "x", "lo": -1.5, "hi": 1.0, "n": 101}],
+        "control": [{"name": "u", "lo": 0.0, "hi": 0.0, "n": 1}],
+        "drift": {"x": "0.5 + u"}, "diffusion": {"x": 0.5}, "target": {"x": [0.9, 1.0]},
+        "avoid": [{"x": {"le": 0.0}}], "scheme": {"accuracy": "fast"}})
+    controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    result = closed_loop(controller, np.array([[0.05]]), runs=4000, dt=0.001, seed=6)
+    state = result.states[0]
+    assert result.avoid_walls == ("x below",)
+    assert state.avoided > 0.5 and state.past_wall < 0.01
+    assert abs(state.U / 1.7 - 1.0) <= 0.02 and state.within
+    assert result.wall_note() is None
+
+
 def test_check_says_where_u_and_the_flight_model_an_avoid_wall_differently():
     """dx = 0.5 dt + 0.5 dw on [0, 1] to the target [0.9, 1], with the avoid set x <= 0 on the
     grid's lower edge. U's chain holds a path at x = 0, as a reflecting wall would: from x = 0.05 the
@@ -81,10 +102,11 @@ def test_check_says_where_u_and_the_flight_model_an_avoid_wall_differently():
     state = free.states[0]
     assert free.avoid_walls == ("x below",)
     assert abs(state.mc_mean - 1.7) <= 0.5 * (state.ci95[1] - state.ci95[0]) + 0.01
-    assert not state.within and state.avoided > 0.5
+    assert not state.within and state.avoided > 0.5 and state.past_wall > 0.5
     assert "x below" in free.wall_note() and free.to_dict()["wall_note"] == free.wall_note()
     walled = closed_loop(controller, x, runs=4000, dt=0.001, seed=6, edges="reflect")
     assert walled.states[0].within and walled.wall_note() is None
+    assert walled.states[0].past_wall == 0.0
     with pytest.raises(ArgumentError, match="touched must be >= 0"):
         free.wall_note(-0.1)
     with pytest.raises(ArgumentError, match="touched must be a number"):

@@ -213,3 +213,46 @@ def test_a_graded_file_names_the_key_at_fault(tmp_path):
                                         1))
     with pytest.raises(ProblemFileError, match=r"key 'axis\[0\]\.grade'.*periodic"):
         load_problem(file)
+
+
+def test_the_graded_intercept_file_puts_the_collision_face_inside_its_grid():
+    """The shipped graded file: r runs below the collision face r = 5 with cells of about 0.2 there,
+    so the avoid set r <= 5 holds grid states and flown paths below the face stay on the grid."""
+    from occtoolbox import load_problem
+
+    problem = load_problem(path("multi_vehicle_intercept_graded.toml"))
+    r = problem.grid.axes[0]
+    assert r.grade == (5.0, 5.0)
+    nodes = r.to_display(r.points)
+    assert nodes[0] == pytest.approx(0.5) and nodes[-1] == pytest.approx(204.0)
+    assert np.diff(nodes)[np.searchsorted(nodes, 5.0)] < 0.25
+    assert problem.avoid_mask.sum() > 0 and problem.target_mask.sum() > 0
+    assert (nodes < 5.0 - 1e-9).sum() >= 15
+
+
+@pytest.mark.slow
+def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
+    """The 20 near-target states of the accurate file's benchmark (within 3 of its cells of the
+    target, seed 23), flown 4000 times at dt 0.05: the graded file's U is within max(5%, CI95) at
+    15 of them, where the accurate file's, whose chains hold a path on the face r = 5, is at 8
+    (docs/validation.md, "Near the target"). About 3 minutes on 2 cores."""
+    from occtoolbox import load_problem
+    from occtoolbox.definition.sets import cells_outside
+    from occtoolbox.verification.closed_loop import closed_loop
+
+    accurate = load_problem(path("multi_vehicle_intercept_accurate.toml"))
+    free = ~(accurate.target_mask | accurate.avoid_mask)
+    cells = cells_outside(accurate.target, accurate.grid, accurate.coordinates)
+    near = np.flatnonzero(free & (cells <= 3 + 1e-9))
+    x = accurate.coordinates[:, np.sort(np.random.default_rng(23).choice(near, 20, replace=False))]
+    problem = load_problem(path("multi_vehicle_intercept_graded.toml"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    y = x.copy()
+    y[0] = problem.grid.axes[0].from_display(x[0])
+    result = closed_loop(controller, y, runs=4000, dt=0.05, seed=23)
+    within = sum(abs(s.U - s.mc_mean) <= max(0.05 * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
+                 for s in result.states)
+    assert within >= 14, [(s.U, s.mc_mean) for s in result.states]

@@ -218,6 +218,9 @@ class StateCheck:
     timeouts: float
     runs: int
     U_error: float = math.nan
+    #: Fraction of paths that went beyond a grid edge lying in the avoid set (``avoid_walls``),
+    #: where U's chains hold a path that this flight does not.
+    past_wall: float = 0.0
 
     @property
     def within(self) -> bool:
@@ -240,7 +243,7 @@ class StateCheck:
                 "bias": self.bias, "reached": self.reached, "avoided": self.avoided,
                 "timeouts": self.timeouts, "runs": self.runs, "within": self.within,
                 "U_error": self.U_error if math.isfinite(self.U_error) else None,
-                "covered": self.covered}
+                "covered": self.covered, "past_wall": self.past_wall}
 
 
 @dataclass(frozen=True)
@@ -292,18 +295,19 @@ class ClosedLoopResult:
         Where the avoid set lies on a bounded edge of the grid (the paper's r <= 5), the chains of U
         end there and hold a path that reaches the edge on it, while this flight, with
         ``avoid="pass"`` and free edges, goes on beyond it. At states from which at least
-        ``touched`` of the paths touched the avoid set, U and the flight then differ in what they
-        model, not only in accuracy. That difference can be most of the error (the accurate
-        intercept's near-target states) or none of it (docs/validation.md, "Near the target")."""
+        ``touched`` of the paths went beyond such an edge (``StateCheck.past_wall``), U and the
+        flight then differ in what they model, not only in accuracy. That difference can be most
+        of the error (the accurate intercept's near-target states) or none of it
+        (docs/validation.md, "Near the target")."""
         touched = real("touched", touched, nonnegative=True)
         if not self.avoid_walls or self.avoid != "pass" or self.edges == "reflect":
             return None
-        crossed = [s for s in self.states if not s.within and s.avoided >= touched]
+        crossed = [s for s in self.states if not s.within and s.past_wall >= touched]
         if not crossed:
             return None
         walls = ", ".join(self.avoid_walls)
         return (f"{len(crossed)} of the states outside max(2%, CI95) have at least {touched:.0%} of "
-                f"their paths touching the avoid set, which lies on the grid's edge ({walls}): U's "
+                f"their paths going beyond the grid's edge in the avoid set ({walls}): U's "
                 "chains hold a path on that edge, this flight goes on beyond it, so part of the "
                 "difference there may be that; --edges reflect (edges='reflect') flies with walls "
                 "at the grid's edges, closer to what the chains model, to tell the two apart")
@@ -449,6 +453,9 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         return into[: active.size]
 
     trace = [X[:, :record].copy()] if record else None
+    # the grid edges in the avoid set, and the paths that went beyond one (StateCheck.past_wall)
+    walls = [(grid.index(wall.split()[0]), wall.split()[1] == "above") for wall in avoid_walls(problem)]
+    past = np.zeros(paths, dtype=bool)
     k = 0
     while active.size and k <= steps:
         t = k * dt
@@ -479,6 +486,9 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
                               for d, a in enumerate(axes))
             raise DynamicsError(f"the drift or diffusion is NaN or infinite at {where} (t = {t:g}) "
                                 "in the closed loop; fix the dynamics there")
+        for d, upper in walls:
+            beyond = X[d, active] > edge_hi[d] if upper else X[d, active] < edge_lo[d]
+            past[active[beyond]] = True
         if trace is not None and active[0] < record:  # active stays sorted
             trace.append(X[:, :record].copy())
         k += 1
@@ -503,7 +513,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             state, float(U[j]), mean, (mean - half, mean + half),
             (float(U[j]) - mean) / mean if mean > 0 else math.nan,
             float(reached.mean()), float(touched[sl].mean()),
-            float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j])))
+            float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j]), float(past[sl].mean())))
     recorded = None if trace is None else np.stack(trace, axis=-1).transpose(1, 0, 2)
     return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
                             time.perf_counter() - start, {"correction": correction},
