@@ -235,7 +235,7 @@ def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
     """The 20 near-target states of the accurate file's benchmark (within 3 of its cells of the
     target, seed 23), flown 4000 times at dt 0.05: the graded file's U is within max(5%, CI95) at
     15 of them, where the accurate file's, whose chains hold a path on the face r = 5, is at 8
-    (docs/validation.md, "Near the target"). About 3 minutes on 2 cores."""
+    (docs/validation.md, "Near the target"). About a minute on 2 cores (measured 66 s)."""
     from occtoolbox import load_problem
     from occtoolbox.definition.sets import cells_outside
     from occtoolbox.verification.closed_loop import closed_loop
