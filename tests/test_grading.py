@@ -177,8 +177,12 @@ def test_a_problem_file_grades_an_axis_and_its_states_stay_in_the_file_units(tmp
     exact = double_integrator_time(np.array([[0.5], [0.2]]))[0]
     assert abs(V / exact - 1.0) <= 0.05, (V, exact)
     assert main(["check", str(out), "--state", "x=0.5,v=0.2", "--runs", "2", "--json"]) == 0
-    state = json.loads(capsys.readouterr().out)["states"][0]["state"]
-    assert state == pytest.approx({"x": 0.5, "v": 0.2})
+    flown = json.loads(capsys.readouterr().out)["states"][0]
+    assert flown["state"] == pytest.approx({"x": 0.5, "v": 0.2})
+    # noise-free: the controller arrives within 1.05 U (issue 23's arrival rule; at 101^2 it
+    # takes 1.55 against U = 1.60 and T* = 1.52)
+    assert flown["reached"] == 1.0 and flown["timeouts"] == 0.0
+    assert flown["mc_mean"] <= 1.05 * flown["U"]
     assert main(["export", str(out), "--format", "c", "--out", str(tmp_path / "c")]) == 2
     assert "graded" in capsys.readouterr().err
 
@@ -256,3 +260,17 @@ def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
     within = sum(abs(s.U - s.mc_mean) <= max(0.05 * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
                  for s in result.states)
     assert within >= 14, [(s.U, s.mc_mean) for s in result.states]
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"grade": (0.0, -1.0)}, "grade width must be positive"),
+    ({"grade": (0.0,)}, "grade is \\(centre, width\\)"),
+    ({"grade": (0.0, 1.0), "periodic": True}, "only a bounded axis without units"),
+])
+def test_a_graded_axis_refuses_a_bad_grade(kwargs, match):
+    from occtoolbox.definition.grid import Axis
+
+    with pytest.raises(ArgumentError, match=match):
+        Axis("x", -1.0, 1.0, 5, **kwargs)
+    axis = Axis("x", -1.0, 1.0, 5, grade=(0.5, 0.2))
+    np.testing.assert_allclose(axis.to_display(axis.from_display([-1.0, 0.5, 1.0])), [-1.0, 0.5, 1.0])

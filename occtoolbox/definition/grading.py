@@ -32,10 +32,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from occtoolbox.definition.expressions import ExpressionError, parse
+from occtoolbox.definition.grid import graded_coordinate, graded_value
+from occtoolbox.definition.problem import DIFFUSION_FACTORS
 from occtoolbox.errors import ArgumentError
-
-#: Generator name -> coefficient of g^2 in the generator (SegmentProblem.diffusion_factor).
-_DIFFUSION_FACTOR = {"ito": 0.5, "paper": 1.0}
 
 
 class GradingError(ArgumentError):
@@ -59,14 +58,14 @@ class Grading:
         coordinates: ``asinh((x - centre) / width)`` on each graded axis."""
         y = np.array(x, dtype=float, copy=True)
         for d, centre, width in self.axes:
-            y[d] = np.arcsinh((y[d] - centre) / width)
+            y[d] = graded_coordinate(y[d], centre, width)
         return y
 
     def to_state(self, y) -> np.ndarray:
         """The inverse of :meth:`to_grid`."""
         x = np.array(y, dtype=float, copy=True)
         for d, centre, width in self.axes:
-            x[d] = centre + width * np.sinh(x[d])
+            x[d] = graded_value(x[d], centre, width)
         return x
 
 
@@ -99,10 +98,10 @@ def graded(data: Mapping, axes: Mapping[str, tuple[float, float]]) -> tuple[dict
     out = copy.deepcopy(dict(data))
     names = [a.get("name") for a in out.get("axis", [])]
     generator = out.get("generator", "ito")
-    if generator not in _DIFFUSION_FACTOR:
-        raise GradingError("generator", f"must be one of {list(_DIFFUSION_FACTOR)}, got "
+    if generator not in DIFFUSION_FACTORS:
+        raise GradingError("generator", f"must be one of {list(DIFFUSION_FACTORS)}, got "
                            f"{generator!r}")
-    factor = _DIFFUSION_FACTOR[generator]
+    factor = DIFFUSION_FACTORS[generator]
     if "bk_margin" in out.get("solver", {}) and out["solver"]["bk_margin"] != "auto":
         raise GradingError("solver.bk_margin", "is in the axes' units, which grading changes; "
                            "remove it (the derived margin is computed on the graded grid)")
@@ -178,7 +177,7 @@ def _number(key: str, value) -> float:
 
 
 def _psi(x: float, centre: float, width: float) -> float:
-    return math.asinh((x - centre) / width)
+    return float(graded_coordinate(x, centre, width))
 
 
 def _sinh(y: str) -> str:

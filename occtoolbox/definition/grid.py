@@ -46,6 +46,16 @@ def check_name(name, what: str) -> str:
     return name
 
 
+def graded_coordinate(x, centre: float, width: float):
+    """The internal coordinate ``asinh((x - centre) / width)`` of a graded axis (:attr:`Axis.grade`)."""
+    return np.arcsinh((np.asarray(x, dtype=float) - centre) / width)
+
+
+def graded_value(y, centre: float, width: float):
+    """The inverse of :func:`graded_coordinate`."""
+    return centre + width * np.sinh(np.asarray(y, dtype=float))
+
+
 @dataclass(frozen=True)
 class Axis:
     """One grid axis, in internal units (radians for angles).
@@ -159,15 +169,13 @@ class Axis:
         """Internal coordinates of ``value`` in display units (degrees, or a graded axis's ``x``)."""
         if self.grade is None:
             return value * self.scale
-        centre, width = self.grade
-        return np.arcsinh((np.asarray(value, dtype=float) - centre) / width)
+        return graded_coordinate(value, *self.grade)
 
     def to_display(self, value):
         """Display units of internal coordinates ``value``: the inverse of :meth:`from_display`."""
         if self.grade is None:
             return value / self.scale
-        centre, width = self.grade
-        return centre + width * np.sinh(np.asarray(value, dtype=float))
+        return graded_value(value, *self.grade)
 
     def wrap(self, x: np.ndarray) -> np.ndarray:
         """Map coordinates of a periodic axis into ``[lo, hi)``; identity otherwise."""

@@ -20,7 +20,10 @@ from occtoolbox.definition.scheme import Scheme
 from occtoolbox.definition.sets import Box, Region, face_sources, union_contains
 from occtoolbox.errors import ArgumentError
 
-GENERATORS = ("ito", "paper")
+#: Generator name -> coefficient of sigma^2 in its second-order term: Itos b.grad + 1/2 sigma^2 d2,
+#: or the literal sigma^2 d2 of the papers eq. (24).
+DIFFUSION_FACTORS = {"ito": 0.5, "paper": 1.0}
+GENERATORS = tuple(DIFFUSION_FACTORS)
 #: ``SolverSettings.bk_margin`` value that derives the margins from the policy (occtoolbox.chains.edges).
 AUTO_MARGIN = "auto"
 #: States per chunk where masks are computed without holding every coordinate.
@@ -319,7 +322,7 @@ class SegmentProblem:
     @property
     def diffusion_factor(self) -> float:
         """Coefficient of sigma^2 in the generator's second-order term."""
-        return 0.5 if self.generator == "ito" else 1.0
+        return DIFFUSION_FACTORS[self.generator]
 
     def describe(self) -> dict:
         """Everything that determines the discrete problem, as plain JSON data."""

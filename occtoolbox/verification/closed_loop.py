@@ -177,6 +177,16 @@ def _inside(X, active, lo, hi, periodic, span, tol, widen, out):
         out[q] = ok
 
 
+@njit(cache=True, parallel=True)
+def _mark_beyond(X, active, d, edge, upper, out):
+    """Set ``out[i]`` for each active path ``i`` beyond ``edge`` on axis ``d`` (above it if
+    ``upper``): the paths that passed a grid edge lying in the avoid set."""
+    for q in prange(active.shape[0]):
+        i = active[q]
+        if (X[d, i] > edge) if upper else (X[d, i] < edge):
+            out[i] = True
+
+
 def _box_arrays(grid, region) -> tuple[np.ndarray, np.ndarray]:
     """Per-axis bounds of a box or half-space; faces on a bounded grid edge extend beyond it."""
     lo = np.full(grid.ndim, -np.inf)
@@ -454,7 +464,8 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
 
     trace = [X[:, :record].copy()] if record else None
     # the grid edges in the avoid set, and the paths that went beyond one (StateCheck.past_wall)
-    walls = [(grid.index(wall.split()[0]), wall.split()[1] == "above") for wall in avoid_walls(problem)]
+    walls_named = avoid_walls(problem)
+    walls = [(grid.index(wall.split()[0]), wall.split()[1] == "above") for wall in walls_named]
     past = np.zeros(paths, dtype=bool)
     k = 0
     while active.size and k <= steps:
@@ -487,8 +498,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             raise DynamicsError(f"the drift or diffusion is NaN or infinite at {where} (t = {t:g}) "
                                 "in the closed loop; fix the dynamics there")
         for d, upper in walls:
-            beyond = X[d, active] > edge_hi[d] if upper else X[d, active] < edge_lo[d]
-            past[active[beyond]] = True
+            _mark_beyond(X, active, d, edge_hi[d] if upper else edge_lo[d], upper, past)
         if trace is not None and active[0] < record:  # active stays sorted
             trace.append(X[:, :record].copy())
         k += 1
@@ -517,7 +527,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     recorded = None if trace is None else np.stack(trace, axis=-1).transpose(1, 0, 2)
     return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
                             time.perf_counter() - start, {"correction": correction},
-                            avoid_walls(problem), recorded)
+                            walls_named, recorded)
 
 
 def avoid_walls(problem) -> tuple[str, ...]:
