@@ -33,7 +33,7 @@ import numpy as np
 
 from occtoolbox.definition.expressions import ExpressionError, parse
 from occtoolbox.definition.grid import graded_coordinate, graded_value
-from occtoolbox.definition.problem import DIFFUSION_FACTORS
+from occtoolbox.definition.problem import AUTO_MARGIN, DIFFUSION_FACTORS
 from occtoolbox.errors import ArgumentError
 
 
@@ -90,8 +90,9 @@ def graded(data: Mapping, axes: Mapping[str, tuple[float, float]]) -> tuple[dict
 
     Raises
     ------
-    ArgumentError
-        Naming the axis or key that cannot be graded, and why.
+    GradingError
+        An :class:`~occtoolbox.errors.ArgumentError` whose ``key`` names the problem-file key that
+        cannot be graded, and why.
     """
     if "extends" in data:
         raise GradingError("extends", "resolve it first (give the full contents of the file)")
@@ -102,7 +103,7 @@ def graded(data: Mapping, axes: Mapping[str, tuple[float, float]]) -> tuple[dict
         raise GradingError("generator", f"must be one of {list(DIFFUSION_FACTORS)}, got "
                            f"{generator!r}")
     factor = DIFFUSION_FACTORS[generator]
-    if "bk_margin" in out.get("solver", {}) and out["solver"]["bk_margin"] != "auto":
+    if "bk_margin" in out.get("solver", {}) and out["solver"]["bk_margin"] != AUTO_MARGIN:
         raise GradingError("solver.bk_margin", "is in the axes' units, which grading changes; "
                            "remove it (the derived margin is computed on the graded grid)")
     graded_axes = []
