@@ -6,7 +6,11 @@ Solves a problem file (default: the accurate intercept file), then flies its con
 box and from the 20 random states of ``sample_states(controller, 20, seed)`` for seeds 1 and 2.
 For each set it prints how many are within max(tol, CI95) (5% near the target, 2% at random), how
 many the a posteriori error estimate covers, and the median bias; the solve's seconds and the
-closed loops' are printed too. About 5 minutes on 2 cores for the accurate file.
+closed loops' are printed too. Every set is flown again at dt / 2 (``closed_loop(dt_check=True)``):
+how many states' means settled (moved by at most max(0.5%, CI95)), the median and largest change,
+and how many are within when judged by the dt / 2 flight. Near the target the paths are short and
+a chattering law's mean depends on dt, so dt can be small enough at random states and not there.
+About 10 minutes on 2 cores for the accurate file.
 
     python benchmarks/accuracy_near_target.py [--problem FILE] [--accuracy fast|accurate]
         [--controller FILE.npz] [--runs 4000] [--dt 0.05] [--lookup nearest|linear]
@@ -21,10 +25,11 @@ is graded, so that its own "3 cells" and random nodes would not be the states th
 measured at.
 
 ``--accuracy`` solves the file with that preset instead of its own scheme and U keys (the "before"
-and "after" of docs/validation.md). The random seed-1 set is also flown at dt / 2: the median
-change of the Monte Carlo mean (``dt_bias``) says whether dt is small enough. Where the avoid set
-lies on an edge of the grid (the intercept's r <= 5), the near set is flown again with walls at the
-edges (``near_walled``), as U's chains hold a path there, and ``wall_note`` is check's line on it.
+and "after" of docs/validation.md). ``dt_bias`` is the median change of the random seed-1 set's
+Monte Carlo mean at dt / 2, and ``dt_bias_noise`` what the two flights' sampling alone gives.
+Where the avoid set lies on an edge of the grid (the intercept's r <= 5), the near set is flown
+again with walls at the edges (``near_walled``), as U's chains hold a path there, and
+``wall_note`` is check's line on it.
 """
 
 from __future__ import annotations
@@ -83,7 +88,8 @@ def main() -> None:
               "states": problem.grid.size, "solve_seconds": solve_seconds, "hjb": hjb.status,
               "bk": bk.status, "runs": args.runs, "dt": args.dt, "lookup": args.lookup,
               "edges": args.edges, "sets": {}}
-    fly = {"runs": args.runs, "seed": 23, "lookup": args.lookup, "edges": args.edges}
+    fly = {"runs": args.runs, "seed": 23, "lookup": args.lookup, "edges": args.edges,
+           "dt_check": True}
     flights = {name: (closed_loop(controller, states, dt=args.dt, **fly), tol)
                for name, (states, tol) in sets.items()}
     if args.edges == "free" and flights["near"][0].avoid_walls:
@@ -94,20 +100,24 @@ def main() -> None:
         report["wall_note"] = flights["near"][0].wall_note(0.05)
     for name, (result, tol) in flights.items():
         rows = result.states
-        within = sum(abs(s.U - s.mc_mean) <= max(tol * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
-                     for s in rows)
+        # judged at dt and, with the second flight's mean and CI, at dt / 2
+        within = sum(_within(s.U, s.mc_mean, s.ci95, tol) for s in rows)
+        within_half = sum(_within(s.U, s.half_dt_mean, s.half_dt_ci95, tol) for s in rows)
         report["sets"][name] = {
-            "within": int(within), "of": len(rows), "tolerance": tol, "covered": result.covered,
+            "within": int(within), "within_at_half_dt": int(within_half), "of": len(rows),
+            "tolerance": tol, "covered": result.covered,
             "median_bias": float(np.median([s.bias for s in rows])),
+            "dt_settled": result.dt_settled,
+            "median_dt_change": float(np.median(np.abs([s.dt_change for s in rows]))),
+            "max_dt_change": float(np.max(np.abs([s.dt_change for s in rows]))),
             "seconds": result.seconds}
-    coarse = closed_loop(controller, sets["random_seed1"][0], dt=args.dt, **fly)
-    fine = closed_loop(controller, sets["random_seed1"][0], dt=args.dt / 2, **fly)
-    report["dt_bias"] = float(np.median([abs(a.mc_mean / b.mc_mean - 1.0)
-                                         for a, b in zip(coarse.states, fine.states, strict=True)]))
-    # the two runs draw their own noise: a change below this is sampling, not the time step
+    # the time-step bias of the random states, as before: median |MC(dt) / MC(dt/2) - 1|, and what
+    # the two flights' sampling alone gives (each flight draws its own noise)
+    random1 = flights["random_seed1"][0].states
+    report["dt_bias"] = float(np.median([abs(s.dt_change) for s in random1]))
     report["dt_bias_noise"] = float(np.median([
-        np.hypot(a.ci95[1] - a.ci95[0], b.ci95[1] - b.ci95[0]) / 2 / b.mc_mean
-        for a, b in zip(coarse.states, fine.states, strict=True)]))
+        np.hypot(s.ci95[1] - s.ci95[0], s.half_dt_ci95[1] - s.half_dt_ci95[0]) / 2 / s.half_dt_mean
+        for s in random1]))
     if args.json:
         print(json.dumps(report))
         return
@@ -117,10 +127,16 @@ def main() -> None:
           f"{100 * report['dt_bias']:.2f}% (random seed 1; sampling alone: "
           f"{100 * report['dt_bias_noise']:.2f}%)")
     for name, r in report["sets"].items():
-        print(f"{name:14s} within max({r['tolerance']:.0%}, CI95): {r['within']:2d} / {r['of']}, "
-              f"estimate covers: {r['covered']} / {r['of']}, median bias "
-              f"{100 * r['median_bias']:+.2f}% "
-              f"({r['seconds']:.0f} s)")
+        print(f"{name:14s} within max({r['tolerance']:.0%}, CI95): {r['within']:2d} / {r['of']} "
+              f"(at dt/2: {r['within_at_half_dt']:2d}), estimate covers: {r['covered']} / "
+              f"{r['of']}, median bias {100 * r['median_bias']:+.2f}%, settled in dt: "
+              f"{r['dt_settled']} / {r['of']} (median change {100 * r['median_dt_change']:.2f}%, "
+              f"up to {100 * r['max_dt_change']:.2f}%) ({r['seconds']:.0f} s)")
+
+
+def _within(U: float, mean: float, ci95, tol: float) -> bool:
+    """|U - MC| <= max(tol MC, the CI half-width)."""
+    return bool(abs(U - mean) <= max(tol * mean, 0.5 * (ci95[1] - ci95[0])))
 
 
 def _onto(source, grid, x: np.ndarray) -> np.ndarray:

@@ -276,7 +276,7 @@ def cmd_check(args) -> int:
     import numpy as np
 
     from .solving.segment import SegmentController
-    from .verification.closed_loop import closed_loop, plot, sample_states
+    from .verification.closed_loop import DT_SETTLED, closed_loop, plot, sample_states
 
     if args.plot:
         check_output_file(args.plot, args.force, example="plot.png")
@@ -293,7 +293,8 @@ def cmd_check(args) -> int:
     runs = args.runs or (2 if controller.problem.deterministic else DEFAULT_CHECK_RUNS)
     result = closed_loop(controller, np.stack(states, axis=1), runs=runs, dt=args.dt,
                          lookup=args.lookup, seed=args.seed, max_time=args.max_time,
-                         edges=args.edges, avoid=args.avoid, progress=not args.quiet)
+                         edges=args.edges, avoid=args.avoid, progress=not args.quiet,
+                         dt_check=args.dt_check)
     if args.plot:
         plot(result, args.plot)
     rows = [f"{'state':34s} {'U':>9s} {'MC mean':>9s} {'95% CI':>21s} {'bias':>8s} "
@@ -302,7 +303,8 @@ def cmd_check(args) -> int:
         state = ",".join(f"{k}={v:.4g}" for k, v in s.state.items())
         rows.append(f"{state[:34]:34s} {s.U:9.2f} {s.mc_mean:9.2f} [{s.ci95[0]:8.2f}, {s.ci95[1]:8.2f}]"
                     f" {100 * s.bias:7.2f}% {s.reached:8.3f} {s.avoided:8.3f} {s.timeouts:8.3f}"
-                    f" {s.U_error:8.2f}{'' if s.within else '  *'}{'' if s.covered is not False else '  !'}")
+                    f" {s.U_error:8.2f}{'' if s.within else '  *'}{'' if s.covered is not False else '  !'}"
+                    f"{'  ~' if s.dt_settled is False else ''}")
     same = " (no noise: every run is the same)" if runs == 2 and not args.runs else ""
     rows.append(f"{sum(s.within for s in result.states)} of {len(result.states)} states within "
                 f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup, "
@@ -311,6 +313,9 @@ def cmd_check(args) -> int:
     if covered is not None:
         rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "
                     f"{len(result.states)} states (! not covered)")
+    if result.dt_settled is not None:
+        rows.append(result.dt_note() + " (~ moved)" if result.dt_note() else
+                    f"halving dt moved no flown mean by more than max({DT_SETTLED:.1%}, CI95)")
     note = result.wall_note()
     if note:
         rows.append(note)
@@ -611,6 +616,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "noise, whose runs are all the same)")
     p.add_argument("--dt", type=_positive_float, help="Euler-Maruyama step (default: a quarter of "
                    "the median time to cross a cell)")
+    p.add_argument("--dt-check", action="store_true", help="fly every state again at dt/2 and "
+                   "mark (~) those whose mean moved by more than max(0.5%%, CI95): there dt is too "
+                   "large to measure the controller (twice the time)")
     p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--max-time", type=_positive_float, help="paths running then are timeouts "

@@ -113,6 +113,69 @@ def test_check_says_where_u_and_the_flight_model_an_avoid_wall_differently():
         free.wall_note("5%")
 
 
+LINE = {"name": "line", "axis": [{"name": "x", "lo": -1.0, "hi": 4.0, "n": 21}],
+        "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}], "drift": {"x": "u"},
+        "target": {"x": [-1.0, 0.0]}, "costs": {"running": 1}}
+
+
+def test_the_dt_check_finds_a_flight_that_measures_its_time_step():
+    """dx = -dt to x <= 0, without noise: from x = 1.1 a flight at dt = 1/4 arrives at 5 steps
+    (1.25) and at dt = 1/8 at 9 (1.125), a change of exactly 1/9; from x = 1 both arrive at 1.0."""
+    from occtoolbox import problem_from_dict
+
+    controller, hjb, bk = solve_segment(problem_from_dict(LINE, "line"))
+    assert hjb.success and bk.success
+    result = closed_loop(controller, np.array([[1.1, 1.0]]), runs=2, dt=0.25, dt_check=True)
+    moved, settled = result.states
+    assert (moved.mc_mean, moved.half_dt_mean) == (1.25, 1.125)
+    assert math.isclose(moved.dt_change, 1 / 9) and moved.dt_settled is False
+    assert (settled.mc_mean, settled.half_dt_mean, settled.dt_settled) == (1.0, 1.0, True)
+    assert result.dt_settled == 1
+    note = result.dt_note()
+    assert "1 of 2 states" in note and "11.1%" in note and "dt of 0.0625 or less" in note
+    assert "1 settled when dt was halved" in repr(result)
+    assert "1 of 2" in result._repr_html_()
+    unchecked = closed_loop(controller, np.array([[1.1]]), runs=2, dt=0.25)
+    assert unchecked.dt_settled is None and unchecked.dt_note() is None
+    assert math.isnan(unchecked.states[0].dt_change) and unchecked.states[0].dt_settled is None
+
+
+def test_the_dt_check_measures_the_bgk_shift(brownian):
+    """Uncorrected, the exit time at dt exceeds the one at dt / 2 by BGK sigma (sqrt(dt) -
+    sqrt(dt / 2)) / m = 0.024 at dt = 0.02 to leading order (Broadie, Glasserman and Kou), which
+    the dt check sees at every state; with the continuity correction at dt = 0.0025 every state
+    settles. The next term of the expansion is O(dt) (the discrete reflection at x = 0 adds to it):
+    seeds 8, 10 and 12 measured 1.14, 1.17 and 1.20 times the leading term."""
+    dt = 0.02
+    raw = closed_loop(brownian, STATES, runs=40_000, dt=dt, edges="reflect", seed=8,
+                      correction=False, dt_check=True)
+    shift = np.array([s.mc_mean - s.half_dt_mean for s in raw.states])
+    expected = BGK * (math.sqrt(dt) - math.sqrt(dt / 2))
+    assert expected <= float(shift.mean()) <= 1.3 * expected, (shift, expected)
+    assert raw.dt_settled == 0 and "4 of 4 states" in raw.dt_note()
+    corrected = closed_loop(brownian, STATES, runs=20_000, dt=0.0025, edges="reflect", seed=9,
+                            dt_check=True)
+    assert corrected.dt_settled == len(STATES[0]) and corrected.dt_note() is None
+
+
+def test_check_dt_check_command(tmp_path, capsys):
+    from occtoolbox import problem_from_dict
+
+    controller, _, _ = solve_segment(problem_from_dict(LINE, "line"))
+    f = controller.save(tmp_path / "line.npz")
+    assert main(["check", str(f), "--state", "x=1.1", "--state", "x=1", "--dt", "0.25",
+                 "--dt-check", "--json", "--quiet"]) == 0
+    payload = json.loads(capsys.readouterr().out)
+    assert payload["dt_settled"] == 1 and "1 of 2 states" in payload["dt_note"]
+    assert [row["dt_settled"] for row in payload["states"]] == [False, True]
+    assert payload["states"][0]["half_dt_mean"] == 1.125
+    assert main(["check", str(f), "--state", "x=1.1", "--dt", "0.25", "--dt-check", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "~" in text and "when dt was halved" in text
+    assert main(["check", str(f), "--state", "x=1", "--dt", "0.25", "--quiet"]) == 0
+    assert "halved" not in capsys.readouterr().out
+
+
 def test_results_depend_on_the_seed_only(brownian):
     a = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
     b = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)

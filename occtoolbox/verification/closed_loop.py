@@ -21,13 +21,13 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numba import njit, prange
 
 from occtoolbox.core._html import html_table
-from occtoolbox.core.checks import boolean, choice, finite_points, integer, real, seed
+from occtoolbox.core.checks import MAX_SEED, boolean, choice, finite_points, integer, real, seed
 from occtoolbox.core.progress import Progress
 from occtoolbox.core.table_kernels import angle_lookup, grid_lookup, in_box
 from occtoolbox.definition.expressions import python_source
@@ -46,6 +46,10 @@ RUNNING, REACHED, STOPPED, NONFINITE = 0, 1, 2, 3
 MAX_DT_FACTOR = 40.0
 #: Largest Monte Carlo accepted, in path-steps (an upper bound: finished paths stop).
 MAX_PATH_STEPS = 5e11
+#: ``closed_loop(dt_check=True)``: a state's flown mean has settled in the time step where halving dt
+#: moves it by at most this fraction, or by no more than the two flights' CIs combined (the
+#: accuracy issue asks for a time-step bias under 0.5%).
+DT_SETTLED = 0.005
 
 _KERNELS: dict = {}
 
@@ -231,6 +235,30 @@ class StateCheck:
     #: Fraction of paths that went beyond a grid edge lying in the avoid set (``avoid_walls``),
     #: where U's chains hold a path that this flight does not.
     past_wall: float = 0.0
+    #: With ``closed_loop(dt_check=True)``: the mean and 95% CI of a second, independent flight of
+    #: the state at dt / 2 (NaN without it).
+    half_dt_mean: float = math.nan
+    half_dt_ci95: tuple[float, float] = (math.nan, math.nan)
+
+    @property
+    def dt_change(self) -> float:
+        """``MC(dt) / MC(dt / 2) - 1``: how far the flown mean moved when dt was halved (NaN
+        without the dt check)."""
+        if not (math.isfinite(self.half_dt_mean) and self.half_dt_mean > 0):
+            return math.nan
+        return self.mc_mean / self.half_dt_mean - 1.0
+
+    @property
+    def dt_settled(self) -> bool | None:
+        """Whether the flown mean has settled in the time step: halving dt moved it by at most
+        max(:data:`DT_SETTLED` of it, the two CI half-widths combined). ``None`` without the dt
+        check."""
+        if math.isnan(self.half_dt_mean):
+            return None
+        moved = abs(self.mc_mean - self.half_dt_mean)
+        noise = math.hypot(0.5 * (self.ci95[1] - self.ci95[0]),
+                           0.5 * (self.half_dt_ci95[1] - self.half_dt_ci95[0]))
+        return bool(math.isfinite(moved) and moved <= max(DT_SETTLED * self.half_dt_mean, noise))
 
     @property
     def within(self) -> bool:
@@ -253,7 +281,10 @@ class StateCheck:
                 "bias": self.bias, "reached": self.reached, "avoided": self.avoided,
                 "timeouts": self.timeouts, "runs": self.runs, "within": self.within,
                 "U_error": self.U_error if math.isfinite(self.U_error) else None,
-                "covered": self.covered, "past_wall": self.past_wall}
+                "covered": self.covered, "past_wall": self.past_wall,
+                **({} if self.dt_settled is None else {
+                    "half_dt_mean": self.half_dt_mean, "half_dt_ci95": list(self.half_dt_ci95),
+                    "dt_change": self.dt_change, "dt_settled": self.dt_settled})}
 
 
 @dataclass(frozen=True)
@@ -282,6 +313,8 @@ class ClosedLoopResult:
             ("estimate covers", "no estimate" if self.covered is None else
              f"{self.covered} of {len(self.states)}"),
             ("worst |bias|", f"{100 * worst:.2f}%"), ("dt", f"{self.dt:g}"),
+            ("settled when dt was halved", "not checked" if self.dt_settled is None else
+             f"{self.dt_settled} of {len(self.states)}"),
             ("lookup", self.lookup), ("edges", self.edges), ("seed", self.seed),
             ("seconds", f"{self.seconds:.1f}")])
 
@@ -291,13 +324,37 @@ class ClosedLoopResult:
         flags = [s.covered for s in self.states if s.covered is not None]
         return sum(flags) if flags else None
 
+    @property
+    def dt_settled(self) -> int | None:
+        """States whose flown mean settled when dt was halved (``None`` without the dt check)."""
+        flags = [s.dt_settled for s in self.states if s.dt_settled is not None]
+        return sum(flags) if flags else None
+
     def to_dict(self) -> dict:
         return {"states": [s.to_dict() for s in self.states],
                 "settings": {"dt": self.dt, "lookup": self.lookup, "edges": self.edges,
                              "avoid": self.avoid, "seed": self.seed, "max_time": self.max_time},
                 "within": sum(s.within for s in self.states), "covered": self.covered,
                 "avoid_walls": list(self.avoid_walls), "wall_note": self.wall_note(),
+                "dt_settled": self.dt_settled, "dt_note": self.dt_note(),
                 "seconds": round(self.seconds, 3)}
+
+    def dt_note(self) -> str | None:
+        """One line on the states whose flown mean moved when dt was halved, or None (also None
+        without the dt check).
+
+        There the flight measures its own time step, not the controller: a feedback law that
+        switches on a cell boundary chatters across it at a rate set by dt, so the mean can move by
+        several percent between dt and dt / 2 although each flight's CI is narrow
+        (docs/validation.md, "The time step")."""
+        moved = [s for s in self.states if s.dt_settled is False]
+        if not moved:
+            return None
+        changes = np.abs([s.dt_change for s in moved])
+        return (f"at {len(moved)} of {len(self.states)} states the flown mean moved by more than "
+                f"max({DT_SETTLED:.1%}, CI95) when dt was halved (median {np.median(changes):.1%}, "
+                f"up to {changes.max():.1%}): there dt = {self.dt:g} is too large for the flight to "
+                f"measure the controller; check again with a dt of {self.dt / 4:.3g} or less")
 
     def wall_note(self, touched: float = WALL_TOUCHED) -> str | None:
         """One line on the states outside max(2%, CI95) whose paths crossed an avoid wall, or None.
@@ -325,8 +382,10 @@ class ClosedLoopResult:
     def __repr__(self) -> str:
         inside = sum(s.within for s in self.states)
         worst = max((abs(s.bias) for s in self.states if math.isfinite(s.bias)), default=math.nan)
+        settled = ("" if self.dt_settled is None else
+                   f", {self.dt_settled} settled when dt was halved")
         return (f"ClosedLoopResult({len(self.states)} states, dt={self.dt:g}, {self.lookup} lookup: "
-                f"{inside} within max(2%, CI95), worst |bias| {worst:.3g})")
+                f"{inside} within max(2%, CI95), worst |bias| {worst:.3g}{settled})")
 
 
 def default_dt(problem, samples: int = 20_000, fraction: float = 0.25) -> float:
@@ -355,7 +414,8 @@ def default_dt(problem, samples: int = 20_000, fraction: float = 0.25) -> float:
 def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
                 lookup: str = "nearest", seed_: int = 0, max_time: float | None = None,
                 edges: str = "free", avoid: str = "pass", correction: bool = True,
-                progress: bool = False, record: int = 0, **kwargs) -> ClosedLoopResult:
+                progress: bool = False, record: int = 0, dt_check: bool = False,
+                **kwargs) -> ClosedLoopResult:
     """Monte Carlo of the closed loop from ``states``, against the controller's U.
 
     Parameters
@@ -381,6 +441,10 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     record : int
         Keep every step of the first ``record`` paths from the first state (``result.paths``, for
         pictures); a path that ended keeps its last state.
+    dt_check : bool
+        Fly every state a second time at ``dt / 2``, with independent noise (seed + 1), and report
+        whether its mean moved (``StateCheck.dt_settled``, ``ClosedLoopResult.dt_note``). It costs
+        twice the first flight.
 
     Returns
     -------
@@ -410,6 +474,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     seed_ = seed("seed", seed_)
     correction = boolean("correction", correction)
     record = integer("record", record, minimum=0, maximum=runs)
+    dt_check = boolean("dt_check", dt_check)
     suggested = default_dt(problem)
     dt = suggested if dt is None else real("dt", dt, positive=True)
     if dt > MAX_DT_FACTOR * suggested:
@@ -525,9 +590,16 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             float(reached.mean()), float(touched[sl].mean()),
             float(np.mean(status[sl] == RUNNING)), runs, float(U_error[j]), float(past[sl].mean())))
     recorded = None if trace is None else np.stack(trace, axis=-1).transpose(1, 0, 2)
-    return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time,
-                            time.perf_counter() - start, {"correction": correction},
-                            walls_named, recorded)
+    seconds = time.perf_counter() - start
+    if dt_check:
+        finer = closed_loop(controller, x0, runs=runs, dt=dt / 2, lookup=lookup,
+                            seed_=(seed_ + 1) % (MAX_SEED + 1), max_time=max_time, edges=edges,
+                            avoid=avoid, correction=correction, progress=progress)
+        results = [replace(s, half_dt_mean=f.mc_mean, half_dt_ci95=f.ci95)
+                   for s, f in zip(results, finer.states, strict=True)]
+        seconds += finer.seconds
+    return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time, seconds,
+                            {"correction": correction, "dt_check": dt_check}, walls_named, recorded)
 
 
 def avoid_walls(problem) -> tuple[str, ...]:
