@@ -25,6 +25,12 @@ from .core._io import check_output_file, dumps
 from .core.checks import MAX_SEED
 from .errors import ArgumentError, ConvergenceWarning, OcctError, UnusableResultError
 
+#: How V and U are read at a state (``query``, ``check``): interpolated between the nodes, or at
+#: the nearest node. The policy has its own ``--lookup``, as the controller flies it.
+VALUE_LOOKUPS = ("linear", "nearest")
+VALUE_LOOKUP_HELP = ("how V and U are read at the state: linear (default) interpolates the nodes' "
+                     "values, the better estimate between nodes; nearest reads the nearest node")
+
 
 def _emit(args, payload: dict, text: str) -> None:
     print(dumps(payload) if args.json else text)
@@ -116,16 +122,17 @@ def cmd_query(args) -> int:
     controller = SegmentController.load(args.file)
     x = controller.parse_state(args.state)
     controller.grid.require_inside(x, "--state")
-    V = float(controller.value(x, args.lookup)[0])
-    U = float(controller.expected_time(x, args.lookup)[0])
-    error = controller.expected_time_error(x, args.lookup)
+    V = float(controller.value(x, args.value_lookup)[0])
+    U = float(controller.expected_time(x, args.value_lookup)[0])
+    error = controller.expected_time_error(x, args.value_lookup)
     error = None if error is None or not np.isfinite(error[0]) else float(error[0])
     u = controller.control(x, args.lookup)
     u = float(u[0]) if u.ndim == 1 else u[0].tolist()
     payload = {"V": V, "U": U, "U_error": error, "u": u}
     spread = (f" +- {error:.3g} (a posteriori estimate)" if error is not None else
               "   (no error estimate: solved with bk = 'kolmogorov')")
-    _emit(args, payload, f"state {args.state} ({args.lookup} lookup)\nV = {V:.6g}\nU = {U:.6g}"
+    _emit(args, payload, f"state {args.state} (control: {args.lookup} lookup; V and U: "
+          f"{args.value_lookup})\nV = {V:.6g}\nU = {U:.6g}"
           f"{spread}\nu = {u}")
     return 0
 
@@ -294,7 +301,7 @@ def cmd_check(args) -> int:
     result = closed_loop(controller, np.stack(states, axis=1), runs=runs, dt=args.dt,
                          lookup=args.lookup, seed=args.seed, max_time=args.max_time,
                          edges=args.edges, avoid=args.avoid, progress=not args.quiet,
-                         dt_check=args.dt_check)
+                         dt_check=args.dt_check, value_lookup=args.value_lookup)
     if args.plot:
         plot(result, args.plot)
     rows = [f"{'state':34s} {'U':>9s} {'MC mean':>9s} {'95% CI':>21s} {'bias':>8s} "
@@ -307,7 +314,8 @@ def cmd_check(args) -> int:
                     f"{'  ~' if s.dt_settled is False else ''}")
     same = " (no noise: every run is the same)" if runs == 2 and not args.runs else ""
     rows.append(f"{sum(s.within for s in result.states)} of {len(result.states)} states within "
-                f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup, "
+                f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup "
+                f"(U: {result.value_lookup}), "
                 f"{runs} runs per state{same}, seed {result.seed}, {result.seconds:.1f} s")
     covered = result.covered
     if covered is not None:
@@ -587,7 +595,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = common(sub.add_parser("query", help="V, U and u of a saved controller at a state"))
     p.add_argument("file", help="controller file written by solve")
     p.add_argument("--state", required=True, help="e.g. r=204,phi=0,alpha=0 (file units)")
-    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
+    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest",
+                   help="how the control is read: as the controller flies it (default nearest)")
+    p.add_argument("--value-lookup", choices=VALUE_LOOKUPS, default="linear",
+                   help=VALUE_LOOKUP_HELP)
     p.set_defaults(func=cmd_query)
 
     p = common(sub.add_parser("simulate", help="Monte Carlo of a multi-vehicle scenario"))
@@ -619,7 +630,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt-check", action="store_true", help="fly every state again at dt/2 and "
                    "mark (~) those whose mean moved by more than max(0.5%%, CI95): there dt is too "
                    "large to measure the controller (twice the time)")
-    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
+    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest",
+                   help="how the policy is read: as the controller flies it (default nearest)")
+    p.add_argument("--value-lookup", choices=VALUE_LOOKUPS, default="linear",
+                   help=VALUE_LOOKUP_HELP.replace("V and U", "U and its error estimate"))
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--max-time", type=_positive_float, help="paths running then are timeouts "
                    "(default 10 max U)")

@@ -176,6 +176,31 @@ def test_check_dt_check_command(tmp_path, capsys):
     assert "halved" not in capsys.readouterr().out
 
 
+def test_u_between_nodes_is_interpolated(brownian, tmp_path, capsys):
+    """Between the nodes U is read by linear interpolation unless asked otherwise: against the
+    closed form at mid-cell states it is as close as the chain's own error at the nodes (0.007),
+    while the nearest node is off by up to half a cell of travel (0.022); at a node both agree.
+    `query` reads V and U the same way, and the control as it is flown."""
+    x = np.array([[0.525, 1.025, 1.525, 0.5]])
+    exact = brownian_exact(x[0])
+    linear = closed_loop(brownian, x, runs=2, dt=0.01, edges="reflect")
+    nearest = closed_loop(brownian, x, runs=2, dt=0.01, edges="reflect", value_lookup="nearest")
+    assert linear.value_lookup == "linear" and linear.to_dict()["settings"]["value_lookup"] == "linear"
+    err_linear = np.array([s.U for s in linear.states]) - exact
+    err_nearest = np.array([s.U for s in nearest.states]) - exact
+    assert np.abs(err_linear).max() <= 0.008, err_linear
+    assert np.abs(err_nearest[:3]).max() >= 0.015, err_nearest
+    assert linear.states[3].U == nearest.states[3].U
+    f = brownian.save(tmp_path / "b.npz")
+    assert main(["query", str(f), "--state", "x=1.525", "--json"]) == 0
+    q = json.loads(capsys.readouterr().out)
+    assert q["U"] == pytest.approx(linear.states[2].U, rel=1e-12)
+    assert main(["query", str(f), "--state", "x=1.525", "--value-lookup", "nearest", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["U"] == pytest.approx(nearest.states[2].U, rel=1e-12)
+    with pytest.raises(ArgumentError, match="value_lookup"):
+        closed_loop(brownian, x, runs=2, value_lookup="cubic")
+
+
 def test_results_depend_on_the_seed_only(brownian):
     a = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
     b = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)

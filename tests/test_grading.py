@@ -262,6 +262,40 @@ def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
     assert within >= 14, [(s.U, s.mc_mean) for s in result.states]
 
 
+@pytest.mark.slow
+def test_the_accurate_double_integrator_reads_as_the_closed_loop():
+    """The graded 301² double integrator, flown 4000 times at dt 0.0005 from the 20 states within 3
+    cells of the box and 20 random states of the 41² file's grid (the benchmark's states, seed 23 and
+    seed 1): U within max(5%, CI95) of the flight at 18 or more near the box, within max(2%, CI95)
+    at 19 or more at random (docs/validation.md, "Every shipped problem": 20 and 20 measured). About
+    two minutes on 2 cores."""
+    from types import SimpleNamespace
+
+    from occtoolbox import load_problem
+    from occtoolbox.definition.sets import cells_outside
+    from occtoolbox.verification.closed_loop import closed_loop, sample_states
+
+    reference = load_problem(path("double_integrator_2d.toml"))
+    free = ~(reference.target_mask | reference.avoid_mask)
+    cells = cells_outside(reference.target, reference.grid, reference.coordinates)
+    near = np.flatnonzero(free & (cells <= 3 + 1e-9))
+    problem = load_problem(path("double_integrator_2d_accurate.toml"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    sets = {"near": (reference.coordinates[:, np.sort(np.random.default_rng(23).choice(near, 20,
+                                                                                       replace=False))],
+                     0.05, 18),
+            "random": (sample_states(SimpleNamespace(problem=reference), 20, 1), 0.02, 19)}
+    for name, (x, tol, need) in sets.items():
+        y = np.stack([problem.grid.axes[d].from_display(x[d]) for d in range(2)])
+        result = closed_loop(controller, y, runs=4000, dt=0.0005, seed=23)
+        within = sum(abs(s.U - s.mc_mean) <= max(tol * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
+                     for s in result.states)
+        assert within >= need, (name, [(s.U, s.mc_mean) for s in result.states])
+
+
 @pytest.mark.parametrize("kwargs, match", [
     ({"grade": (0.0, -1.0)}, "grade width must be positive"),
     ({"grade": (0.0,)}, "grade is \\(centre, width\\)"),

@@ -305,6 +305,8 @@ class ClosedLoopResult:
     avoid_walls: tuple[str, ...] = ()
     #: The recorded paths (``closed_loop(record=N)``): shape ``(N, ndim, steps + 1)``, internal units.
     paths: np.ndarray | None = field(default=None, repr=False, compare=False)
+    #: How U and its error estimate were read at the states (``closed_loop(value_lookup=...)``).
+    value_lookup: str = "linear"
 
     def _repr_html_(self) -> str:
         worst = max((abs(s.bias) for s in self.states if math.isfinite(s.bias)), default=math.nan)
@@ -332,8 +334,9 @@ class ClosedLoopResult:
 
     def to_dict(self) -> dict:
         return {"states": [s.to_dict() for s in self.states],
-                "settings": {"dt": self.dt, "lookup": self.lookup, "edges": self.edges,
-                             "avoid": self.avoid, "seed": self.seed, "max_time": self.max_time},
+                "settings": {"dt": self.dt, "lookup": self.lookup, "value_lookup": self.value_lookup,
+                             "edges": self.edges, "avoid": self.avoid, "seed": self.seed,
+                             "max_time": self.max_time},
                 "within": sum(s.within for s in self.states), "covered": self.covered,
                 "avoid_walls": list(self.avoid_walls), "wall_note": self.wall_note(),
                 "dt_settled": self.dt_settled, "dt_note": self.dt_note(),
@@ -415,7 +418,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
                 lookup: str = "nearest", seed_: int = 0, max_time: float | None = None,
                 edges: str = "free", avoid: str = "pass", correction: bool = True,
                 progress: bool = False, record: int = 0, dt_check: bool = False,
-                **kwargs) -> ClosedLoopResult:
+                value_lookup: str = "linear", **kwargs) -> ClosedLoopResult:
     """Monte Carlo of the closed loop from ``states``, against the controller's U.
 
     Parameters
@@ -429,7 +432,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     dt : float, optional
         Euler-Maruyama step; default :func:`default_dt`.
     lookup : {'nearest', 'linear'}
-        How the policy and U are read between grid points.
+        How the policy is read between grid points: as the controller flies it.
     seed_ : int
         Seed of the noise (also accepted as ``seed=``).
     max_time : float, optional
@@ -445,6 +448,12 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         Fly every state a second time at ``dt / 2``, with independent noise (seed + 1), and report
         whether its mean moved (``StateCheck.dt_settled``, ``ClosedLoopResult.dt_note``). It costs
         twice the first flight.
+    value_lookup : {'linear', 'nearest'}
+        How U and its error estimate are read at the states. U at a node is the expected time from
+        that node; between nodes, multilinear interpolation is the better estimate of the time
+        from the state itself (on the 301² graded double integrator's near-box states, drawn off its
+        nodes: 19 of 20 within 5% of the flight against 14 for the nearest node). At grid nodes the
+        two agree.
 
     Returns
     -------
@@ -475,6 +484,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     correction = boolean("correction", correction)
     record = integer("record", record, minimum=0, maximum=runs)
     dt_check = boolean("dt_check", dt_check)
+    choice("value_lookup", value_lookup, ("nearest", "linear"))
     suggested = default_dt(problem)
     dt = suggested if dt is None else real("dt", dt, positive=True)
     if dt > MAX_DT_FACTOR * suggested:
@@ -571,8 +581,8 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     bar.close(k, float(active.size))
 
     results = []
-    U = controller.expected_time(x0, lookup=lookup)
-    U_error = controller.expected_time_error(x0, lookup=lookup)
+    U = controller.expected_time(x0, lookup=value_lookup)
+    U_error = controller.expected_time_error(x0, lookup=value_lookup)
     U_error = np.full(x0.shape[1], np.nan) if U_error is None else U_error
     for j in range(x0.shape[1]):
         sl = slice(j * runs, (j + 1) * runs)
@@ -594,12 +604,14 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     if dt_check:
         finer = closed_loop(controller, x0, runs=runs, dt=dt / 2, lookup=lookup,
                             seed_=(seed_ + 1) % (MAX_SEED + 1), max_time=max_time, edges=edges,
-                            avoid=avoid, correction=correction, progress=progress)
+                            avoid=avoid, correction=correction, progress=progress,
+                            value_lookup=value_lookup)
         results = [replace(s, half_dt_mean=f.mc_mean, half_dt_ci95=f.ci95)
                    for s, f in zip(results, finer.states, strict=True)]
         seconds += finer.seconds
     return ClosedLoopResult(tuple(results), dt, lookup, edges, avoid, seed_, max_time, seconds,
-                            {"correction": correction, "dt_check": dt_check}, walls_named, recorded)
+                            {"correction": correction, "dt_check": dt_check}, walls_named, recorded,
+                            value_lookup)
 
 
 def avoid_walls(problem) -> tuple[str, ...]:
