@@ -51,6 +51,42 @@ def test_nearest_and_linear_lookups(small_intercept_controller):
         c.expected_time(x, "cubic")
 
 
+def test_an_angle_lookup_is_the_direction_of_its_corners_unit_vectors():
+    """Four corners of a cell at 11, 135, 135 and -135 degrees with weights 0.003, 0.495, 0.003
+    and 0.499 (a graded boat's grid at its target's corner): the mean heading is about 180 degrees,
+    the direction of the weighted unit vectors, in SegmentController's lookup and in the closed
+    loop's kernel alike. Turning from the first corner's value gave about 0, a heading away from
+    the target. Where the vectors cancel, both take the heaviest corner."""
+    import math
+
+    from occtoolbox.core.table_kernels import angle_lookup
+    from occtoolbox.solving.segment import _corner_sum
+
+    values = np.array([0.196, 2.356, 2.356, -2.356])  # flat order of a 2 x 2 grid
+    weight = np.array([[0.003, 0.495, 0.003, 0.499]])  # corners in the kernel's bit order
+    corners = np.array([[0, 2, 1, 3]])  # corner bit d picks the upper node on axis d
+    expected = math.atan2(float((weight * np.sin(values[corners])).sum()),
+                          float((weight * np.cos(values[corners])).sum()))
+    assert abs(abs(expected) - math.pi) < 0.02
+    ours = float(_corner_sum(values, corners, weight, True)[0])
+    assert ours == pytest.approx(expected, abs=1e-12)
+    lo, step = np.zeros(2), np.ones(2)
+    n, periodic = np.array([2, 2]), np.zeros(2, dtype=np.bool_)
+    # the state whose corner weights those are: t0 = 0.495 + 0.499 along axis 0, and so on
+    t0 = weight[0, 1] + weight[0, 3]
+    t1 = weight[0, 2] + weight[0, 3]
+    X = np.array([[t0], [t1]])
+    kernel = angle_lookup(values, X, 0, lo, step, n, periodic, True)
+    # the weights of that state are products, close to the ones above: compare with its own mean
+    w = np.array([(1 - t0) * (1 - t1), t0 * (1 - t1), (1 - t0) * t1, t0 * t1])
+    own = math.atan2(float((w * np.sin(values[corners[0]])).sum()),
+                     float((w * np.cos(values[corners[0]])).sum()))
+    assert kernel == pytest.approx(own, abs=1e-12) and abs(abs(kernel) - math.pi) < 0.05
+    opposite = np.array([0.5, 0.5 - math.pi, 0.5, 0.5 - math.pi])
+    even = np.array([[0.25, 0.25, 0.25, 0.26]])
+    assert float(_corner_sum(opposite, corners, even, True)[0]) == pytest.approx(0.5 - math.pi)
+
+
 def test_save_load_roundtrip(tmp_path, small_intercept_controller, small_intercept):
     c = small_intercept_controller
     f = c.save(tmp_path / "c.npz")

@@ -155,7 +155,8 @@ def test_the_size_report_counts_the_tables(compiled):
     code = re.sub(r"/\*.*?\*/", "", text, flags=re.S)
     called = set(re.findall(r"(?<![\w.])([a-z_]\w*)\s*\(", code))
     ours = {name for name in called if name.startswith("occ_")}
-    assert called - ours - {"if", "for", "sizeof"} <= {"floor", "fmod"}, called - ours
+    assert called - ours - {"if", "for", "sizeof"} <= {"floor", "fmod", "cos", "sin", "hypot", "atan2"}, (
+        called - ours)
 
 
 def _fly(controller, control, seed: int, paths: int = 40, dt: float = 0.02, steps: int = 3000):

@@ -262,6 +262,33 @@ def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
     assert within >= 14, [(s.U, s.mc_mean) for s in result.states]
 
 
+def test_a_graded_boat_flown_with_linear_lookup_arrives_from_every_state():
+    """The boat in a current (no noise) on a 201² grid graded toward its box (width 1), flown with
+    linear lookup of the heading from the 40 seeded random states of the shipped file's grid. Seven
+    of them never arrived while a heading was interpolated by turning from the first corner's value
+    (135 and -135 degrees at the box's corner gave 0, away from it); as the direction of the
+    corners' unit vectors, every path arrives within 1.05 U plus one cell's crossing (0.09 / 0.5)."""
+    from types import SimpleNamespace
+
+    from occtoolbox import load_problem, problem_from_dict
+    from occtoolbox.definition.problem_file import read_toml
+    from occtoolbox.verification.closed_loop import closed_loop, sample_states
+
+    shipped = load_problem(path("boat_current_2d.toml"))
+    data = read_toml(path("boat_current_2d.toml"))
+    for axis in data["axis"]:
+        axis.update(n=201, grade={"centre": 0.0, "width": 1.0})
+    problem = problem_from_dict(data, "graded boat")
+    controller, hjb, bk = solve_segment(problem)
+    assert hjb.success and bk.success
+    x = np.hstack([sample_states(SimpleNamespace(problem=shipped), 20, seed) for seed in (1, 2)])
+    y = np.stack([problem.grid.axes[d].from_display(x[d]) for d in range(2)])
+    result = closed_loop(controller, y, runs=2, dt=0.0005, lookup="linear")
+    for s in result.states:
+        assert s.reached == 1.0, s
+        assert s.mc_mean <= 1.05 * s.U + 0.09 / 0.5, s
+
+
 @pytest.mark.slow
 def test_the_accurate_double_integrator_reads_as_the_closed_loop():
     """The graded 301² double integrator, flown 4000 times at dt 0.0005 from the 20 states within 3

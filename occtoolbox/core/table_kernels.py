@@ -57,19 +57,25 @@ def grid_lookup(values, X, i, lo, step, n, periodic, linear):
 
 @njit(cache=True, error_model="numpy")
 def angle_lookup(values, X, i, lo, step, n, periodic, linear):
-    """:func:`grid_lookup` of an angle table (radians, ``ControlSet.periodic``): linear lookups
-    interpolate along the shorter arc from the first corner's value and wrap into ``[-pi, pi)``,
-    as ``SegmentController.control`` does."""
+    """:func:`grid_lookup` of an angle table (radians, ``ControlSet.periodic``): a linear lookup is
+    the direction of the corners' weighted unit vectors (the heaviest corner's value where they
+    cancel), wrapped into ``[-pi, pi)``, as ``SegmentController.control`` computes it."""
     ndim = X.shape[0]
     if not linear:
         return values[nearest_index(X, i, lo, step, n, periodic)]
-    first = values[corner_weight(X, i, lo, step, n, periodic, 0)[0]]
-    turn = 0.0
+    cos_sum = 0.0
+    sin_sum = 0.0
+    heaviest = values[corner_weight(X, i, lo, step, n, periodic, 0)[0]]
+    most = -1.0
     for corner in range(2 ** ndim):
         flat, weight = corner_weight(X, i, lo, step, n, periodic, corner)
-        if weight != 0.0:
-            turn += weight * ((values[flat] - first + math.pi) % (2 * math.pi) - math.pi)
-    return (first + turn + math.pi) % (2 * math.pi) - math.pi
+        cos_sum += weight * math.cos(values[flat])
+        sin_sum += weight * math.sin(values[flat])
+        if weight > most:
+            most = weight
+            heaviest = values[flat]
+    angle = heaviest if math.hypot(cos_sum, sin_sum) <= 1e-12 else math.atan2(sin_sum, cos_sum)
+    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 @njit(cache=True, error_model="numpy")

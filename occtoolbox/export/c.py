@@ -1,5 +1,5 @@
-"""A controller as C99 for an embedded target: one header and one source file, no heap, and no libm
-beyond ``floor`` and ``fmod``.
+"""A controller as C99 for an embedded target: one header and one source file, no heap, and libm
+(``floor`` and ``fmod``; ``cos``, ``sin``, ``hypot`` and ``atan2`` for an angle's linear lookup).
 
 The table is the policy as flown (the target-face rule included: target nodes carry the greedy
 control, as :meth:`SegmentController.control` reads them), one small unsigned integer per grid
@@ -58,7 +58,7 @@ int occ_control(const double *x, double *u);
 """
 
 _SOURCE = """{mark}
-/* The tables and lookups of {header}; C99, no heap, libm's floor and fmod only. */
+/* The tables and lookups of {header}; C99, no heap, libm only. */
 #include <math.h>
 #include <stdint.h>
 #include "{header}"
@@ -155,7 +155,7 @@ int occ_control_linear(const double *x, double *u)
 {{
     long lower[OCC_NDIM];
     double frac[OCC_NDIM];
-    double first[OCC_NU];
+    double cos_sum[OCC_NU], sin_sum[OCC_NU], heaviest[OCC_NU], most[OCC_NU];
     long corner;
     int d, c;
     if (!occ_finite(x)) {{
@@ -180,7 +180,10 @@ int occ_control_linear(const double *x, double *u)
     }}
     for (c = 0; c < OCC_NU; ++c) {{
         u[c] = 0.0;
-        first[c] = 0.0; /* set at corner 0, before it is read */
+        cos_sum[c] = 0.0;
+        sin_sum[c] = 0.0;
+        heaviest[c] = 0.0;
+        most[c] = -1.0;
     }}
     for (corner = 0; corner < (1L << OCC_NDIM); ++corner) {{
         double w = 1.0;
@@ -196,15 +199,24 @@ int occ_control_linear(const double *x, double *u)
         }}
         for (c = 0; c < OCC_NU; ++c) {{
             double v = occ_values[(long)occ_policy[flat] * OCC_NU + c];
-            if (corner == 0) {{
-                first[c] = v;
+            if (occ_angle[c]) {{
+                cos_sum[c] += w * cos(v);
+                sin_sum[c] += w * sin(v);
+                if (w > most[c]) {{
+                    most[c] = w;
+                    heaviest[c] = v;
+                }}
+            }} else {{
+                u[c] += w * v;
             }}
-            u[c] += w * (occ_angle[c] ? occ_wrap(v - first[c]) : v);
         }}
     }}
     for (c = 0; c < OCC_NU; ++c) {{
         if (occ_angle[c]) {{
-            u[c] = occ_wrap(first[c] + u[c]);
+            /* the direction of the corners' weighted unit vectors; the heaviest corner's value
+               where they cancel */
+            u[c] = occ_wrap(hypot(cos_sum[c], sin_sum[c]) <= 1e-12 ? heaviest[c]
+                            : atan2(sin_sum[c], cos_sum[c]));
         }}
     }}
     return 0;

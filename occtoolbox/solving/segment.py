@@ -370,21 +370,36 @@ class SegmentController:
                                       "again") from None
 
 
+#: A linear lookup of an angle takes the heaviest corner's value where the weighted unit vectors
+#: of the corners sum to at most this length (opposite headings with equal weights).
+ANGLE_CANCELLED = 1e-12
+
+
 def _corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
     """Multilinear interpolation from the corner indices and weights of ``Grid.corner_weights``,
-    summed corner by corner as ``Grid.interpolate`` sums them. An angle is interpolated along the
-    shorter arc from the first corner's value, and wrapped into ``[-pi, pi)``."""
+    summed corner by corner as ``Grid.interpolate`` sums them.
+
+    An angle is the direction of the weighted sum of its corners' unit vectors, wrapped into
+    ``[-pi, pi)``: between two corners that lies on the shorter arc, and it does not depend on
+    which corner comes first. (Turning from the first corner's value, as before, put the mean of
+    135 and -135 degrees, seen from a third corner at 11 degrees, at 0 instead of 180, and a boat
+    steered that way at a target's corner never arrived.) Where the vectors cancel, the heaviest
+    corner's value is taken.
+    """
     values = table[index]
     if not angle:
         out = np.zeros(index.shape[0])
         for corner in range(index.shape[1]):
             out += weight[:, corner] * values[:, corner]
         return out
-    first = values[:, 0]
-    turn = np.zeros(index.shape[0])
+    cos_sum = np.zeros(index.shape[0])
+    sin_sum = np.zeros(index.shape[0])
     for corner in range(index.shape[1]):
-        turn += weight[:, corner] * wrap_angle(values[:, corner] - first)
-    return wrap_angle(first + turn)
+        cos_sum += weight[:, corner] * np.cos(values[:, corner])
+        sin_sum += weight[:, corner] * np.sin(values[:, corner])
+    heaviest = values[np.arange(index.shape[0]), np.argmax(weight, axis=1)]
+    cancelled = np.hypot(cos_sum, sin_sum) <= ANGLE_CANCELLED
+    return wrap_angle(np.where(cancelled, heaviest, np.arctan2(sin_sum, cos_sum)))
 
 
 def _bad(path, why: str) -> ControllerFileError:
