@@ -55,6 +55,12 @@ def grid_lookup(values, X, i, lo, step, n, periodic, linear):
     return acc
 
 
+#: A linear lookup of an angle takes the heaviest corner's value where the weighted unit vectors
+#: of the corners sum to at most this length (opposite headings with equal weights). The C export
+#: writes the same number.
+ANGLE_CANCELLED = 1e-12
+
+
 @njit(cache=True, error_model="numpy")
 def angle_lookup(values, X, i, lo, step, n, periodic, linear):
     """:func:`grid_lookup` of an angle table (radians, ``ControlSet.periodic``): a linear lookup is
@@ -74,7 +80,8 @@ def angle_lookup(values, X, i, lo, step, n, periodic, linear):
         if weight > most:
             most = weight
             heaviest = values[flat]
-    angle = heaviest if math.hypot(cos_sum, sin_sum) <= 1e-12 else math.atan2(sin_sum, cos_sum)
+    angle = (heaviest if math.hypot(cos_sum, sin_sum) <= ANGLE_CANCELLED
+             else math.atan2(sin_sum, cos_sum))
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 

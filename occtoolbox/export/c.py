@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from occtoolbox.core._io import SOFTWARE, check_output_folder, write_atomic
+from occtoolbox.core.table_kernels import ANGLE_CANCELLED
 from occtoolbox.errors import ArgumentError
 
 #: The files an export writes into its folder.
@@ -215,7 +216,7 @@ int occ_control_linear(const double *x, double *u)
         if (occ_angle[c]) {{
             /* the direction of the corners' weighted unit vectors; the heaviest corner's value
                where they cancel */
-            u[c] = occ_wrap(hypot(cos_sum[c], sin_sum[c]) <= 1e-12 ? heaviest[c]
+            u[c] = occ_wrap(hypot(cos_sum[c], sin_sum[c]) <= {cancelled} ? heaviest[c]
                             : atan2(sin_sum[c], cos_sum[c]));
         }}
     }}
@@ -296,6 +297,7 @@ def export_c(controller, path: str | Path, overwrite: bool = False,
         "values": _numbers(values.ravel(), _double),
         "index_type": index_type,
         "policy": _numbers(np.asarray(controller.policy_grid, dtype=np.int64), str),
+        "cancelled": _double(ANGLE_CANCELLED),
     }
     folder.mkdir(parents=True, exist_ok=True)
     write_atomic(folder / HEADER, _HEADER.format(**fields).encode(), overwrite=True)

@@ -15,6 +15,7 @@ from occtoolbox.chains.chain import MarkovChain, build_chain
 from occtoolbox.core._html import html_table
 from occtoolbox.core._io import check_output_file, npz_bytes, write_atomic
 from occtoolbox.core.checks import choice, require_memory
+from occtoolbox.core.table_kernels import ANGLE_CANCELLED
 from occtoolbox.definition.dynamics import ControlSet, wrap_angle
 from occtoolbox.definition.grid import Axis, Grid
 from occtoolbox.definition.problem import SegmentProblem
@@ -368,11 +369,6 @@ class SegmentController:
             raise ControllerFileError(f"{path}: not a valid occtoolbox controller file "
                                       f"({type(exc).__name__}: {str(exc)[:200]}); solve the problem "
                                       "again") from None
-
-
-#: A linear lookup of an angle takes the heaviest corner's value where the weighted unit vectors
-#: of the corners sum to at most this length (opposite headings with equal weights).
-ANGLE_CANCELLED = 1e-12
 
 
 def _corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
