@@ -101,8 +101,8 @@ def main() -> None:
     for name, (result, tol) in flights.items():
         rows = result.states
         # judged at dt and, with the second flight's mean and CI, at dt / 2
-        within = sum(_within(s.U, s.mc_mean, s.ci95, tol) for s in rows)
-        within_half = sum(_within(s.U, s.half_dt_mean, s.half_dt_ci95, tol) for s in rows)
+        within = sum(s.within_of(tol) for s in rows)
+        within_half = sum(s.within_of(tol, half_dt=True) for s in rows)
         report["sets"][name] = {
             "within": int(within), "within_at_half_dt": int(within_half), "of": len(rows),
             "tolerance": tol, "covered": result.covered,
@@ -132,11 +132,6 @@ def main() -> None:
               f"{r['of']}, median bias {100 * r['median_bias']:+.2f}%, settled in dt: "
               f"{r['dt_settled']} / {r['of']} (median change {100 * r['median_dt_change']:.2f}%, "
               f"up to {100 * r['max_dt_change']:.2f}%) ({r['seconds']:.0f} s)")
-
-
-def _within(U: float, mean: float, ci95, tol: float) -> bool:
-    """|U - MC| <= max(tol MC, the CI half-width)."""
-    return bool(abs(U - mean) <= max(tol * mean, 0.5 * (ci95[1] - ci95[0])))
 
 
 def _onto(source, grid, x: np.ndarray) -> np.ndarray:

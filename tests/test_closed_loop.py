@@ -134,6 +134,10 @@ def test_the_dt_check_finds_a_flight_that_measures_its_time_step():
     note = result.dt_note()
     assert "1 of 2 states" in note and "11.1%" in note and "dt of 0.0625 or less" in note
     assert "1 settled when dt was halved" in repr(result)
+    # U = 1.0195 at the node x = 1, within 2% of 1.0 at dt and dt / 2; U = 1.120 at x = 1.1
+    # (interpolated), 10% from the flight at dt = 1/4 and 0.4% from the one at dt = 1/8
+    assert settled.within_of(0.02) and settled.within_of(0.02, half_dt=True) and settled.within
+    assert not moved.within_of(0.05) and moved.within_of(0.05, half_dt=True)
     assert "1 of 2" in result._repr_html_()
     unchecked = closed_loop(controller, np.array([[1.1]]), runs=2, dt=0.25)
     assert unchecked.dt_settled is None and unchecked.dt_note() is None

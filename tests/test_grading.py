@@ -257,8 +257,7 @@ def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
     y = x.copy()
     y[0] = problem.grid.axes[0].from_display(x[0])
     result = closed_loop(controller, y, runs=4000, dt=0.05, seed=23)
-    within = sum(abs(s.U - s.mc_mean) <= max(0.05 * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
-                 for s in result.states)
+    within = sum(s.within_of(0.05) for s in result.states)
     assert within >= 14, [(s.U, s.mc_mean) for s in result.states]
 
 
@@ -318,8 +317,7 @@ def test_the_accurate_double_integrator_reads_as_the_closed_loop():
     for name, (x, tol, need) in sets.items():
         y = np.stack([problem.grid.axes[d].from_display(x[d]) for d in range(2)])
         result = closed_loop(controller, y, runs=4000, dt=0.0005, seed=23)
-        within = sum(abs(s.U - s.mc_mean) <= max(tol * s.mc_mean, 0.5 * (s.ci95[1] - s.ci95[0]))
-                     for s in result.states)
+        within = sum(s.within_of(tol) for s in result.states)
         assert within >= need, (name, [(s.U, s.mc_mean) for s in result.states])
 
 

@@ -263,9 +263,14 @@ class StateCheck:
     @property
     def within(self) -> bool:
         """|U - MC| <= max(2% of MC, the CI half-width): the accuracy target of the trust issue."""
-        half = 0.5 * (self.ci95[1] - self.ci95[0])
-        return bool(math.isfinite(self.mc_mean)
-                    and abs(self.U - self.mc_mean) <= max(0.02 * self.mc_mean, half))
+        return self.within_of(0.02)
+
+    def within_of(self, tol: float, half_dt: bool = False) -> bool:
+        """|U - MC| <= max(``tol`` MC, the CI half-width); with ``half_dt``, MC and its CI are the
+        dt / 2 flight's (``closed_loop(dt_check=True)``; False without it)."""
+        mean, ci95 = (self.half_dt_mean, self.half_dt_ci95) if half_dt else (self.mc_mean, self.ci95)
+        half = 0.5 * (ci95[1] - ci95[0])
+        return bool(math.isfinite(mean) and abs(self.U - mean) <= max(tol * mean, half))
 
     @property
     def covered(self) -> bool | None:
