@@ -67,13 +67,21 @@ CASCADE_REL_TOL = 1e-3
 
 
 def coarser_problem(problem):
-    """The same problem on a grid with every axis halved, or None if that would lose the target."""
+    """The same problem on a grid with every axis' step doubled, or None if that would lose the
+    target.
+
+    A bounded axis of ``n >= 5`` nodes gets ``n // 2 + 1`` over the same interval: every other
+    node where ``n`` is odd, a step ``2 (n - 1) / n`` times the old one where it is even. The
+    cascade interpolates from level to level, so the grids need not nest. Keeping an even axis
+    whole, as the cascade once did, left the paper grid's first coarse level (100 x 36 x 36) at a
+    quarter of the fine grid's states instead of an eighth, and it took a third of the HJB's time.
+    """
     axes = []
     for a in problem.grid.axes:
         if a.periodic:
             n = a.n // 2 if a.n % 2 == 0 and a.n >= 8 else a.n
         else:
-            n = (a.n - 1) // 2 + 1 if (a.n - 1) % 2 == 0 and a.n >= 5 else a.n
+            n = a.n // 2 + 1 if a.n >= 5 else a.n
         axes.append(replace(a, n=n))
     grid = Grid(tuple(axes))
     if grid.size == problem.grid.size:

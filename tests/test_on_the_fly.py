@@ -20,6 +20,7 @@ from occtoolbox.chains.on_the_fly import OnTheFlyChain
 from occtoolbox.definition.problem_file import read_toml
 from occtoolbox.errors import ArgumentError, DynamicsError, ProblemFileError, SolverNotFoundError
 from occtoolbox.problems import path as shipped
+from occtoolbox.solvers.mca_pi import coarser_problem
 from occtoolbox.solving.segment import solve_segment
 
 
@@ -137,11 +138,12 @@ def test_policy_iteration_on_the_fly_gives_the_stored_policy_iterations_values(n
 
 
 def test_policy_iteration_on_the_fly_starts_without_a_coarse_level():
-    """A grid that cannot be halved (12 x 6 x 6) has no cascade: ``mca-pi-otf`` starts from a rough
+    """A grid that cannot be halved (4 x 6 x 6) has no cascade: ``mca-pi-otf`` starts from a rough
     ``mca-mpi-otf`` value instead (from the boundary values PI stalls with an infinite bound), and
     gives ``mca-pi``'s V and policy."""
-    stored, on_the_fly = _pair("multi_vehicle_intercept", r={"n": 12}, phi={"step": 60},
+    stored, on_the_fly = _pair("multi_vehicle_intercept", r={"n": 4}, phi={"step": 60},
                                alpha={"step": 60})
+    assert coarser_problem(stored) is None
     options = SolveOptions(tol=1e-7)
     a = get_solver("mca-pi").solve(stored, build_chain(stored), options=options)
     b = get_solver("mca-pi-otf").solve(on_the_fly, options=options)
