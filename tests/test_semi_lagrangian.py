@@ -231,3 +231,45 @@ def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
 @functools.cache
 def _accurate():
     return solve_segment(load_problem(path("multi_vehicle_intercept_accurate.toml")))
+
+
+def test_entry_fraction_is_where_a_segment_crosses_into_the_box():
+    """The slab method: the last face crossed on the way in, on bounded and periodic axes."""
+    from occtoolbox.chains.semi_lagrangian import entry_fraction
+
+    plane = Grid((Axis("x", -2.0, 2.0, 41), Axis("y", -2.0, 2.0, 41)))
+    box = Box.of(x=(0.0, 1.0), y=(0.0, 1.0))
+    start = np.array([[-1.0, -1.0, 1.5], [-1.0, 0.5, -0.5]])
+    end = np.array([[0.5, 0.5, 0.9], [0.5, 0.5, 0.7]])
+    # through the corner's two faces at 2/3 of the way; through x = 0 alone; up through y = 0 at
+    # 5/12 of the way and down through x = 1 at 5/6: the later one
+    np.testing.assert_allclose(entry_fraction(plane, box, start, end), [2 / 3, 2 / 3, 5 / 6],
+                               rtol=1e-12)
+    ring = Grid((Axis("a", -np.pi, np.pi, 72, periodic=True),))
+    deg = np.pi / 180
+    window = Box.of(a=(-175 * deg, -170 * deg))
+    # from 175 deg up across the seam to 190 deg (= -170 deg): the face at 185 deg (= -175 deg)
+    # is 10 of its 15 degrees on; and from -160 deg down to -172 deg: the face at -170 at 10/12
+    np.testing.assert_allclose(
+        entry_fraction(ring, window, np.array([[175 * deg, -160 * deg]]),
+                       np.array([[190 * deg, -172 * deg]])), [2 / 3, 10 / 12], rtol=1e-12)
+
+
+def test_a_noise_free_line_is_charged_its_exact_time():
+    """dx = u dt, |u| <= 1, to the target x <= 0.5 on a grid of step 0.1: V and U are x - 0.5 at
+    every node, to rounding. A step that enters the target is charged until it crosses the face:
+    charged to the end of the substep it crossed in, the node at 0.6 took 0.1125 (courant 1.5,
+    4 substeps of 0.0375) and its error spread to every node behind it."""
+    definition = {"name": "line", "axis": [{"name": "x", "lo": 0.0, "hi": 2.0, "n": 21}],
+                  "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 2}],
+                  "drift": {"x": "u"}, "target": {"x": [0.0, 0.5]},
+                  "costs": {"running": 1, "penalty": 0},
+                  "scheme": {"name": "semi-lagrangian", "courant": 1.5},
+                  "solver": {"tol": 1e-12, "bk_tol": 1e-12}}
+    problem = problem_from_dict(definition)
+    controller, hjb, bk = solve_segment(problem)
+    x = problem.coordinates[0]
+    free = x > 0.5 + 1e-9
+    assert hjb.success and bk.success
+    np.testing.assert_allclose(controller.value_grid.ravel()[free], x[free] - 0.5, atol=1e-9)
+    np.testing.assert_allclose(controller.time_grid.ravel()[free], x[free] - 0.5, atol=1e-9)

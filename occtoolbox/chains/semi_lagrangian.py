@@ -6,7 +6,8 @@ From grid state ``x`` under control ``u`` the chain
    which the drift crosses ``courant`` cells on its fastest axis, shortened where the noise would
    jump too far (:func:`step_length`); it shrinks like h, so the interpolation diffusion
    ``h^2 / tau`` vanishes with h. The path stops, and ``tau`` ends, where it enters the avoid set or
-   enters or leaves the target on the axes without noise;
+   enters or leaves the target on the axes without noise (without noise on any axis, ``tau`` ends
+   where the path crosses into the target, not at the end of that substep: :func:`entry_fraction`);
 2. splits the noise into ``2 m`` points ``y +- sigma_d sqrt(2 c m tau) e_d``, one pair per noisy axis
    ``d`` (``m`` of them), each of probability ``1 / (2 m)``: mean ``b tau``, covariance
    ``2 c sigma^2 tau``, as local consistency needs (``c = 1/2`` for the Ito generator);
@@ -80,13 +81,44 @@ def step_length(problem, b: np.ndarray, sigma: np.ndarray, m: int) -> np.ndarray
     return np.minimum(tau, scheme.step_cap())
 
 
+def entry_fraction(grid, box: Box, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Where the straight segments from ``start`` (outside ``box``) to ``end`` (inside) enter it,
+    as a fraction of each segment: a segment that ends inside a box entered it where it crossed
+    the last of the faces it had to cross (the slab method). On a periodic axis the face is the one
+    the segment moves toward, measured from the box's lower face modulo the period."""
+    fraction = np.zeros(start.shape[1])
+    for name, lo, hi in box.bounds:
+        d = grid.index(name)
+        axis = grid.axes[d]
+        delta = end[d] - start[d]
+        if axis.periodic:
+            span = axis.hi - axis.lo
+            a = np.mod(start[d] - lo, span)  # from the lower face, upward
+            outside = a > hi - lo
+            gap = np.where(delta > 0, span - a, a - (hi - lo))
+        else:
+            outside = (start[d] < lo) | (start[d] > hi)
+            gap = np.where(start[d] < lo, lo - start[d], start[d] - hi)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(outside & (delta != 0), gap / np.abs(delta), 0.0)
+        fraction = np.maximum(fraction, np.clip(f, 0.0, 1.0))
+    return fraction
+
+
 def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid: np.ndarray,
-                 watch: Box | None, what: str):
+                 watch: Box | None, what: str, exact_entry: bool = False):
     """Midpoint-rule path of ``drift`` (a function of the states) over ``tau``, stopped where it
     enters the avoid set or enters or leaves ``watch`` (the target on the axes without noise).
 
     Returns the foot, the time taken and the time from which the path has been inside ``watch`` up
     to the foot (``inf`` if it is outside at the foot; 0 throughout for ``watch = None``).
+
+    A path that enters ``watch`` during a substep is inside, on average, for its second half. With
+    ``exact_entry`` (no axis has noise, so ``watch`` is the target and entering it ends the chain's
+    path), the time taken ends instead where the substep's straight segment crosses into the box
+    (:func:`entry_fraction`): charged to the end of the substep, a path that enters early in it
+    would be charged up to a substep too much, and near the target that is a large part of a short
+    time (the boat's states within 3 cells of its box, docs/validation.md, "Entering the target").
     """
     grid = problem.grid
     substeps = problem.scheme.substeps
@@ -102,11 +134,20 @@ def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid:
         mid = _clip(grid, y + 0.5 * h * b1)
         b2 = drift(mid)
         _check_finite(problem, x, what, b1, b2)
+        before = y
         y = np.where(stopped, y, _clip(grid, y + h * b2))
         taken = np.where(stopped, taken, taken + h)
         if watch is not None:
             inside = watch.contains(grid, y)
             changed = ~stopped & (inside != started_inside)
+            entered = changed & inside
+            if exact_entry and entered.any():
+                k = np.flatnonzero(entered)
+                fraction = entry_fraction(grid, watch, before[:, k], y[:, k])
+                taken[k] = taken[k] - h[k] * (1.0 - fraction)
+                since[k] = taken[k]
+                changed = changed & ~entered
+                stopped = stopped | entered
             # entered during this substep: inside, on average, for its second half
             since = np.where(changed, np.where(inside, taken - 0.5 * h, np.inf), since)
             stopped = stopped | changed
@@ -238,7 +279,7 @@ def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
     tau = step_length(problem, b, sigma, m)
     moving = np.isfinite(tau) & ((np.abs(b) > 0).any(axis=0) | (sigma > 0).any(axis=0))
     foot, taken, since = follow_drift(problem, x, drift, np.where(moving, tau, np.inf),
-                                      in_avoid, watch, what)
+                                      in_avoid, watch, what, exact_entry=m == 0)
     moving &= taken > 0
     branch_points = [(None, foot)] if m == 0 else []
     for d in axes:
