@@ -103,7 +103,8 @@ def cmd_solve(args) -> int:
 
 def _error_text(summary) -> str:
     if summary is None:
-        return "no a posteriori estimate (bk = 'kolmogorov' solves one grid)"
+        return ("no a posteriori estimate (bk = 'kolmogorov' on the upwind chain solves one grid; "
+                "'kolmogorov-richardson' gives one)")
     return (f"a posteriori estimate: median {summary['median']:.3g} "
             f"({100 * summary['relative_median']:.2g}% of U), 90% of states within "
             f"{100 * summary['relative_p90']:.2g}% of U, max {summary['max']:.3g}")

@@ -145,6 +145,16 @@ class Kolmogorov(PolicySolver):
 
     With ``settings.bk_margin`` the system is the policy as flown on the grid extended beyond the
     named edges (:func:`flown_chain`), and U is read back at the problem's nodes.
+
+    On the semi-Lagrangian chain (the accurate configuration of a problem without noise) ``info``
+    holds an a posteriori estimate of U's error per state, ``info["error_estimate"]``
+    (:func:`coarse_estimate`): the grid's part, ``|U(h) - U(2h)|`` with ``U(2h)`` the same policy
+    as flown on the grid with every step doubled (for a first-order scheme in its asymptotic range,
+    the error of ``U(h)``), plus the lookup's part, ``|U - U_flown|``, where the chain held each
+    node's control for its step and the closed loop reads the table along its path
+    (:func:`flown_chain` on the same grid). The controller keeps it as ``error_grid``, and
+    ``check`` reports how often it covers the closed loop (docs/validation.md, "U's error without
+    noise").
     """
 
     name = "kolmogorov"
@@ -173,10 +183,49 @@ class Kolmogorov(PolicySolver):
         grid, info = _evaluation(problem, full_policy, self.name)
         U, *rest = _solve_on(problem, full_policy, chain, grid, options, value0, self.name)
         converged, iterations, residual, bound, message = rest
+        if converged and problem.scheme.name == "semi-lagrangian" and _needs_expressions(problem)[0]:
+            estimate = coarse_estimate(problem, full_policy, grid, U, options, self.name)
+            if estimate is not None:
+                info["error_estimate"] = estimate
+                message += ("; U_error is |U(h) - U(2h)| plus |U - U as flown| (the grid with "
+                            "every step doubled; the table read along the paths)")
         finite = bool(np.all(np.isfinite(U)))
         return finish(self.name, U, full_policy, iterations, residual, time.perf_counter() - start,
                       converged, message, options, bound, info=info,
                       status=None if finite else "failed")
+
+
+def coarse_estimate(problem, policy, grid, U, options: SolveOptions, name: str):
+    """The a posteriori estimate of one-grid U's error at the problem's nodes: ``|U - U(2h)|``,
+    ``U(2h)`` the policy as flown (:func:`flown_chain`) on ``grid`` with every step doubled
+    (:meth:`~occtoolbox.definition.grid.Grid.coarsened`), interpolated multilinearly, plus, where
+    U held each node's control for its step (``grid`` is the problem's own), ``|U - U_flown|``
+    with the table read along the paths on the same grid. 0 in the target, NaN where U is
+    infinite. ``None`` where the coarse grid is ``grid`` itself or loses the target, or a solve
+    does not converge: no estimate rather than a wrong one. The coarse solve costs about a
+    ``2^ndim``-th of the solve on ``grid``; the flown one about as much as that solve."""
+    coarse = grid.coarsened()
+    if coarse.size == grid.size:
+        return None
+    quiet = replace(options, on_failure="ignore")
+    _, flown = flown_chain(problem, policy, coarse)
+    if not (flown.status == TARGET).any():
+        return None
+    U_coarse, converged, *_ = _policy_solve(flown, np.zeros(coarse.size, dtype=np.int64), quiet,
+                                            None, name, overwrite_chain=True)
+    if not converged:
+        return None
+    with np.errstate(invalid="ignore"):
+        estimate = np.abs(U - coarse.interpolate(U_coarse, problem.coordinates))
+        if grid is problem.grid:
+            U_flown, converged, *_ = _solve_on(problem, policy, None, grid, quiet, U, name,
+                                               as_flown=True)
+            if not converged:
+                return None
+            estimate += np.abs(U - U_flown)
+    estimate[~np.isfinite(estimate)] = np.nan
+    estimate[problem.target_mask] = 0.0
+    return estimate
 
 
 #: A state's U is flagged as uncertain where its two grids' values differ by more than this fraction

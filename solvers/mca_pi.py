@@ -10,7 +10,6 @@ import numpy as np
 from occtoolbox.chains.chain import build_chain
 from occtoolbox.core.progress import NO_PROGRESS, Progress
 from occtoolbox.core.threads import adaptive_threads
-from occtoolbox.definition.grid import Grid
 from occtoolbox.errors import DynamicsError
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import HJBSolver, register
@@ -67,23 +66,15 @@ CASCADE_REL_TOL = 1e-3
 
 
 def coarser_problem(problem):
-    """The same problem on a grid with every axis' step doubled, or None if that would lose the
-    target.
+    """The same problem on its grid with every step doubled (:meth:`Grid.coarsened`), or None if
+    the grid cannot be coarsened or that would lose the target.
 
-    A bounded axis of ``n >= 5`` nodes gets ``n // 2 + 1`` over the same interval: every other
-    node where ``n`` is odd, a step ``2 (n - 1) / n`` times the old one where it is even. The
-    cascade interpolates from level to level, so the grids need not nest. Keeping an even axis
-    whole, as the cascade once did, left the paper grid's first coarse level (100 x 36 x 36) at a
-    quarter of the fine grid's states instead of an eighth, and it took a third of the HJB's time.
+    The cascade interpolates from level to level, so the grids need not nest. Keeping an even
+    bounded axis whole, as the cascade once did, left the paper grid's first coarse level
+    (100 x 36 x 36) at a quarter of the fine grid's states instead of an eighth, and it took a
+    third of the HJB's time.
     """
-    axes = []
-    for a in problem.grid.axes:
-        if a.periodic:
-            n = a.n // 2 if a.n % 2 == 0 and a.n >= 8 else a.n
-        else:
-            n = a.n // 2 + 1 if a.n >= 5 else a.n
-        axes.append(replace(a, n=n))
-    grid = Grid(tuple(axes))
+    grid = problem.grid.coarsened()
     if grid.size == problem.grid.size:
         return None
     coarse = replace(problem, grid=grid)

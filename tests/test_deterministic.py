@@ -60,6 +60,20 @@ def test_the_boats_u_is_what_the_controller_flies(boat, seed):
     assert np.sum(np.abs(U / flown - 1.0) <= 0.02) >= 19, np.round(U / flown - 1.0, 4)
 
 
+def test_the_boats_error_estimate_covers_its_flown_error(boat):
+    """One-grid U without noise carries an a posteriori estimate, |U(h) - U(2h)| plus |U - U as
+    flown|: it covers |U - MC| at >= 36 of 40 seeded random nodes, flown at dt 0.0005 (issue 23,
+    item 5; measured 37 of 40: the one it misses at these seeds is a straight path that U and the
+    estimate get exactly, while the flight arrives up to a step's crossing late, 3.3e-4)."""
+    from occtoolbox.verification.closed_loop import sample_states
+
+    assert boat.error_grid is not None and np.all(boat.error_grid >= 0)
+    x = np.concatenate([sample_states(boat, 20, seed) for seed in (1, 2)], axis=1)
+    check = closed_loop(boat, x, runs=2, dt=0.0005, seed=23)
+    assert sum(bool(s.covered) for s in check.states) >= 36, [
+        (s.state, s.U, s.mc_mean, s.U_error) for s in check.states if not s.covered]
+
+
 def _boat_dict(sigma: float, **solver) -> dict:
     data = {"axis": [{"name": "x", "lo": -2.0, "hi": 2.0, "n": 21},
                      {"name": "y", "lo": -2.0, "hi": 2.0, "n": 21}],

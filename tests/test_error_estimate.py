@@ -54,7 +54,8 @@ def test_estimate_covers_the_closed_form_error(n, scheme):
 
 
 def test_no_estimate_from_the_one_grid_backend():
-    """``kolmogorov`` solves one grid: no estimate, and every report says so rather than a number."""
+    """``kolmogorov`` on the upwind chain solves one grid: no estimate, and every report says so
+    rather than a number (on the semi-Lagrangian chain it gives one: tests/test_deterministic.py)."""
     controller, _, _ = solve_segment(problem_from_dict(read_toml(path("brownian_exit_1d.toml"))))
     assert controller.error_grid is None
     assert controller.expected_time_error(np.array([1.0])) is None

@@ -273,3 +273,5 @@ def test_a_noise_free_line_is_charged_its_exact_time():
     assert hjb.success and bk.success
     np.testing.assert_allclose(controller.value_grid.ravel()[free], x[free] - 0.5, atol=1e-9)
     np.testing.assert_allclose(controller.time_grid.ravel()[free], x[free] - 0.5, atol=1e-9)
+    # the grid with every step doubled gets the same exact times, so the estimate is 0
+    assert controller.error_grid is not None and controller.error_grid.max() <= 1e-9

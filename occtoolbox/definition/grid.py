@@ -264,6 +264,21 @@ class Grid:
         return Grid(tuple(replace(a, n=2 * a.n if a.periodic else 2 * a.n - 1)
                           for a in self.axes))
 
+    def coarsened(self) -> Grid:
+        """The grid with every step about doubled over the same intervals: a bounded axis of
+        ``n >= 5`` nodes gets ``n // 2 + 1`` (every other node where ``n`` is odd, a step
+        ``2 (n - 1) / n`` times this one's where it is even), a periodic axis of an even ``n >= 8``
+        gets ``n / 2``; other axes are kept. It nests in this grid only where every ``n`` is odd
+        (bounded) or even (periodic)."""
+        axes = []
+        for a in self.axes:
+            if a.periodic:
+                n = a.n // 2 if a.n % 2 == 0 and a.n >= 8 else a.n
+            else:
+                n = a.n // 2 + 1 if a.n >= 5 else a.n
+            axes.append(replace(a, n=n))
+        return Grid(tuple(axes))
+
     def extended(self, margins) -> Grid:
         """The grid with whole cells added beyond bounded edges: ``margins`` holds ``(axis, below,
         above)`` triples in internal units, each rounded up to a whole number of steps. The steps

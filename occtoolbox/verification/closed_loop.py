@@ -39,6 +39,8 @@ EDGES = ("free", "reflect")
 #: flight model that edge differently (:meth:`ClosedLoopResult.wall_note`).
 WALL_TOUCHED = 0.05
 AVOID_MODES = ("pass", "stop")
+#: ``StateCheck.covered`` compares with this relative slack for rounding.
+ROUNDING = 1e-12
 #: Path status codes.
 RUNNING, REACHED, STOPPED, NONFINITE = 0, 1, 2, 3
 #: Largest time step accepted, as a multiple of :func:`default_dt` (a quarter of a cell per step):
@@ -275,11 +277,14 @@ class StateCheck:
     @property
     def covered(self) -> bool | None:
         """Whether the controller's a posteriori error estimate covers the measured error:
-        ``|U - MC| <= U_error + the CI half-width`` (``None`` without an estimate)."""
+        ``|U - MC| <= U_error + the CI half-width``, up to rounding (:data:`ROUNDING` of MC: a
+        noise-free flight's CI is 0, and an exact U and its estimate of 1e-15 then differ from MC
+        in the last bits) (``None`` without an estimate)."""
         if not math.isfinite(self.U_error):
             return None
         half = 0.5 * (self.ci95[1] - self.ci95[0])
-        return bool(math.isfinite(self.mc_mean) and abs(self.U - self.mc_mean) <= self.U_error + half)
+        return bool(math.isfinite(self.mc_mean) and abs(self.U - self.mc_mean)
+                    <= self.U_error + half + ROUNDING * abs(self.mc_mean))
 
     def to_dict(self) -> dict:
         return {"state": self.state, "U": self.U, "mc_mean": self.mc_mean, "ci95": list(self.ci95),
