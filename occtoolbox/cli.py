@@ -323,7 +323,8 @@ def cmd_check(args) -> int:
         rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "
                     f"{len(result.states)} states (! not covered)")
     if result.dt_settled is not None:
-        rows.append(result.dt_note() + " (~ moved)" if result.dt_note() else
+        moved = result.dt_note()
+        rows.append(moved + " (~ moved)" if moved else
                     f"halving dt moved no flown mean by more than max({DT_SETTLED:.1%}, CI95)")
     note = result.wall_note()
     if note:
