@@ -18,7 +18,7 @@ import numpy as np
 from occtoolbox.chains.chain import TARGET, policy_chain
 from occtoolbox.chains.edges import derive_margins
 from occtoolbox.core.progress import Progress
-from occtoolbox.core.table_kernels import nearest_indices
+from occtoolbox.core.table_kernels import nearest_indices, off_faces_all
 from occtoolbox.definition.expressions import Expression
 from occtoolbox.definition.problem import AUTO_MARGIN
 from occtoolbox.definition.sets import Box, cells_outside
@@ -33,26 +33,29 @@ from .linear import PolicySystem, hierarchy_for
 
 class FlownLookup:
     """``policy`` as the controller flies it, as a function of the state: the control of the nearest
-    node of the problem's grid (clipped at its edges, periodic axes wrapped), target face nodes
-    holding the control of the node just outside them (``SegmentProblem.flown_policy``). The index
-    is the closed loop's own (:func:`occtoolbox.core.table_kernels.nearest_index`)."""
+    node of the problem's grid (clipped at its edges, periodic axes wrapped) to where the table is
+    read (``SegmentProblem.policy_read_states``: off the target's faces). The index is the closed
+    loop's own (:func:`occtoolbox.core.table_kernels.nearest_index`)."""
 
     def __init__(self, problem, policy):
         self._axes = problem.grid.lookup_arrays()
+        self._band = problem.face_band
         self.table = np.ascontiguousarray(
             problem.controls.values[problem.flown_policy(np.asarray(policy, dtype=np.int64))].T)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=float)
+        read = np.empty_like(x)
+        off_faces_all(x, self._band, read)
         index = np.empty(x.shape[1], dtype=np.int64)
-        nearest_indices(x, *self._axes, index)
+        nearest_indices(read, *self._axes, index)
         return self.table[:, index]
 
 
 def flown_chain(problem, policy, grid):
     """The problem on ``grid`` and the chain of ``policy`` as it is flown there (:class:`FlownLookup`):
     nodes beyond the problem's edges keep the edge's controls, as the closed loop does, and nodes
-    half a cell outside a target face read the face's control, as the controller's table does.
+    less than a node outside a target face read the last node outside it, as every lookup does.
 
     On the semi-Lagrangian chain the drift reads the lookup at every point of the path it follows,
     so a step that crosses into another lookup cell flies that cell's control from there on, as the

@@ -118,28 +118,69 @@ LINE = {"name": "line", "axis": [{"name": "x", "lo": -1.0, "hi": 4.0, "n": 21}],
         "target": {"x": [-1.0, 0.0]}, "costs": {"running": 1}}
 
 
-def test_the_dt_check_finds_a_flight_that_measures_its_time_step():
-    """dx = -dt to x <= 0, without noise: from x = 1.1 a flight at dt = 1/4 arrives at 5 steps
-    (1.25) and at dt = 1/8 at 9 (1.125), a change of exactly 1/9; from x = 1 both arrive at 1.0."""
+#: dx = u x dt to x <= 0.5: a curved path, so that a flight's Euler steps leave it (a straight one,
+#: such as LINE's, is flown exactly at any dt: a noise-free step is charged until it enters)
+SHRINK = {"name": "shrink", "axis": [{"name": "x", "lo": 0.0, "hi": 2.0, "n": 41}],
+          "control": [{"name": "u", "lo": -1.0, "hi": 1.0, "n": 3}], "drift": {"x": "u * x"},
+          "target": {"x": [0.0, 0.5]}, "costs": {"running": 1}}
+
+
+def _euler_arrival(x: float, dt: float) -> float:
+    """The flight of dx = -x dt from x to x <= 0.5 by Euler steps, each a straight segment, charged
+    until the segment crosses x = 0.5 (closed form of the flight the check makes)."""
+    t = 0.0
+    while x * (1.0 - dt) > 0.5:
+        x, t = x * (1.0 - dt), t + dt
+    return t + (x - 0.5) / x  # the last step's fraction: (x - 0.5) / (x dt), times dt
+
+
+def test_noise_free_flights_arrive_where_they_cross_into_the_target():
+    """Without noise a flight is charged until its last step crosses the face, not to the end of
+    that step: on dx = u dt from x = 1.1 and from the node 1.0 it takes 1.1 and 1.0 at dt = 1/4
+    (5 and 4 steps' worth, 1.25 and 1.0, before), and on the curved SHRINK its Euler flight's
+    closed form, at three time steps."""
     from occtoolbox import problem_from_dict
 
     controller, hjb, bk = solve_segment(problem_from_dict(LINE, "line"))
     assert hjb.success and bk.success
-    result = closed_loop(controller, np.array([[1.1, 1.0]]), runs=2, dt=0.25, dt_check=True)
+    line = closed_loop(controller, np.array([[1.1, 1.0, 0.37]]), runs=2, dt=0.25)
+    np.testing.assert_allclose([s.mc_mean for s in line.states], [1.1, 1.0, 0.37], rtol=1e-12)
+    controller, hjb, bk = solve_segment(problem_from_dict(SHRINK, "shrink"))
+    assert hjb.success and bk.success
+    for dt in (0.25, 0.125, 0.01):
+        flown = closed_loop(controller, np.array([[1.0, 0.51]]), runs=2, dt=dt)
+        np.testing.assert_allclose([s.mc_mean for s in flown.states],
+                                   [_euler_arrival(1.0, dt), _euler_arrival(0.51, dt)], rtol=1e-12)
+    # as dt -> 0 the flight approaches ln 2, the exact time
+    assert abs(flown.states[0].mc_mean - math.log(2.0)) < 0.01
+
+
+def test_the_dt_check_finds_a_flight_that_measures_its_time_step():
+    """dx = -x dt to x <= 0.5, without noise: from x = 1 the flight's Euler steps cut the curve, so
+    it arrives at 0.6502 at dt = 1/8 and at 0.6717 at dt = 1/16 (closed forms), a change of 3.2%;
+    from x = 0.51 both cross the face in their first step, at 0.01 / 0.51."""
+    from occtoolbox import problem_from_dict
+
+    controller, hjb, bk = solve_segment(problem_from_dict(SHRINK, "shrink"))
+    assert hjb.success and bk.success
+    result = closed_loop(controller, np.array([[1.0, 0.51]]), runs=2, dt=0.125, dt_check=True)
     moved, settled = result.states
-    assert (moved.mc_mean, moved.half_dt_mean) == (1.25, 1.125)
-    assert math.isclose(moved.dt_change, 1 / 9) and moved.dt_settled is False
-    assert (settled.mc_mean, settled.half_dt_mean, settled.dt_settled) == (1.0, 1.0, True)
+    at_dt, at_half = _euler_arrival(1.0, 0.125), _euler_arrival(1.0, 0.0625)
+    assert math.isclose(moved.mc_mean, at_dt) and math.isclose(moved.half_dt_mean, at_half)
+    assert math.isclose(moved.dt_change, at_dt / at_half - 1.0) and moved.dt_settled is False
+    assert math.isclose(settled.mc_mean, 0.01 / 0.51) and settled.dt_settled
+    assert math.isclose(settled.half_dt_mean, 0.01 / 0.51)
     assert result.dt_settled == 1
     note = result.dt_note()
-    assert "1 of 2 states" in note and "11.1%" in note and "dt of 0.0625 or less" in note
+    assert "1 of 2 states" in note and "3.2%" in note and "dt of 0.0312 or less" in note
     assert "1 settled when dt was halved" in repr(result)
-    # U = 1.0195 at the node x = 1, within 2% of 1.0 at dt and dt / 2; U = 1.120 at x = 1.1
-    # (interpolated), 10% from the flight at dt = 1/4 and 0.4% from the one at dt = 1/8
-    assert settled.within_of(0.02) and settled.within_of(0.02, half_dt=True) and settled.within
+    # U = 0.6892 at the node x = 1: 6.0% from the flight at dt = 1/8, 2.6% from the one at 1/16;
+    # U = 0.0191 at x = 0.51 (interpolated), 2.7% from both
     assert not moved.within_of(0.05) and moved.within_of(0.05, half_dt=True)
+    assert settled.within_of(0.05) and settled.within_of(0.05, half_dt=True)
+    assert not settled.within_of(0.02) and not settled.within
     assert "1 of 2" in result._repr_html_()
-    unchecked = closed_loop(controller, np.array([[1.1]]), runs=2, dt=0.25)
+    unchecked = closed_loop(controller, np.array([[1.0]]), runs=2, dt=0.125)
     assert unchecked.dt_settled is None and unchecked.dt_note() is None
     assert math.isnan(unchecked.states[0].dt_change) and unchecked.states[0].dt_settled is None
 
@@ -165,18 +206,18 @@ def test_the_dt_check_measures_the_bgk_shift(brownian):
 def test_check_dt_check_command(tmp_path, capsys):
     from occtoolbox import problem_from_dict
 
-    controller, _, _ = solve_segment(problem_from_dict(LINE, "line"))
-    f = controller.save(tmp_path / "line.npz")
-    assert main(["check", str(f), "--state", "x=1.1", "--state", "x=1", "--dt", "0.25",
+    controller, _, _ = solve_segment(problem_from_dict(SHRINK, "shrink"))
+    f = controller.save(tmp_path / "shrink.npz")
+    assert main(["check", str(f), "--state", "x=1", "--state", "x=0.51", "--dt", "0.125",
                  "--dt-check", "--json", "--quiet"]) == 0
     payload = json.loads(capsys.readouterr().out)
     assert payload["dt_settled"] == 1 and "1 of 2 states" in payload["dt_note"]
     assert [row["dt_settled"] for row in payload["states"]] == [False, True]
-    assert payload["states"][0]["half_dt_mean"] == 1.125
-    assert main(["check", str(f), "--state", "x=1.1", "--dt", "0.25", "--dt-check", "--quiet"]) == 0
+    assert math.isclose(payload["states"][0]["half_dt_mean"], _euler_arrival(1.0, 0.0625))
+    assert main(["check", str(f), "--state", "x=1", "--dt", "0.125", "--dt-check", "--quiet"]) == 0
     text = capsys.readouterr().out
     assert "~" in text and "when dt was halved" in text
-    assert main(["check", str(f), "--state", "x=1", "--dt", "0.25", "--quiet"]) == 0
+    assert main(["check", str(f), "--state", "x=1", "--dt", "0.125", "--quiet"]) == 0
     assert "halved" not in capsys.readouterr().out
 
 

@@ -220,3 +220,27 @@ def test_the_cli_writes_both_files_and_force_replaces_only_its_own(compiled, tmp
         export_controller(controller, tmp_path / "x.nc", "netcdf", lookup="linear")
     with pytest.raises(OutputExistsError):
         export_controller(controller, out, "c")
+
+
+def test_lookups_beside_the_target_equal_pythons(compiled):
+    """Within 1.5 cells outside the target box, where both lookups read the table off its faces
+    (``occ_read_state``), C equals Python: nearest bit for bit, linear to 1e-12."""
+    controller, _, lib = compiled
+    problem, grid = controller.problem, controller.grid
+    rng = np.random.default_rng(3)
+    bounds = {name: (lo, hi) for name, lo, hi in problem.target.bounds}
+    x = np.array([rng.uniform(bounds[a.name][0] - 1.5 * a.step, bounds[a.name][1] + 1.5 * a.step,
+                              20_000) if a.name in bounds else rng.uniform(a.lo, a.hi, 20_000)
+                  for a in grid.axes])
+    x = x[:, ~problem.target.contains(grid, x)][:, :5000]
+    assert np.any(problem.policy_read_states(x) != x)  # the rule is exercised
+    components = controller.controls.values.shape[1]
+    for lookup, function in (("nearest", lib.occ_control_nearest),
+                             ("linear", lib.occ_control_linear)):
+        python = controller.control(x, lookup).reshape(x.shape[1], components)
+        c, codes = _call(function, x, components)
+        assert not codes.any()
+        if lookup == "nearest":
+            assert np.array_equal(c, python)
+        else:
+            assert np.abs(c - python).max() <= 1e-12

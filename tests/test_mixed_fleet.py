@@ -276,3 +276,33 @@ def test_mixed_fleet_compiled_loop_equals_python_loop(small_intercept_controller
     b = simulate(fleet, scenario, options, supervisor=StepwiseSupervisor(scenario.p))
     assert_same_simulation(a, b)
     assert (a.switches > 0).any() and a.captured.sum() > 60
+
+
+@pytest.mark.parametrize("lookup", ["nearest", "linear"])
+def test_compiled_observation_reads_controls_off_the_target_faces(small_intercept_controller,
+                                                                  lookup):
+    """Next to the target box, where the lookups read the policy off its faces
+    (``SegmentProblem.policy_read_states``), the compiled turn rate still equals the controller's
+    own lookup, and U is read where the state is."""
+    c = small_intercept_controller
+    problem, grid = c.problem, c.grid
+    rng = np.random.default_rng(5)
+    runs = 600
+    bounds = {name: (lo, hi) for name, lo, hi in problem.target.bounds}
+    rel = np.array([rng.uniform(bounds[a.name][0] - 1.5 * a.step, bounds[a.name][1] + 1.5 * a.step,
+                                runs) for a in grid.axes])
+    rel[0] = np.maximum(rel[0], grid.axes[0].lo + 0.1)  # r > 0: a pose has a distance
+    # poses with the pursuer at the origin heading along +x: the vehicle at (r, phi), heading alpha
+    px, py, pth = np.zeros(runs), np.zeros(runs), np.zeros(runs)
+    gx, gy = (rel[0] * np.cos(rel[1]))[:, None], (rel[0] * np.sin(rel[1]))[:, None]
+    gth = rel[2][:, None]
+    fleet = Fleet.from_controllers([c])
+    U, u, accel = np.zeros((runs, 1)), np.zeros((runs, 1)), np.zeros((runs, 1))
+    inside = np.zeros((runs, 1), dtype=bool)
+    observe(px, py, pth, np.full(runs, fleet.v_a), gx, gy, gth, np.zeros((runs, 1)),
+            *fleet.tables, lookup == "linear", np.ones(runs, dtype=bool), U, u, accel, inside)
+    x = relative_state(px, py, pth, gx, gy, gth)[:, :, 0]
+    moved = np.any(problem.policy_read_states(x) != x, axis=0)
+    assert moved.sum() > 50 and (~inside[:, 0]).sum() > 50  # the rule is exercised
+    np.testing.assert_allclose(u[:, 0], c.control(x, lookup), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(U[:, 0], c.expected_time(x, lookup), rtol=1e-12, atol=1e-9)

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from occtoolbox import problem_from_dict, solve_segment
-from occtoolbox.definition.sets import face_sources
+from occtoolbox.definition.sets import cells_outside, face_sources
 from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
 
@@ -165,3 +165,83 @@ def test_face_sources_of_a_periodic_box():
     assert by_face[(1, 1)] == (2, 2)
     assert by_face[(0, 1)] == (0, 2)
 
+
+
+def _near_box_outside(problem, count: int, seed: int, cells: float = 1.5) -> np.ndarray:
+    """Seeded states outside the target box but within ``cells`` cells of it on every box axis."""
+    grid = problem.grid
+    rng = np.random.default_rng(seed)
+    bounds = {name: (lo, hi) for name, lo, hi in problem.target.bounds}
+    columns = []
+    for axis in grid.axes:
+        lo, hi = bounds.get(axis.name, (axis.lo, axis.hi))
+        reach = cells * axis.step if axis.name in bounds else 0.0
+        columns.append(rng.uniform(lo - reach, hi + reach, 4 * count))
+    x = np.array(columns)
+    return x[:, ~problem.target.contains(grid, x)][:, :count]
+
+
+@pytest.mark.parametrize("case", ["2-D boat", "3-D Dubins"])
+def test_lookups_outside_read_only_nodes_outside(case):
+    """At 5,000 seeded states within 1.5 cells outside the box, the nearest node and every
+    multilinear corner of non-zero weight at which the policy is read lie outside the box; the
+    states that read it elsewhere are exactly those less than a node outside a face."""
+    controller = _solve(CASES[case][0], "semi-lagrangian")
+    problem = controller.problem
+    grid = problem.grid
+    x = _near_box_outside(problem, 5000, seed=3)
+    read = problem.policy_read_states(x)
+    assert not problem.target_mask[grid.nearest_index(read)].any()
+    index, weight = grid.corner_weights(read)
+    assert not (problem.target_mask[index] & (weight > 1e-12)).any()
+    moved = np.any(read != x, axis=0)
+    # the plain lookups read target nodes at some of these states: the rule is exercised
+    assert problem.target_mask[grid.nearest_index(x)].any() and moved.any() and not moved.all()
+    # a state is moved only by less than a cell per axis, and only away from the box
+    assert (np.abs(read - x) < grid.steps[:, None]).all()
+    assert (cells_outside(problem.target, grid, read) >= cells_outside(problem.target, grid, x)).all()
+    # far from the box nothing moves
+    far = np.array([[-2.0, 2.0, 0.3], [0.0, -2.5, 2.0]])
+    far = np.vstack([far, np.zeros((grid.ndim - 2, 3))])
+    np.testing.assert_array_equal(problem.policy_read_states(far), far)
+
+
+def test_off_faces_on_a_periodic_box_across_the_seam():
+    """A box across a periodic axis's seam: a state between a face and the last node outside it
+    moves onto that node, on either side and a whole turn away; others stay."""
+    from occtoolbox.core.table_kernels import off_faces_all
+    from occtoolbox.definition.grid import Axis, Grid
+    from occtoolbox.definition.sets import Box, face_band
+
+    grid = Grid((Axis("a", 0.0, 1.0, 10, periodic=True), Axis("b", 0.0, 1.0, 11)))
+    band = face_band(grid, Box.of(a=(-0.15, 0.15), b=(0.3, 0.7)))
+    x = np.array([[0.83, 0.17, 1.17, -0.83, 0.5, 0.83, 0.0, 0.83],
+                  [0.5, 0.5, 0.5, 0.5, 0.5, 0.25, 0.75, 0.1]])
+    out = np.empty_like(x)
+    off_faces_all(x, band, out)
+    want = np.array([[0.8, 0.2, 1.2, -0.8, 0.5, 0.8, 0.0, 0.83],
+                     [0.5, 0.5, 0.5, 0.5, 0.5, 0.2, 0.8, 0.1]])
+    np.testing.assert_allclose(out, want, rtol=0, atol=1e-12)
+    assert np.array_equal(face_band(grid, None)[2:], np.array([[-np.inf] * 2, [-np.inf] * 2,
+                                                              [np.inf] * 2, [np.inf] * 2]))
+
+
+@pytest.mark.parametrize("k", [1, 2, 3])
+def test_beside_a_corner_the_boat_flies_along_the_face_line(k):
+    """From the nodes ``k`` cells out on the lines of the box's faces y = +-0.5, beside its corners,
+    the straight path along the line meets the corner: T* = k h / 1.5 downstream of the box and
+    k h / 0.5 upstream (heading 0 or pi, in the control set). The noise-free flight arrives within
+    one time step of T*. Before the lookups read the table off the faces, the corner node's
+    control (its diagonal neighbour's) turned the boat in the last half cell: 12.5% late at k = 1.
+    """
+    controller = _solve(_boat, "semi-lagrangian")
+    h = controller.grid.steps[0]
+    starts, exact = [], []
+    for y in (-0.5, 0.5):
+        starts += [(-0.5 - k * h, y), (0.5 + k * h, y)]
+        exact += [k * h / 1.5, k * h / 0.5]
+    dt = 0.0005
+    result = closed_loop(controller, np.array(starts).T, runs=2, dt=dt, seed=1)
+    for s, t_star in zip(result.states, exact, strict=True):
+        assert s.reached == 1.0, s.state
+        assert t_star - 1e-12 <= s.mc_mean <= t_star + dt + 1e-12, (s.state, s.mc_mean, t_star)

@@ -7,9 +7,12 @@ version of that curve. References: the closed-loop Monte Carlo for U, and the cl
 sigma = 0 minimum time to the origin, for comparison.
 
 Only x moves deterministically, so the upwind chain adds numerical diffusion |v| h / 2 to x that the
-system does not have; the semi-Lagrangian chain (courant 3) does far less. Measured with 2000 runs:
-U was 3-5% above the simulated time on a 161 x 161 grid and 0.8-1.8% above it on 321 x 321, the
-quick grid (0.9 s to solve); the full mode uses 641 x 641.
+system does not have; the semi-Lagrangian chain (courant 3) does far less. U is the accurate
+preset's: extrapolated from this grid and the grid with every step halved, computed beyond the
+open edges. Measured with 2000 runs at the three states below, on the 321 x 321 quick grid: U
+within -0.9% to -0.25% of the simulated time (5.0 s to solve); one grid's U (``bk = "kolmogorov"``,
+0.9 s) was 1.3-2.1% above it, since the lookups read the policy off the target's faces, and
+0.8-1.8% before that (2026-12-23). The full mode uses 641 x 641.
 
     python docs/examples/double_integrator.py [--quick] [--out double_integrator.png]
 """
@@ -53,7 +56,7 @@ def problem(quick: bool) -> occt.SegmentProblem:
         "diffusion": {"v": "sigma"},
         "target": {"x": [-0.05, 0.05], "v": [-0.05, 0.05]},
         "costs": {"running": 1, "penalty": 0},
-        "scheme": {"name": "semi-lagrangian", "courant": 3},
+        "scheme": {"accuracy": "accurate", "courant": 3},
     })
 
 

@@ -33,7 +33,7 @@ import numba
 import numpy as np
 
 from occtoolbox.core.checks import require_memory
-from occtoolbox.definition.sets import Box, union_contains
+from occtoolbox.definition.sets import Box, segment_entry, union_contains
 from occtoolbox.errors import DynamicsError
 
 
@@ -83,26 +83,13 @@ def step_length(problem, b: np.ndarray, sigma: np.ndarray, m: int) -> np.ndarray
 
 def entry_fraction(grid, box: Box, start: np.ndarray, end: np.ndarray) -> np.ndarray:
     """Where the straight segments from ``start`` (outside ``box``) to ``end`` (inside) enter it,
-    as a fraction of each segment: a segment that ends inside a box entered it where it crossed
-    the last of the faces it had to cross (the slab method). On a periodic axis the face is the one
-    the segment moves toward, measured from the box's lower face modulo the period."""
-    fraction = np.zeros(start.shape[1])
-    for name, lo, hi in box.bounds:
-        d = grid.index(name)
-        axis = grid.axes[d]
-        delta = end[d] - start[d]
-        if axis.periodic:
-            span = axis.hi - axis.lo
-            a = np.mod(start[d] - lo, span)  # from the lower face, upward
-            outside = a > hi - lo
-            gap = np.where(delta > 0, span - a, a - (hi - lo))
-        else:
-            outside = (start[d] < lo) | (start[d] > hi)
-            gap = np.where(start[d] < lo, lo - start[d], start[d] - hi)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            f = np.where(outside & (delta != 0), gap / np.abs(delta), 0.0)
-        fraction = np.maximum(fraction, np.clip(f, 0.0, 1.0))
-    return fraction
+    as a fraction of each segment (:func:`occtoolbox.definition.sets.segment_entry` with the box's
+    own bounds)."""
+    lo = np.full(grid.ndim, -np.inf)
+    hi = np.full(grid.ndim, np.inf)
+    for name, a, b in box.bounds:
+        lo[grid.index(name)], hi[grid.index(name)] = a, b
+    return segment_entry(grid, lo, hi, start, end)
 
 
 def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid: np.ndarray,

@@ -17,7 +17,8 @@ from occtoolbox.definition.dynamics import SDE, ControlSet
 from occtoolbox.definition.expressions import Expression
 from occtoolbox.definition.grid import Grid, check_name
 from occtoolbox.definition.scheme import Scheme
-from occtoolbox.definition.sets import Box, Region, face_sources, union_contains
+from occtoolbox.core.table_kernels import off_faces_all
+from occtoolbox.definition.sets import Box, Region, face_band, face_sources, union_contains
 from occtoolbox.errors import ArgumentError
 
 #: Generator name -> coefficient of sigma^2 in its second-order term: Itos b.grad + 1/2 sigma^2 d2,
@@ -304,15 +305,32 @@ class SegmentProblem:
     def _target_faces(self) -> tuple[np.ndarray, np.ndarray]:
         return face_sources(self.grid, self.target_mask)
 
+    @cached_property
+    def face_band(self) -> np.ndarray:
+        """:func:`occtoolbox.definition.sets.face_band` of this grid and target."""
+        return face_band(self.grid, self.target)
+
+    def policy_read_states(self, x: np.ndarray) -> np.ndarray:
+        """The states at which every lookup of the policy table reads it for the states ``x``
+        (shape ``(ndim, n)``): ``x`` itself, except less than a node outside a target face, where
+        a coordinate is moved onto the last node outside that face
+        (:func:`occtoolbox.definition.sets.face_band`), so that no target node is read there.
+        Returns a new array."""
+        x = np.ascontiguousarray(x, dtype=float)
+        out = np.empty_like(x)
+        off_faces_all(x, self.face_band, out)
+        return out
+
     def flown_policy(self, policy: np.ndarray) -> np.ndarray:
-        """``policy`` as a lookup table flies it: every target node next to the outside takes the
-        control of the node just outside it (:func:`occtoolbox.definition.sets.face_sources`).
+        """``policy`` with every target node next to the outside holding the control of the node
+        just outside it (:func:`occtoolbox.definition.sets.face_sources`).
 
         The HJB and Kolmogorov equations never read a target node's control (the target absorbs),
-        so the solvers leave a placeholder there. A lookup does read it, at states up to half a cell
-        outside the box (nearest) or in the cells that straddle a face (multilinear); with the
-        placeholder a noise-free controller can push the state back out at the face and chatter
-        there forever. Returns a new array; ``policy`` is not changed.
+        so the solvers leave a placeholder there. occtoolbox's own lookups never read it either
+        (:meth:`policy_read_states`), but a plain lookup of the saved table would, at states up to
+        half a cell outside the box (nearest) or in the cells that straddle a face (multilinear);
+        with the placeholder a noise-free controller can push the state back out at the face and
+        chatter there forever. Returns a new array; ``policy`` is not changed.
         """
         policy = np.array(policy, copy=True)
         faces, sources = self._target_faces

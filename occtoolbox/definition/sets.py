@@ -141,6 +141,122 @@ def face_sources(grid: Grid, inside: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return nodes[moved], np.ravel_multi_index(tuple(source[:, moved]), grid.shape).astype(np.int64)
 
 
+def box_arrays(grid: Grid, region: Region) -> tuple[np.ndarray, np.ndarray]:
+    """Per-axis bounds ``(lo, hi)`` of a box or half-space, infinite on the axes it leaves free.
+
+    A face on a bounded grid edge (or beyond it) extends to infinity, so that a state the lookup
+    clips to the edge counts as inside. The compiled simulators take a region as these arrays.
+    """
+    lo = np.full(grid.ndim, -np.inf)
+    hi = np.full(grid.ndim, np.inf)
+    if isinstance(region, Box):
+        for name, a, b in region.bounds:
+            d = grid.index(name)
+            lo[d], hi[d] = a, b
+    elif isinstance(region, HalfSpace):
+        d = grid.index(region.axis)
+        if region.side == "le":
+            hi[d] = region.value
+        else:
+            lo[d] = region.value
+    for d, axis in enumerate(grid.axes):
+        if axis.periodic:
+            if np.isinf(lo[d]):
+                lo[d], hi[d] = axis.lo, axis.hi
+            continue
+        tol = BOUNDARY_TOLERANCE * axis.step
+        if lo[d] <= axis.lo + tol:
+            lo[d] = -np.inf
+        if hi[d] >= axis.hi - tol:
+            hi[d] = np.inf
+    return lo, hi
+
+
+def segment_entry(grid: Grid, lo: np.ndarray, hi: np.ndarray, start: np.ndarray,
+                  end: np.ndarray) -> np.ndarray:
+    """Where the straight segments from ``start`` (outside the box ``[lo, hi]``, per axis, infinite
+    where it leaves an axis free) to ``end`` (inside) enter it, as a fraction of each segment.
+
+    A segment that ends inside a box entered it where it crossed the last of the faces it had to
+    cross (the slab method). On a periodic axis the face is the one the segment moves toward,
+    measured from the box's lower face modulo the period; ``end`` is unwrapped (``end - start`` is
+    the move itself).
+    """
+    fraction = np.zeros(start.shape[1])
+    for d, axis in enumerate(grid.axes):
+        if not (np.isfinite(lo[d]) or np.isfinite(hi[d])):
+            continue
+        delta = end[d] - start[d]
+        if axis.periodic:
+            span = axis.hi - axis.lo
+            if hi[d] - lo[d] >= span:
+                continue
+            a = np.mod(start[d] - lo[d], span)  # from the lower face, upward
+            outside = a > hi[d] - lo[d]
+            gap = np.where(delta > 0, span - a, a - (hi[d] - lo[d]))
+        else:
+            below = start[d] < lo[d]
+            outside = below | (start[d] > hi[d])
+            gap = np.where(below, lo[d] - start[d], start[d] - hi[d])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = np.where(outside & (delta != 0), gap / np.abs(delta), 0.0)
+        fraction = np.maximum(fraction, np.clip(f, 0.0, 1.0))
+    return fraction
+
+
+#: Rows of :func:`face_band`'s array, per axis.
+BAND_ROWS = ("centre", "span", "node_below", "face_below", "face_above", "node_above")
+
+
+def face_band(grid: Grid, target: Region | None) -> np.ndarray:
+    """Where a lookup of the policy table next to ``target`` must not read the target's nodes.
+
+    A state outside the target but less than a cell from one of its faces has target nodes among
+    the nodes a lookup reads (the nearest, or a multilinear cell's corners). Their control was
+    chosen by no solver (the target absorbs), and no one node's control serves every state around
+    it: beside a corner of a box, a state on the line of one face wants to fly along that line and
+    one off the corner wants to fly across it. So the lookups read the table at the state moved,
+    on each axis where it lies between a face and the last node outside that face, onto that node
+    (:func:`occtoolbox.core.table_kernels.off_faces`): the nodes read are then all outside, and
+    they are the nodes beside the state on its own side of each face.
+
+    Returns
+    -------
+    ndarray, shape (6, ndim)
+        Per axis (rows named by :data:`BAND_ROWS`): the box's centre and the period (``inf`` on a
+        bounded axis), then, as offsets from the centre (the shorter way round on a periodic
+        axis), the last node below the box, the lower face (less the boundary tolerance), the
+        upper face and the first node above. Infinite where there is no such face or node, so
+        that a problem without a target reads the table where the state is.
+    """
+    band = np.empty((len(BAND_ROWS), grid.ndim))
+    band[0], band[1] = 0.0, np.inf
+    band[2], band[3], band[4], band[5] = -np.inf, -np.inf, np.inf, np.inf
+    if target is None:
+        return band
+    lo, hi = box_arrays(grid, target)
+    for d, axis in enumerate(grid.axes):
+        tol = BOUNDARY_TOLERANCE * axis.step
+        span = axis.hi - axis.lo
+        if axis.periodic:
+            if hi[d] - lo[d] >= span - tol:
+                continue  # the whole circle: no face
+            centre = 0.5 * (lo[d] + hi[d])
+            band[0, d], band[1, d] = centre, span
+            nodes = axis.offset(axis.points, centre)
+            faces = (lo[d] - centre - tol, hi[d] - centre + tol)
+        else:
+            nodes = axis.points
+            faces = (lo[d] - tol, hi[d] + tol)
+        below = nodes[nodes < faces[0]]
+        above = nodes[nodes > faces[1]]
+        if np.isfinite(faces[0]) and below.size:
+            band[2, d], band[3, d] = below.max(), faces[0]
+        if np.isfinite(faces[1]) and above.size:
+            band[4, d], band[5, d] = faces[1], above.min()
+    return band
+
+
 def cells_outside(box: Box, grid: Grid, x: np.ndarray) -> np.ndarray:
     """Chebyshev distance of the states ``x`` (shape ``(ndim, n)``) from ``box``, in cells of each
     axis (0 inside; periodic axes measured the short way round)."""

@@ -1,9 +1,9 @@
 """A controller as C99 for an embedded target: one header and one source file, no heap, and libm
 (``floor`` and ``fmod``; ``cos``, ``sin``, ``hypot`` and ``atan2`` for an angle's linear lookup).
 
-The table is the policy as flown (the target-face rule included: target nodes carry the greedy
-control, as :meth:`SegmentController.control` reads them), one small unsigned integer per grid
-state, and the control values once per control. ``occ_control_nearest`` and
+The table is the policy as flown, one small unsigned integer per grid state, and the control
+values once per control; both lookups read it where :meth:`SegmentController.control` does (off
+the target's faces, ``occ_read_state``). ``occ_control_nearest`` and
 ``occ_control_linear`` repeat :meth:`SegmentController.control`'s arithmetic operation for
 operation (the periodic wrap ``lo + (x - lo) mod span`` before the division by the step, round
 half to even for the nearest node, the clip at bounded edges, the corner weights multiplied in
@@ -19,6 +19,7 @@ import numpy as np
 
 from occtoolbox.core._io import SOFTWARE, check_output_folder, write_atomic
 from occtoolbox.core.table_kernels import ANGLE_CANCELLED
+from occtoolbox.definition.sets import face_band
 from occtoolbox.errors import ArgumentError
 
 #: The files an export writes into its folder.
@@ -113,6 +114,39 @@ static double occ_rint(double t)
     return r;
 }}
 
+/* where the table is read for x (occtoolbox.core.table_kernels.off_faces): within a node of the
+   target on every axis, a coordinate between a face and the last node outside that face is
+   moved onto that node, so that no target node is read from outside the target */
+static const double occ_band[6][OCC_NDIM] = {{
+{band}
+}};
+
+static void occ_read_state(const double *x, double *y)
+{{
+    double off[OCC_NDIM];
+    int d, near = 1;
+    for (d = 0; d < OCC_NDIM; ++d) {{
+        off[d] = x[d] - occ_band[0][d];
+        if (occ_band[1][d] < HUGE_VAL) {{
+            off[d] = occ_mod(off[d] + 0.5 * occ_band[1][d], occ_band[1][d]) - 0.5 * occ_band[1][d];
+        }}
+        y[d] = x[d];
+        if (!(occ_band[2][d] <= off[d] && off[d] <= occ_band[5][d])) {{
+            near = 0;
+        }}
+    }}
+    if (!near) {{
+        return;
+    }}
+    for (d = 0; d < OCC_NDIM; ++d) {{
+        if (occ_band[2][d] < off[d] && off[d] < occ_band[3][d]) {{
+            y[d] = (x[d] - off[d]) + occ_band[2][d];
+        }} else if (occ_band[4][d] < off[d] && off[d] < occ_band[5][d]) {{
+            y[d] = (x[d] - off[d]) + occ_band[5][d];
+        }}
+    }}
+}}
+
 static int occ_finite(const double *x)
 {{
     int d;
@@ -124,13 +158,15 @@ static int occ_finite(const double *x)
     return 1;
 }}
 
-int occ_control_nearest(const double *x, double *u)
+int occ_control_nearest(const double *x_in, double *u)
 {{
+    double x[OCC_NDIM];
     long flat = 0;
     int d, c;
-    if (!occ_finite(x)) {{
+    if (!occ_finite(x_in)) {{
         return 1;
     }}
+    occ_read_state(x_in, x);
     for (d = 0; d < OCC_NDIM; ++d) {{
         double xd = x[d];
         double t;
@@ -152,16 +188,18 @@ int occ_control_nearest(const double *x, double *u)
     return 0;
 }}
 
-int occ_control_linear(const double *x, double *u)
+int occ_control_linear(const double *x_in, double *u)
 {{
+    double x[OCC_NDIM];
     long lower[OCC_NDIM];
     double frac[OCC_NDIM];
     double cos_sum[OCC_NU], sin_sum[OCC_NU], heaviest[OCC_NU], most[OCC_NU];
     long corner;
     int d, c;
-    if (!occ_finite(x)) {{
+    if (!occ_finite(x_in)) {{
         return 1;
     }}
+    occ_read_state(x_in, x);
     for (d = 0; d < OCC_NDIM; ++d) {{
         double t;
         long k;
@@ -241,6 +279,18 @@ def _double(v: float) -> str:
     return text if any(ch in text for ch in ".en") else text + ".0"
 
 
+def _band(controller) -> str:
+    """The rows of ``occ_band``: the problem's :attr:`SegmentProblem.face_band` (without a problem,
+    one that reads the table where the state is)."""
+    problem = controller.problem
+    band = problem.face_band if problem is not None else face_band(controller.grid, None)
+
+    def number(v: float) -> str:
+        return _double(v) if np.isfinite(v) else ("HUGE_VAL" if v > 0 else "-HUGE_VAL")
+
+    return ",\n".join("    {" + ", ".join(number(v) for v in row) + "}" for row in band)
+
+
 def _index_type(controls: int) -> tuple[str, int]:
     for name, size in (("uint8_t", 1), ("uint16_t", 2), ("uint32_t", 4)):
         if controls <= 1 << (8 * size):
@@ -298,6 +348,7 @@ def export_c(controller, path: str | Path, overwrite: bool = False,
         "index_type": index_type,
         "policy": _numbers(np.asarray(controller.policy_grid, dtype=np.int64), str),
         "cancelled": _double(ANGLE_CANCELLED),
+        "band": _band(controller),
     }
     folder.mkdir(parents=True, exist_ok=True)
     write_atomic(folder / HEADER, _HEADER.format(**fields).encode(), overwrite=True)

@@ -17,7 +17,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from occtoolbox.core.table_kernels import corner_weight, grid_lookup, in_box, nearest_index
+from occtoolbox.core.table_kernels import corner_weight, grid_lookup, in_box, nearest_index, off_faces
 
 TWO_PI = 2.0 * math.pi
 
@@ -70,7 +70,7 @@ def _move(px, py, pth, pv, gx, gy, gth, gw, i, turn, accel, noise, speed_lo, spe
 
 @njit(cache=True, parallel=True)
 def observe(px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n, periodic, U, turn, accel,
-            target_lo, target_hi, span, tol, linear, running, U_out, turn_out, accel_out,
+            target_lo, target_hi, span, tol, band, linear, running, U_out, turn_out, accel_out,
             inside_out):
     """Relative state (19)-(21) of every (run, vehicle), its U, turn rate and acceleration, and
     whether it is in the target.
@@ -79,7 +79,8 @@ def observe(px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n, periodic
     segment, whose pursuer keeps its speed) hold every controller's flat
     table end to end, vehicle ``j``'s at ``[start[j], start[j] + size[j])``, and row ``j`` of the
     grid and target arrays (``lo``, ``step``, ``n``, ``periodic``, ``target_lo``, ``target_hi``,
-    ``span``, ``tol``) describes it. Vehicles sharing a controller share its table.
+    ``span``, ``tol``, and ``band``: where the controls are read off the target's faces,
+    ``SegmentProblem.face_band``) describes it. Vehicles sharing a controller share its table.
 
     The target test uses the unclipped state; lookups clip r at the grid's upper bound. This is the
     compiled form of :func:`occtoolbox.intercept.relative_state`, ``Box.contains`` and the
@@ -87,21 +88,23 @@ def observe(px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n, periodic
     """
     runs, N = gx.shape
     X = np.empty((lo.shape[1], runs))
+    read = np.empty_like(X)  # where the controls are read: off the target's faces (off_faces)
     for j in range(N):
         # this vehicle's table and grid, taken once: views inside the parallel loop cost more
         # (atomic reference counts) than the lookups
         U_j, turn_j = U[start[j]:start[j] + size[j]], turn[start[j]:start[j] + size[j]]
         accel_j = accel[start[j]:start[j] + size[j]]
         lo_j, step_j, n_j, periodic_j = lo[j], step[j], n[j], periodic[j]
-        t_lo, t_hi, span_j, tol_j = target_lo[j], target_hi[j], span[j], tol[j]
+        t_lo, t_hi, span_j, tol_j, band_j = target_lo[j], target_hi[j], span[j], tol[j], band[j]
         for i in prange(runs):
             if not running[i]:
                 continue
             _relative(px, py, pth, pv, gx, gy, gth, gw, i, j, X)
             inside_out[i, j] = in_box(X, i, t_lo, t_hi, periodic_j, span_j, tol_j)
             U_out[i, j] = grid_lookup(U_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
-            turn_out[i, j] = grid_lookup(turn_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
-            accel_out[i, j] = grid_lookup(accel_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
+            off_faces(X, i, band_j, read, i)
+            turn_out[i, j] = grid_lookup(turn_j, read, i, lo_j, step_j, n_j, periodic_j, linear)
+            accel_out[i, j] = grid_lookup(accel_j, read, i, lo_j, step_j, n_j, periodic_j, linear)
 
 
 @njit(cache=True, parallel=True)
@@ -121,7 +124,8 @@ def advance(px, py, pth, pv, gx, gy, gth, gw, turn, accel, noise, running, speed
 
 @njit(cache=True, nogil=True)
 def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n,
-              periodic, U, turn, accel, target_lo, target_hi, span, tol, linear, speed_lo, speed_hi,
+              periodic, U, turn, accel, target_lo, target_hi, span, tol, band, linear, speed_lo,
+              speed_hi,
               v_g, steering, rng, p, threshold, enabled, running, capture, captured_by, active,
               reference, times, turns, accels, noise, events, event_U, rec, record, record_U):
     """Steps ``k0 .. k_stop - 1`` of the whole simulation, rule (8) of Theorem 1 included.
@@ -148,6 +152,7 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
     """
     runs, N = gx.shape
     X = np.empty((lo.shape[1], runs))
+    read = np.empty_like(X)
     n_events = 0
     n_record = 0
     factor = 1.0 - p
@@ -165,7 +170,9 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
                 _relative(px, py, pth, pv, gx, gy, gth, gw, i, j, X)
                 if hit < 0 and in_box(X, i, target_lo[j], target_hi[j], periodic[j], span[j], tol[j]):
                     hit = j
-                if linear:  # the tables from one set of corner weights, summed as grid_lookup does
+                # U where the state is, the controls off the target's faces (off_faces)
+                off_faces(X, i, band[j], read, i)
+                if linear:  # each table summed over its corners as grid_lookup does
                     u = 0.0
                     w = 0.0
                     acc = 0.0
@@ -173,11 +180,14 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
                         flat, weight = corner_weight(X, i, lo[j], step[j], n[j], periodic[j], corner)
                         if weight != 0.0:
                             u += weight * U[a + flat]
+                        flat, weight = corner_weight(read, i, lo[j], step[j], n[j], periodic[j],
+                                                     corner)
+                        if weight != 0.0:
                             w += weight * turn[a + flat]
                             acc += weight * accel[a + flat]
                 else:
-                    flat = a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])
-                    u = U[flat]
+                    u = U[a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])]
+                    flat = a + nearest_index(read, i, lo[j], step[j], n[j], periodic[j])
                     w = turn[flat]
                     acc = accel[flat]
                 if not u >= 0.0:  # NaN or negative

@@ -210,7 +210,8 @@ def _control_table(controller: SegmentController, column: int) -> np.ndarray:
 
 
 def _grid_rows(controller: SegmentController) -> tuple:
-    """One vehicle's rows of the kernel arrays: its grid and its target box."""
+    """One vehicle's rows of the kernel arrays: its grid, its target box, and where its controls are
+    read off the box's faces (``SegmentProblem.face_band``)."""
     grid = controller.grid
     axes = grid.axes
     t_lo = np.full(grid.ndim, -np.inf)
@@ -221,7 +222,7 @@ def _grid_rows(controller: SegmentController) -> tuple:
     lo, step, n, periodic = grid.lookup_arrays()
     return (lo, step, n, periodic, t_lo, t_hi,
             np.array([a.hi - a.lo if a.periodic else np.inf for a in axes]),
-            BOUNDARY_TOLERANCE * step)
+            BOUNDARY_TOLERANCE * step, controller.problem.face_band)
 
 
 def _label(problem) -> str:

@@ -81,9 +81,12 @@ class SegmentController:
     point (as in the paper) or interpolated multilinearly with periodic wrap-around; bounded axes
     are clipped to the grid (so r beyond R_max uses R_max).
 
-    With its problem given, the policy's entries at the target's face nodes are the controls of the
-    nodes just outside them (:meth:`SegmentProblem.flown_policy`): a state outside the target
-    never reads a control that no solver chose.
+    With its problem given, :meth:`control` reads the policy, less than a node outside a target
+    face, at the last node outside that face (:meth:`SegmentProblem.policy_read_states`): a state
+    outside the target never reads a control that no solver chose, and beside the target's edges
+    and corners it reads the node on its own side of each face. The table's entries at the face
+    nodes hold the controls of the nodes just outside them (:meth:`SegmentProblem.flown_policy`),
+    for plain lookups of the saved table.
     """
 
     grid: Grid
@@ -169,6 +172,8 @@ class SegmentController:
         """Control at ``x``: shape ``(n,)`` for a scalar control, ``(n, m)`` otherwise."""
         values = self.controls.values
         choice("lookup", lookup, LOOKUPS)
+        if self.problem is not None:  # off the target's faces, as every flight reads the table
+            x = self.problem.policy_read_states(self.grid.as_points(x))
         if lookup == "nearest":
             out = values[self.policy_grid[self.grid.nearest_index(x)]]
         else:

@@ -29,9 +29,9 @@ from numba import njit, prange
 from occtoolbox.core._html import html_table
 from occtoolbox.core.checks import MAX_SEED, boolean, choice, finite_points, integer, real, seed
 from occtoolbox.core.progress import Progress
-from occtoolbox.core.table_kernels import angle_lookup, grid_lookup, in_box
+from occtoolbox.core.table_kernels import angle_lookup, grid_lookup, in_box, off_faces
 from occtoolbox.definition.expressions import python_source
-from occtoolbox.definition.sets import BGK, Box, HalfSpace
+from occtoolbox.definition.sets import BGK, box_arrays, face_band, segment_entry
 from occtoolbox.errors import ArgumentError, DynamicsError, ResourceError
 
 EDGES = ("free", "reflect")
@@ -74,16 +74,18 @@ def compile_step(problem):
         return _KERNELS[key]
     ndim = len(names)
     lines = ["def step(X, active, noise, dt, sqdt, lo, step_, n, periodic, table, linear,",
-             "         reflect, edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma_out, out):",
+             "         reflect, edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma_out, out, band, read):",
              "    for q in prange(active.shape[0]):",
-             "        i = active[q]"]
+             "        i = active[q]",
+             # the table is read off the target's faces (face_band), at column q of read
+             "        off_faces(X, i, band, read, q)"]
     for d, name in enumerate(names):
         lines.append(f"        v_{name} = X[{d}, i]")
     for name, value in sorted(sde.params.items()):
         lines.append(f"        v_{name} = {float(value)!r}")
     for c, (name, angle) in enumerate(zip(controls, problem.controls.periodic, strict=True)):
         lookup = "angle_lookup" if angle else "grid_lookup"  # a heading along the shorter arc
-        lines.append(f"        v_{name} = {lookup}(table[{c}], X, i, lo, step_, n, periodic, linear)")
+        lines.append(f"        v_{name} = {lookup}(table[{c}], read, q, lo, step_, n, periodic, linear)")
     for d, (b, s) in enumerate(zip(sde.drift_expressions, sde.diffusion_expressions, strict=True)):
         lines.append(f"        b{d} = {python_source(b)}")
         lines.append(f"        s{d} = {python_source(s)}")
@@ -103,7 +105,7 @@ def compile_step(problem):
     kernel = _kernel_from_file(source)
     if kernel is None:  # no folder to keep it in: compiled in this process only
         namespace = {"math": math, "prange": prange, "grid_lookup": grid_lookup,
-                     "angle_lookup": angle_lookup, "_settle": _settle}
+                     "angle_lookup": angle_lookup, "off_faces": off_faces, "_settle": _settle}
         exec(compile(source, f"<closed-loop step of {problem.name}>", "exec"), namespace)
         kernel = njit(parallel=True, error_model="numpy", cache=False)(namespace["step"])
     _KERNELS[key] = kernel
@@ -116,7 +118,7 @@ import math
 
 from numba import njit, prange
 
-from occtoolbox.core.table_kernels import angle_lookup, grid_lookup
+from occtoolbox.core.table_kernels import angle_lookup, grid_lookup, off_faces
 from occtoolbox.verification.closed_loop import _settle
 
 
@@ -161,6 +163,17 @@ def _settle(X, i, lo, step, n, periodic, reflect, edge_lo, edge_hi, t_lo, t_hi, 
                 X[d, i] = 2.0 * edge_hi[d] - X[d, i]
 
 
+def _arrival_fraction(grid, target, start: np.ndarray, end: np.ndarray) -> np.ndarray:
+    """Where each noise-free step from ``start`` to ``end`` (in the target) crossed into it, as a
+    fraction of the step (:func:`occtoolbox.definition.sets.segment_entry` on the target's arrays;
+    periodic coordinates, wrapped after the step, unwrapped the short way)."""
+    end = end.copy()
+    for d, axis in enumerate(grid.axes):
+        if axis.periodic:
+            end[d] = start[d] + axis.offset(end[d] - start[d], 0.0)
+    return segment_entry(grid, *target, start, end)
+
+
 @njit(cache=True, parallel=True)
 def _inside(X, active, lo, hi, periodic, span, tol, widen, out):
     """Whether each active path lies in the box ``[lo, hi]`` (periodic axes modulo ``span``), each
@@ -191,33 +204,6 @@ def _mark_beyond(X, active, d, edge, upper, out):
         i = active[q]
         if (X[d, i] > edge) if upper else (X[d, i] < edge):
             out[i] = True
-
-
-def _box_arrays(grid, region) -> tuple[np.ndarray, np.ndarray]:
-    """Per-axis bounds of a box or half-space; faces on a bounded grid edge extend beyond it."""
-    lo = np.full(grid.ndim, -np.inf)
-    hi = np.full(grid.ndim, np.inf)
-    if isinstance(region, Box):
-        for name, a, b in region.bounds:
-            d = grid.index(name)
-            lo[d], hi[d] = a, b
-    elif isinstance(region, HalfSpace):
-        d = grid.index(region.axis)
-        if region.side == "le":
-            hi[d] = region.value
-        else:
-            lo[d] = region.value
-    for d, axis in enumerate(grid.axes):
-        if axis.periodic:
-            if np.isinf(lo[d]):
-                lo[d], hi[d] = axis.lo, axis.hi
-            continue
-        tol = 1e-9 * axis.step
-        if lo[d] <= axis.lo + tol:
-            lo[d] = -np.inf
-        if hi[d] >= axis.hi - tol:
-            hi[d] = np.inf
-    return lo, hi
 
 
 @dataclass(frozen=True)
@@ -521,14 +507,16 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     edge_hi = np.array([a.hi for a in axes])
     span = np.array([a.hi - a.lo for a in axes])
     tol = 1e-9 * step
-    target = _box_arrays(grid, problem.target) if problem.target is not None else None
-    avoid_boxes = [_box_arrays(grid, r) for r in problem.avoid]
+    target = box_arrays(grid, problem.target) if problem.target is not None else None
+    avoid_boxes = [box_arrays(grid, r) for r in problem.avoid]
     # no target: a box nothing lies in, so reflection is never skipped
     t_lo, t_hi = target if target is not None else (np.full(grid.ndim, np.inf),
                                                     np.full(grid.ndim, -np.inf))
 
     X = np.repeat(x0, runs, axis=1)
     X = np.ascontiguousarray(X)
+    band = face_band(grid, problem.target)
+    read = np.empty_like(X)  # where each path reads the policy table (off_faces)
     t_end = np.full(paths, np.nan)
     status = np.zeros(paths, dtype=np.int8)
     touched = np.zeros(paths, dtype=bool)
@@ -540,6 +528,10 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     bar = Progress("check", progress, quantity="paths left")
 
     sigma = np.zeros((grid.ndim, paths))  # each path's |g| of its last step, per axis
+    # without noise a step is a straight segment, so a path arrives where it crosses into the
+    # target, not at the end of that step: it is charged until then, as the chain charges its steps
+    exact_arrival = target is not None and problem.deterministic
+    before = None
     no_widening = np.zeros((grid.ndim, paths))
 
     def mark(region, into, widen):
@@ -560,6 +552,9 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             hit = mark(target, flag, widen).copy()
             status[active[hit]] = REACHED
             t_end[active[hit]] = t
+            if exact_arrival and k > 0 and hit.any():
+                t_end[active[hit]] -= dt * (1.0 - _arrival_fraction(grid, target, before[:, hit],
+                                                                    X[:, active[hit]]))
         else:
             hit = np.zeros(active.size, dtype=bool)
         for region in avoid_boxes:
@@ -573,8 +568,10 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         if not active.size or k == steps:
             break
         noise = rng.standard_normal((grid.ndim, active.size))
+        if exact_arrival:
+            before = X[:, active]  # a copy: fancy indexing
         kernel(X, active, noise, dt, sqdt, lo, step, n, periodic, table, lookup == "linear",
-               edges == "reflect", edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma, bad)
+               edges == "reflect", edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma, bad, band, read)
         if bad[: active.size].any():
             q = int(np.argmax(bad[: active.size]))
             i = active[q]
