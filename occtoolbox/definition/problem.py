@@ -13,11 +13,11 @@ import numpy as np
 
 from occtoolbox.core._html import html_table
 from occtoolbox.core.checks import format_bytes, format_count, integer, real, require_memory
+from occtoolbox.core.table_kernels import off_faces_all
 from occtoolbox.definition.dynamics import SDE, ControlSet
 from occtoolbox.definition.expressions import Expression
 from occtoolbox.definition.grid import Grid, check_name
 from occtoolbox.definition.scheme import Scheme
-from occtoolbox.core.table_kernels import off_faces_all
 from occtoolbox.definition.sets import Box, Region, face_band, face_sources, union_contains
 from occtoolbox.errors import ArgumentError
 
