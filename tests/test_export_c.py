@@ -116,9 +116,9 @@ def _states(grid, count: int, seed: int) -> np.ndarray:
     return np.array(columns)
 
 
-def test_nearest_equals_python_bit_for_bit_and_linear_to_1e_12(compiled):
-    controller, _, lib = compiled
-    x = _states(controller.grid, 10_000, seed=7)
+def _assert_c_equals_python(controller, lib, x: np.ndarray) -> None:
+    """Both C lookups at the columns of ``x`` against ``SegmentController.control``: nearest bit
+    for bit, linear to 1e-12."""
     components = controller.controls.values.shape[1]
     for lookup, function in (("nearest", lib.occ_control_nearest),
                              ("linear", lib.occ_control_linear)):
@@ -129,6 +129,13 @@ def test_nearest_equals_python_bit_for_bit_and_linear_to_1e_12(compiled):
             assert np.array_equal(c, python)
         else:
             assert np.abs(c - python).max() <= 1e-12
+
+
+def test_nearest_equals_python_bit_for_bit_and_linear_to_1e_12(compiled):
+    controller, _, lib = compiled
+    x = _states(controller.grid, 10_000, seed=7)
+    _assert_c_equals_python(controller, lib, x)
+    components = controller.controls.values.shape[1]
     default, _ = _call(lib.occ_control, x[:, :100], components)
     assert np.array_equal(default, controller.control(x[:, :100]).reshape(100, components))
 
@@ -234,13 +241,4 @@ def test_lookups_beside_the_target_equal_pythons(compiled):
                   for a in grid.axes])
     x = x[:, ~problem.target.contains(grid, x)][:, :5000]
     assert np.any(problem.policy_read_states(x) != x)  # the rule is exercised
-    components = controller.controls.values.shape[1]
-    for lookup, function in (("nearest", lib.occ_control_nearest),
-                             ("linear", lib.occ_control_linear)):
-        python = controller.control(x, lookup).reshape(x.shape[1], components)
-        c, codes = _call(function, x, components)
-        assert not codes.any()
-        if lookup == "nearest":
-            assert np.array_equal(c, python)
-        else:
-            assert np.abs(c - python).max() <= 1e-12
+    _assert_c_equals_python(controller, lib, x)

@@ -11,6 +11,7 @@ cell's crossing time.
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -61,6 +62,7 @@ CASES = {"1-D line": (_line, 1.0, 0.0), "2-D boat": (_boat, 0.5, 0.0),
          "3-D Dubins": (_dubins, 1.0, 4.0)}
 
 
+@functools.cache  # one solve per problem and scheme for the whole module: controllers are frozen
 def _solve(make, scheme):
     definition = make()
     definition["scheme"] = {"name": scheme}  # named: the library's defaults, not a preset

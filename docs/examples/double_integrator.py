@@ -12,7 +12,8 @@ preset's: extrapolated from this grid and the grid with every step halved, compu
 open edges. Measured with 2000 runs at the three states below, on the 321 x 321 quick grid: U
 within -0.9% to -0.25% of the simulated time (5.0 s to solve); one grid's U (``bk = "kolmogorov"``,
 0.9 s) was 1.3-2.1% above it, since the lookups read the policy off the target's faces, and
-0.8-1.8% before that (2026-12-23). The full mode uses 641 x 641.
+0.8-1.8% before that (2026-12-23). The full mode uses 641 x 641: 34 s and 2.6 GB, U +0.4% to
++1.1% from the flights (4000 runs).
 
     python docs/examples/double_integrator.py [--quick] [--out double_integrator.png]
 """

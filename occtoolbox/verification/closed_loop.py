@@ -528,10 +528,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     bar = Progress("check", progress, quantity="paths left")
 
     sigma = np.zeros((grid.ndim, paths))  # each path's |g| of its last step, per axis
-    # without noise a step is a straight segment, so a path arrives where it crosses into the
-    # target, not at the end of that step: it is charged until then, as the chain charges its steps
-    exact_arrival = target is not None and problem.deterministic
-    before = None
+    before = X[:, :0]  # the active paths' states before the last step
     no_widening = np.zeros((grid.ndim, paths))
 
     def mark(region, into, widen):
@@ -552,9 +549,12 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
             hit = mark(target, flag, widen).copy()
             status[active[hit]] = REACHED
             t_end[active[hit]] = t
-            if exact_arrival and k > 0 and hit.any():
-                t_end[active[hit]] -= dt * (1.0 - _arrival_fraction(grid, target, before[:, hit],
-                                                                    X[:, active[hit]]))
+            # a step without noise on any axis is a straight segment: a path arrives where it
+            # crossed into the target, not at the end of that step, as the chain charges its steps
+            straight = hit & ~np.any(sigma[:, : active.size] > 0.0, axis=0)
+            if k and straight.any():
+                t_end[active[straight]] -= dt * (1.0 - _arrival_fraction(
+                    grid, target, before[:, straight], X[:, active[straight]]))
         else:
             hit = np.zeros(active.size, dtype=bool)
         for region in avoid_boxes:
@@ -568,8 +568,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         if not active.size or k == steps:
             break
         noise = rng.standard_normal((grid.ndim, active.size))
-        if exact_arrival:
-            before = X[:, active]  # a copy: fancy indexing
+        before = X[:, active]  # a copy: fancy indexing
         kernel(X, active, noise, dt, sqdt, lo, step, n, periodic, table, lookup == "linear",
                edges == "reflect", edge_lo, edge_hi, t_lo, t_hi, span, tol, sigma, bad, band, read)
         if bad[: active.size].any():
