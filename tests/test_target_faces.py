@@ -16,6 +16,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from occtoolbox import problem_from_dict, solve_segment
 from occtoolbox.definition.sets import cells_outside, face_sources
@@ -247,3 +249,39 @@ def test_beside_a_corner_the_boat_flies_along_the_face_line(k):
     for s, t_star in zip(result.states, exact, strict=True):
         assert s.reached == 1.0, s.state
         assert t_star - 1e-12 <= s.mc_mean <= t_star + dt + 1e-12, (s.state, s.mc_mean, t_star)
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_no_read_outside_any_box_reaches_a_target_node(data):
+    """Property, on random 2-D grids (either axis periodic or bounded) and random boxes: at any
+    state outside the box within two cells of it, the nearest node and every multilinear corner of
+    non-zero weight at the state where the policy is read lie outside the box."""
+    from occtoolbox.core.table_kernels import off_faces_all
+    from occtoolbox.definition.grid import Axis, Grid
+    from occtoolbox.definition.sets import Box, face_band
+
+    axes, bounds = [], []
+    for name in ("a", "b"):
+        periodic = data.draw(st.booleans())
+        n = data.draw(st.integers(6, 30))
+        axis = Axis(name, 0.0, 1.0, n, periodic=periodic)
+        lo = data.draw(st.floats(0.1, 0.6))
+        width = data.draw(st.floats(0.0, 0.3))
+        # faces anywhere: on nodes, between them, across the seam of a periodic axis
+        if periodic and data.draw(st.booleans()):
+            lo = -lo / 3
+        axes.append(axis)
+        bounds.append((name, lo, lo + width))
+    grid = Grid(tuple(axes))
+    box = Box(tuple(bounds))
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    x = np.array([rng.uniform(lo - 2 * a.step, hi + 2 * a.step, 4000)
+                  for a, (_, lo, hi) in zip(axes, bounds, strict=True)])
+    x = x[:, ~box.contains(grid, x)]
+    read = np.empty_like(x)
+    off_faces_all(x, face_band(grid, box), read)
+    inside = box.contains(grid, grid.coordinates())
+    assert not inside[grid.nearest_index(read)].any()
+    index, weight = grid.corner_weights(read)
+    assert not (inside[index] & (weight > 1e-9)).any()
