@@ -125,9 +125,9 @@ def advance(px, py, pth, pv, gx, gy, gth, gw, turn, accel, noise, running, speed
 @njit(cache=True, nogil=True)
 def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n,
               periodic, U, turn, accel, target_lo, target_hi, span, tol, band, linear, speed_lo,
-              speed_hi,
-              v_g, steering, rng, p, threshold, enabled, running, capture, captured_by, active,
-              reference, times, turns, accels, noise, events, event_U, rec, record, record_U):
+              speed_hi, v_g, steering, rng, p, threshold, enabled, running, capture, captured_by,
+              active, reference, times, turns, accels, noise, events, event_U, rec, record,
+              record_U):
     """Steps ``k0 .. k_stop - 1`` of the whole simulation, rule (8) of Theorem 1 included.
 
     Each step observes every running run (capture test on the unclipped state, U and turn rate of
