@@ -46,7 +46,7 @@ class FlownLookup:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=float)
         read = np.empty_like(x)
-        off_faces_all(x, self._band, read)
+        off_faces_all(x, self._band, False, read)
         index = np.empty(x.shape[1], dtype=np.int64)
         nearest_indices(read, *self._axes, index)
         return self.table[:, index]

@@ -240,5 +240,5 @@ def test_lookups_beside_the_target_equal_pythons(compiled):
                               20_000) if a.name in bounds else rng.uniform(a.lo, a.hi, 20_000)
                   for a in grid.axes])
     x = x[:, ~problem.target.contains(grid, x)][:, :5000]
-    assert np.any(problem.policy_read_states(x) != x)  # the rule is exercised
+    assert np.any(problem.policy_read_states(x, "linear") != x)  # the rule is exercised
     _assert_c_equals_python(controller, lib, x)

@@ -302,7 +302,7 @@ def test_compiled_observation_reads_controls_off_the_target_faces(small_intercep
     observe(px, py, pth, np.full(runs, fleet.v_a), gx, gy, gth, np.zeros((runs, 1)),
             *fleet.tables, lookup == "linear", np.ones(runs, dtype=bool), U, u, accel, inside)
     x = relative_state(px, py, pth, gx, gy, gth)[:, :, 0]
-    moved = np.any(problem.policy_read_states(x) != x, axis=0)
+    moved = np.any(problem.policy_read_states(x, lookup) != x, axis=0)
     assert moved.sum() > 50 and (~inside[:, 0]).sum() > 50  # the rule is exercised
     np.testing.assert_allclose(u[:, 0], c.control(x, lookup), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(U[:, 0], c.expected_time(x, lookup), rtol=1e-12, atol=1e-9)

@@ -196,9 +196,11 @@ def test_lookups_outside_read_only_nodes_outside(case):
     x = _near_box_outside(problem, 5000, seed=3)
     read = problem.policy_read_states(x)
     assert not problem.target_mask[grid.nearest_index(read)].any()
-    index, weight = grid.corner_weights(read)
+    index, weight = grid.corner_weights(problem.policy_read_states(x, "linear"))
     assert not (problem.target_mask[index] & (weight > 1e-12)).any()
     moved = np.any(read != x, axis=0)
+    # moved exactly where the plain nearest lookup reads a target node
+    assert np.array_equal(moved, problem.target_mask[grid.nearest_index(x)])
     # the plain lookups read target nodes at some of these states: the rule is exercised
     assert problem.target_mask[grid.nearest_index(x)].any() and moved.any() and not moved.all()
     # a state is moved only by less than a cell per axis, and only away from the box
@@ -219,15 +221,22 @@ def test_off_faces_on_a_periodic_box_across_the_seam():
 
     grid = Grid((Axis("a", 0.0, 1.0, 10, periodic=True), Axis("b", 0.0, 1.0, 11)))
     band = face_band(grid, Box.of(a=(-0.15, 0.15), b=(0.3, 0.7)))
-    x = np.array([[0.83, 0.17, 1.17, -0.83, 0.5, 0.83, 0.0, 0.83],
-                  [0.5, 0.5, 0.5, 0.5, 0.5, 0.25, 0.75, 0.1]])
+    x = np.array([[0.83, 0.17, 1.17, -0.83, 0.5, 0.83, 0.0, 0.83, 0.0, 0.0],
+                  [0.5, 0.5, 0.5, 0.5, 0.5, 0.25, 0.75, 0.1, 0.27, 0.22]])
     out = np.empty_like(x)
-    off_faces_all(x, band, out)
-    want = np.array([[0.8, 0.2, 1.2, -0.8, 0.5, 0.8, 0.0, 0.83],
-                     [0.5, 0.5, 0.5, 0.5, 0.5, 0.2, 0.8, 0.1]])
+    # linear: a cell that straddles a face has a corner in the box
+    off_faces_all(x, band, True, out)
+    want = np.array([[0.8, 0.2, 1.2, -0.8, 0.5, 0.8, 0.0, 0.83, 0.0, 0.0],
+                     [0.5, 0.5, 0.5, 0.5, 0.5, 0.2, 0.8, 0.1, 0.2, 0.2]])
     np.testing.assert_allclose(out, want, rtol=0, atol=1e-12)
-    assert np.array_equal(face_band(grid, None)[2:], np.array([[-np.inf] * 2, [-np.inf] * 2,
-                                                              [np.inf] * 2, [np.inf] * 2]))
+    # nearest: a's faces lie half-way between nodes, so no nearest node outside is in the box;
+    # b = 0.27 is nearest to the face node 0.3 and moves to 0.2, b = 0.22 is nearest to 0.2
+    off_faces_all(x, band, False, out)
+    want[:, :8] = x[:, :8]
+    want[1, 6], want[1, 9] = 0.8, 0.22  # (0, 0.75): a tie, read as the face node would be
+    np.testing.assert_allclose(out, want, rtol=0, atol=1e-12)
+    assert np.array_equal(face_band(grid, None)[2:],
+                          np.array([[-np.inf] * 2] * 3 + [[np.inf] * 2] * 3))
 
 
 @pytest.mark.parametrize("k", [1, 2, 3])
@@ -279,9 +288,14 @@ def test_no_read_outside_any_box_reaches_a_target_node(data):
     x = np.array([rng.uniform(lo - 2 * a.step, hi + 2 * a.step, 4000)
                   for a, (_, lo, hi) in zip(axes, bounds, strict=True)])
     x = x[:, ~box.contains(grid, x)]
-    read = np.empty_like(x)
-    off_faces_all(x, face_band(grid, box), read)
+    band = face_band(grid, box)
     inside = box.contains(grid, grid.coordinates())
+    read = np.empty_like(x)
+    off_faces_all(x, band, False, read)
     assert not inside[grid.nearest_index(read)].any()
+    # and nothing else moves: where the nearest node is outside, the state is read as it is
+    untouched = ~inside[grid.nearest_index(x)]
+    assert np.array_equal(read[:, untouched], x[:, untouched])
+    off_faces_all(x, band, True, read)
     index, weight = grid.corner_weights(read)
     assert not (inside[index] & (weight > 1e-9)).any()

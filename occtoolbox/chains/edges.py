@@ -128,7 +128,7 @@ def derive_margins(problem, policy: np.ndarray) -> EdgeEstimate:
     t = 0.0
     while active.any() and t < horizon:
         xa = x[:, active]
-        u = controls[flown[grid.nearest_index(problem.policy_read_states(xa))]].T
+        u = controls[flown[grid.nearest_index(problem.policy_read_states(xa, "nearest"))]].T
         mid = xa + 0.5 * dt * _drift(problem, xa, u)  # midpoint: a turning path's curvature
         xa = xa + dt * _drift(problem, mid, u)
         for d, axis in enumerate(grid.axes):

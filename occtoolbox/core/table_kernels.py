@@ -167,36 +167,41 @@ def corner_table(x, lo, step, n, periodic, span, index_out, weight_out):
 
 
 @njit(cache=True, error_model="numpy")
-def off_faces(X, i, band, out, j):
+def off_faces(X, i, band, linear, out, j):
     """Column ``j`` of ``out``: the state ``X[:, i]`` where the policy table is read for it.
 
-    ``band`` is :func:`occtoolbox.definition.sets.face_band`'s array. Within a node of the target on
-    every axis, each coordinate that lies between a face and the last node outside it is moved
-    onto that node; every other state is copied as it is.
+    ``band`` is :func:`occtoolbox.definition.sets.face_band`'s array. Where the lookup (nearest, or
+    multilinear with ``linear``) at the state would read a target node, each coordinate that lies
+    between a face and the last node outside it is moved onto that node; every other state is
+    copied as it is.
     """
     ndim = X.shape[0]
-    near = True
+    reads_target = True
     for d in range(ndim):
         off = X[d, i] - band[0, d]
         if band[1, d] < math.inf:
             off = (off + 0.5 * band[1, d]) % band[1, d] - 0.5 * band[1, d]
         out[d, j] = X[d, i]
-        if not (band[2, d] <= off <= band[5, d]):
-            near = False
-    if not near:
+        # does the lookup read a node of the box on this axis? (ties count: then rather move)
+        if linear:
+            if not (band[2, d] < off < band[7, d]):
+                reads_target = False
+        elif not (band[3, d] <= off <= band[6, d]):
+            reads_target = False
+    if not reads_target:
         return
     for d in range(ndim):
         off = X[d, i] - band[0, d]
         if band[1, d] < math.inf:
             off = (off + 0.5 * band[1, d]) % band[1, d] - 0.5 * band[1, d]
-        if band[2, d] < off < band[3, d]:
+        if band[2, d] < off < band[4, d]:
             out[d, j] = (X[d, i] - off) + band[2, d]  # exactly the node on a bounded axis
-        elif band[4, d] < off < band[5, d]:
-            out[d, j] = (X[d, i] - off) + band[5, d]
+        elif band[5, d] < off < band[7, d]:
+            out[d, j] = (X[d, i] - off) + band[7, d]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def off_faces_all(X, band, out):
+def off_faces_all(X, band, linear, out):
     """:func:`off_faces` of every column of ``X`` into ``out`` (serial, free of the GIL)."""
     for i in range(X.shape[1]):
-        off_faces(X, i, band, out, i)
+        off_faces(X, i, band, linear, out, i)

@@ -310,15 +310,15 @@ class SegmentProblem:
         """:func:`occtoolbox.definition.sets.face_band` of this grid and target."""
         return face_band(self.grid, self.target)
 
-    def policy_read_states(self, x: np.ndarray) -> np.ndarray:
-        """The states at which every lookup of the policy table reads it for the states ``x``
-        (shape ``(ndim, n)``): ``x`` itself, except less than a node outside a target face, where
-        a coordinate is moved onto the last node outside that face
-        (:func:`occtoolbox.definition.sets.face_band`), so that no target node is read there.
+    def policy_read_states(self, x: np.ndarray, lookup: str = "nearest") -> np.ndarray:
+        """The states at which ``lookup`` (``"nearest"`` or ``"linear"``) of the policy table reads
+        it for the states ``x`` (shape ``(ndim, n)``): ``x`` itself, except where it would read a
+        target node from outside the target; there a coordinate less than a node outside a face
+        is moved onto the last node outside that face (:func:`occtoolbox.definition.sets.face_band`).
         Returns a new array."""
         x = np.ascontiguousarray(x, dtype=float)
         out = np.empty_like(x)
-        off_faces_all(x, self.face_band, out)
+        off_faces_all(x, self.face_band, lookup == "linear", out)
         return out
 
     def flown_policy(self, policy: np.ndarray) -> np.ndarray:
@@ -326,9 +326,10 @@ class SegmentProblem:
         just outside it (:func:`occtoolbox.definition.sets.face_sources`).
 
         The HJB and Kolmogorov equations never read a target node's control (the target absorbs),
-        so the solvers leave a placeholder there. occtoolbox's own lookups never read it either
-        (:meth:`policy_read_states`), but a plain lookup of the saved table would, at states up to
-        half a cell outside the box (nearest) or in the cells that straddle a face (multilinear);
+        so the solvers leave a placeholder there. occtoolbox's own lookups never read it from
+        outside either (:meth:`policy_read_states`), but a plain lookup of the saved table would,
+        at states up to half a cell outside the box (nearest) or in the cells that straddle a face
+        (multilinear);
         with the placeholder a noise-free controller can push the state back out at the face and
         chatter there forever. Returns a new array; ``policy`` is not changed.
         """

@@ -205,33 +205,38 @@ def segment_entry(grid: Grid, lo: np.ndarray, hi: np.ndarray, start: np.ndarray,
 
 
 #: Rows of :func:`face_band`'s array, per axis.
-BAND_ROWS = ("centre", "span", "node_below", "face_below", "face_above", "node_above")
+BAND_ROWS = ("centre", "span", "node_below", "nearest_below", "face_below", "face_above",
+             "nearest_above", "node_above")
 
 
 def face_band(grid: Grid, target: Region | None) -> np.ndarray:
-    """Where a lookup of the policy table next to ``target`` must not read the target's nodes.
+    """Where a lookup of the policy table next to ``target`` would read the target's nodes.
 
-    A state outside the target but less than a cell from one of its faces has target nodes among
-    the nodes a lookup reads (the nearest, or a multilinear cell's corners). Their control was
-    chosen by no solver (the target absorbs), and no one node's control serves every state around
-    it: beside a corner of a box, a state on the line of one face wants to fly along that line and
-    one off the corner wants to fly across it. So the lookups read the table at the state moved,
-    on each axis where it lies between a face and the last node outside that face, onto that node
+    A state outside the target but less than a cell from one of its faces can have target nodes
+    among the nodes a lookup reads (the nearest, or a multilinear cell's corners of non-zero
+    weight). Their control was chosen by no solver (the target absorbs), and no one node's control
+    serves every state around it: beside a corner of a box, a state on the line of one face wants
+    to fly along that line and one off the corner across it. So where a lookup at a state outside
+    would read a target node, it reads the table at the state moved, on each axis where it lies
+    between a face and the last node outside that face, onto that node
     (:func:`occtoolbox.core.table_kernels.off_faces`): the nodes read are then all outside, and
-    they are the nodes beside the state on its own side of each face.
+    they are the nodes beside the state on its own side of each face. Every other read is left
+    as it is.
 
     Returns
     -------
-    ndarray, shape (6, ndim)
+    ndarray, shape (8, ndim)
         Per axis (rows named by :data:`BAND_ROWS`): the box's centre and the period (``inf`` on a
         bounded axis), then, as offsets from the centre (the shorter way round on a periodic
-        axis), the last node below the box, the lower face (less the boundary tolerance), the
-        upper face and the first node above. Infinite where there is no such face or node, so
-        that a problem without a target reads the table where the state is.
+        axis), the last node below the box, the half-way point between it and the first node in
+        the box (below which the nearest node is outside), the lower face (less the boundary
+        tolerance), the upper face, and the same two points above. Infinite where there is no
+        such face or node, so that a problem without a target reads the table where the state is.
     """
     band = np.empty((len(BAND_ROWS), grid.ndim))
     band[0], band[1] = 0.0, np.inf
-    band[2], band[3], band[4], band[5] = -np.inf, -np.inf, np.inf, np.inf
+    band[2:5] = -np.inf
+    band[5:8] = np.inf
     if target is None:
         return band
     lo, hi = box_arrays(grid, target)
@@ -250,10 +255,17 @@ def face_band(grid: Grid, target: Region | None) -> np.ndarray:
             faces = (lo[d] - tol, hi[d] + tol)
         below = nodes[nodes < faces[0]]
         above = nodes[nodes > faces[1]]
+        inside = nodes[(nodes >= faces[0]) & (nodes <= faces[1])]
+        if not inside.size:
+            band[3, d], band[6, d] = np.inf, -np.inf  # no node of the box on this axis to read
         if np.isfinite(faces[0]) and below.size:
-            band[2, d], band[3, d] = below.max(), faces[0]
+            band[2, d], band[4, d] = below.max(), faces[0]
+            if inside.size:
+                band[3, d] = 0.5 * (below.max() + inside.min())
         if np.isfinite(faces[1]) and above.size:
-            band[4, d], band[5, d] = faces[1], above.min()
+            band[5, d], band[7, d] = faces[1], above.min()
+            if inside.size:
+                band[6, d] = 0.5 * (inside.max() + above.min())
     return band
 
 

@@ -114,14 +114,14 @@ static double occ_rint(double t)
     return r;
 }}
 
-/* where the table is read for x (occtoolbox.core.table_kernels.off_faces): within a node of the
-   target on every axis, a coordinate between a face and the last node outside that face is
-   moved onto that node, so that no target node is read from outside the target */
-static const double occ_band[6][OCC_NDIM] = {{
+/* where the table is read for x (occtoolbox.core.table_kernels.off_faces): where the lookup
+   (linear or not) would read a target node from outside the target, a coordinate between a face
+   and the last node outside that face is moved onto that node */
+static const double occ_band[8][OCC_NDIM] = {{
 {band}
 }};
 
-static void occ_read_state(const double *x, double *y)
+static void occ_read_state(const double *x, double *y, int linear)
 {{
     double off[OCC_NDIM];
     int d, near = 1;
@@ -131,7 +131,8 @@ static void occ_read_state(const double *x, double *y)
             off[d] = occ_mod(off[d] + 0.5 * occ_band[1][d], occ_band[1][d]) - 0.5 * occ_band[1][d];
         }}
         y[d] = x[d];
-        if (!(occ_band[2][d] <= off[d] && off[d] <= occ_band[5][d])) {{
+        if (linear ? !(occ_band[2][d] < off[d] && off[d] < occ_band[7][d])
+                   : !(occ_band[3][d] <= off[d] && off[d] <= occ_band[6][d])) {{
             near = 0;
         }}
     }}
@@ -139,10 +140,10 @@ static void occ_read_state(const double *x, double *y)
         return;
     }}
     for (d = 0; d < OCC_NDIM; ++d) {{
-        if (occ_band[2][d] < off[d] && off[d] < occ_band[3][d]) {{
+        if (occ_band[2][d] < off[d] && off[d] < occ_band[4][d]) {{
             y[d] = (x[d] - off[d]) + occ_band[2][d];
-        }} else if (occ_band[4][d] < off[d] && off[d] < occ_band[5][d]) {{
-            y[d] = (x[d] - off[d]) + occ_band[5][d];
+        }} else if (occ_band[5][d] < off[d] && off[d] < occ_band[7][d]) {{
+            y[d] = (x[d] - off[d]) + occ_band[7][d];
         }}
     }}
 }}
@@ -166,7 +167,7 @@ int occ_control_nearest(const double *x_in, double *u)
     if (!occ_finite(x_in)) {{
         return 1;
     }}
-    occ_read_state(x_in, x);
+    occ_read_state(x_in, x, 0);
     for (d = 0; d < OCC_NDIM; ++d) {{
         double xd = x[d];
         double t;
@@ -199,7 +200,7 @@ int occ_control_linear(const double *x_in, double *u)
     if (!occ_finite(x_in)) {{
         return 1;
     }}
-    occ_read_state(x_in, x);
+    occ_read_state(x_in, x, 1);
     for (d = 0; d < OCC_NDIM; ++d) {{
         double t;
         long k;

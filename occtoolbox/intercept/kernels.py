@@ -102,7 +102,7 @@ def observe(px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n, periodic
             _relative(px, py, pth, pv, gx, gy, gth, gw, i, j, X)
             inside_out[i, j] = in_box(X, i, t_lo, t_hi, periodic_j, span_j, tol_j)
             U_out[i, j] = grid_lookup(U_j, X, i, lo_j, step_j, n_j, periodic_j, linear)
-            off_faces(X, i, band_j, read, i)
+            off_faces(X, i, band_j, linear, read, i)
             turn_out[i, j] = grid_lookup(turn_j, read, i, lo_j, step_j, n_j, periodic_j, linear)
             accel_out[i, j] = grid_lookup(accel_j, read, i, lo_j, step_j, n_j, periodic_j, linear)
 
@@ -171,7 +171,7 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
                 if hit < 0 and in_box(X, i, target_lo[j], target_hi[j], periodic[j], span[j], tol[j]):
                     hit = j
                 # U where the state is, the controls off the target's faces (off_faces)
-                off_faces(X, i, band[j], read, i)
+                off_faces(X, i, band[j], linear, read, i)
                 if linear:  # each table summed over its corners as grid_lookup does
                     u = 0.0
                     w = 0.0

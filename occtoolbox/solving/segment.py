@@ -81,10 +81,11 @@ class SegmentController:
     point (as in the paper) or interpolated multilinearly with periodic wrap-around; bounded axes
     are clipped to the grid (so r beyond R_max uses R_max).
 
-    With its problem given, :meth:`control` reads the policy, less than a node outside a target
-    face, at the last node outside that face (:meth:`SegmentProblem.policy_read_states`): a state
-    outside the target never reads a control that no solver chose, and beside the target's edges
-    and corners it reads the node on its own side of each face. The table's entries at the face
+    With its problem given, :meth:`control` never reads a target node from outside the target:
+    where its lookup would, it reads the policy at the last node outside each face the state lies
+    beyond (:meth:`SegmentProblem.policy_read_states`), so a state outside the target never reads
+    a control that no solver chose, and beside the target's edges and corners it reads the node
+    on its own side of each face. The table's entries at the face
     nodes hold the controls of the nodes just outside them (:meth:`SegmentProblem.flown_policy`),
     for plain lookups of the saved table.
     """
@@ -173,7 +174,7 @@ class SegmentController:
         values = self.controls.values
         choice("lookup", lookup, LOOKUPS)
         if self.problem is not None:  # off the target's faces, as every flight reads the table
-            x = self.problem.policy_read_states(self.grid.as_points(x))
+            x = self.problem.policy_read_states(self.grid.as_points(x), lookup)
         if lookup == "nearest":
             out = values[self.policy_grid[self.grid.nearest_index(x)]]
         else:

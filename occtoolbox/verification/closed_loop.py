@@ -78,7 +78,7 @@ def compile_step(problem):
              "    for q in prange(active.shape[0]):",
              "        i = active[q]",
              # the table is read off the target's faces (face_band), at column q of read
-             "        off_faces(X, i, band, read, q)"]
+             "        off_faces(X, i, band, linear, read, q)"]
     for d, name in enumerate(names):
         lines.append(f"        v_{name} = X[{d}, i]")
     for name, value in sorted(sde.params.items()):
