@@ -125,13 +125,14 @@ def test_bad_command_arguments_give_one_line_errors(small_files, capsys, problem
 def test_reproduce_reports_the_ensemble_and_keeps_the_table(tmp_path, monkeypatch):
     """The shipped reproduction: the seed-2017 table is unchanged, and the paper-conditioned
     ensemble of 20 draws is reported next to the paper's ratio. (The table is the one since the
-    target-face fix, docs/switching.md: 514.90 and 719.50; it was 525.23 and 732.98 before it.)"""
+    lookups stopped reading target nodes from outside the box, docs/switching.md: 514.61 and
+    718.45; 514.90 and 719.50 after the target-face fix, 525.23 and 732.98 before it.)"""
     from occtoolbox.intercept.reproduce import PAPER_RATIO, reproduce
 
     monkeypatch.setenv("OCCTOOLBOX_CACHE", str(tmp_path / "cache"))
     r = reproduce(tmp_path / "out").to_dict()
-    assert round(r["switching"]["mean_time"], 2) == 514.90
-    assert round(r["no_switching"]["mean_time"], 2) == 719.50
+    assert round(r["switching"]["mean_time"], 2) == 514.61
+    assert round(r["no_switching"]["mean_time"], 2) == 718.45
     ens = r["ensemble"]
     assert ens["draws"] == 20 and len(ens["ratios"]) == 20 and ens["uncaptured"] == 0
     assert ens["iqr"][0] <= ens["median_ratio"] <= ens["iqr"][1]
