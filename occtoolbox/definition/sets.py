@@ -229,8 +229,8 @@ def face_band(grid: Grid, target: Region | None) -> np.ndarray:
         Per axis (rows named by :data:`BAND_ROWS`): the box's centre and the period (``inf`` on a
         bounded axis), then, as offsets from the centre (the shorter way round on a periodic
         axis), the last node below the box, the half-way point between it and the first node in
-        the box (below which the nearest node is outside), the lower face (less the boundary
-        tolerance), the upper face, and the same two points above. Infinite where there is no
+        the box less the boundary tolerance (below which the nearest node is outside), the lower
+        face (less the tolerance), the upper face, and the same two points above. Infinite where there is no
         such face or node, so that a problem without a target reads the table where the state is.
     """
     band = np.empty((len(BAND_ROWS), grid.ndim))
@@ -260,12 +260,12 @@ def face_band(grid: Grid, target: Region | None) -> np.ndarray:
             band[3, d], band[6, d] = np.inf, -np.inf  # no node of the box on this axis to read
         if np.isfinite(faces[0]) and below.size:
             band[2, d], band[4, d] = below.max(), faces[0]
-            if inside.size:
-                band[3, d] = 0.5 * (below.max() + inside.min())
+            if inside.size:  # less the tolerance: where rint might round either way, move
+                band[3, d] = 0.5 * (below.max() + inside.min()) - tol
         if np.isfinite(faces[1]) and above.size:
             band[5, d], band[7, d] = faces[1], above.min()
             if inside.size:
-                band[6, d] = 0.5 * (inside.max() + above.min())
+                band[6, d] = 0.5 * (inside.max() + above.min()) + tol
     return band
 
 
