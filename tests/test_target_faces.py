@@ -299,3 +299,12 @@ def test_no_read_outside_any_box_reaches_a_target_node(data):
     off_faces_all(x, band, True, read)
     index, weight = grid.corner_weights(read)
     assert not (inside[index] & (weight > 1e-9)).any()
+
+
+def test_a_lookup_name_that_is_neither_is_refused():
+    """policy_read_states names its argument rather than reading an unknown lookup as nearest."""
+    from occtoolbox import ArgumentError
+
+    problem = _solve(_boat, "semi-lagrangian").problem
+    with pytest.raises(ArgumentError, match="lookup"):
+        problem.policy_read_states(np.zeros((2, 1)), "cubic")

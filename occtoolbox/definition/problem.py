@@ -12,7 +12,7 @@ from types import MappingProxyType
 import numpy as np
 
 from occtoolbox.core._html import html_table
-from occtoolbox.core.checks import format_bytes, format_count, integer, real, require_memory
+from occtoolbox.core.checks import choice, format_bytes, format_count, integer, real, require_memory
 from occtoolbox.core.table_kernels import off_faces_all
 from occtoolbox.definition.dynamics import SDE, ControlSet
 from occtoolbox.definition.expressions import Expression
@@ -316,6 +316,7 @@ class SegmentProblem:
         target node from outside the target; there a coordinate less than a node outside a face
         is moved onto the last node outside that face (:func:`occtoolbox.definition.sets.face_band`).
         Returns a new array."""
+        choice("lookup", lookup, ("nearest", "linear"))  # any other name would read as nearest
         x = np.ascontiguousarray(x, dtype=float)
         out = np.empty_like(x)
         off_faces_all(x, self.face_band, lookup == "linear", out)
