@@ -107,6 +107,7 @@ def main() -> None:
             "within": int(within), "within_at_half_dt": int(within_half), "of": len(rows),
             "tolerance": tol, "covered": result.covered,
             "median_bias": float(np.median([s.bias for s in rows])),
+            "mean_bias": result.mean_bias[0], "mean_bias_se": result.mean_bias[1],
             "dt_settled": result.dt_settled,
             "median_dt_change": float(np.median(np.abs([s.dt_change for s in rows]))),
             "max_dt_change": float(np.max(np.abs([s.dt_change for s in rows]))),
@@ -129,7 +130,8 @@ def main() -> None:
     for name, r in report["sets"].items():
         print(f"{name:14s} within max({r['tolerance']:.0%}, CI95): {r['within']:2d} / {r['of']} "
               f"(at dt/2: {r['within_at_half_dt']:2d}), estimate covers: {r['covered']} / "
-              f"{r['of']}, median bias {100 * r['median_bias']:+.2f}%, settled in dt: "
+              f"{r['of']}, median bias {100 * r['median_bias']:+.2f}% (mean "
+              f"{100 * r['mean_bias']:+.2f}% +- {100 * r['mean_bias_se']:.2f}%), settled in dt: "
               f"{r['dt_settled']} / {r['of']} (median change {100 * r['median_dt_change']:.2f}%, "
               f"up to {100 * r['max_dt_change']:.2f}%) ({r['seconds']:.0f} s)")
 

@@ -318,6 +318,10 @@ def cmd_check(args) -> int:
                 f"max(2% of MC, CI95) (* outside); dt = {result.dt:g}, {result.lookup} lookup "
                 f"(U: {result.value_lookup}), "
                 f"{runs} runs per state{same}, seed {result.seed}, {result.seconds:.1f} s")
+    bias, bias_se = result.mean_bias
+    if np.isfinite(bias):
+        rows.append(f"mean bias of U over the states {100 * bias:+.2f}% +- {100 * bias_se:.2f}% "
+                    "(one standard error; positive: U above the flight)")
     covered = result.covered
     if covered is not None:
         rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "

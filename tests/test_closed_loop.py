@@ -246,6 +246,26 @@ def test_u_between_nodes_is_interpolated(brownian, tmp_path, capsys):
         closed_loop(brownian, x, runs=2, value_lookup="cubic")
 
 
+def test_the_mean_bias_and_its_standard_error_are_calibrated(brownian):
+    """``ClosedLoopResult.mean_bias`` is the states' mean bias, and its standard error is what it
+    varies by: over 40 independent flights (seeds) of the same four states, the mean biases'
+    spread is the reported standard error to within the sampling error of a spread from 40 draws
+    (a factor 0.7-1.4 holds with probability above 0.99), and they centre on U's bias against the
+    closed form's flight."""
+    means, errors = [], []
+    for seed_ in range(40):
+        result = closed_loop(brownian, STATES, runs=300, dt=0.0025, edges="reflect", seed=seed_)
+        mean, se = result.mean_bias
+        assert mean == pytest.approx(np.mean([s.bias for s in result.states]), rel=1e-12)
+        means.append(mean)
+        errors.append(se)
+    spread, se = float(np.std(means, ddof=1)), float(np.mean(errors))
+    assert 0.7 * se <= spread <= 1.4 * se, (spread, se)
+    U = np.array([s.U for s in result.states])
+    exact_bias = float(np.mean(U / brownian_exact(STATES[0]) - 1.0))
+    assert abs(float(np.mean(means)) - exact_bias) <= 4 * se / math.sqrt(40), (means, exact_bias)
+
+
 def test_results_depend_on_the_seed_only(brownian):
     a = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
     b = closed_loop(brownian, STATES, runs=500, dt=0.01, seed=7)
@@ -316,6 +336,14 @@ def test_check_command_json(tmp_path, capsys, brownian):
     row = payload["states"][0]
     assert set(row) >= {"state", "U", "mc_mean", "ci95", "bias", "reached", "avoided", "timeouts"}
     assert row["state"] == {"x": 0.5}
+    biases = [r["bias"] for r in payload["states"]]
+    assert payload["mean_bias"] == pytest.approx(np.mean(biases), rel=1e-12)
+    # each state's bias U / MC - 1 has the standard error U se(MC) / MC^2, se(MC) its CI over 2 x 1.96
+    se = [r["U"] * (r["ci95"][1] - r["ci95"][0]) / (2 * 1.96 * r["mc_mean"] ** 2)
+          for r in payload["states"]]
+    assert payload["mean_bias_se"] == pytest.approx(math.hypot(*se) / len(se), rel=1e-9)
+    assert main(["check", str(f), "--state", "x=0.5", "--runs", "300", "--dt", "0.01", "--quiet"]) == 0
+    assert "mean bias of U over the states" in capsys.readouterr().out
     assert main(["check", str(f), "--state", "x=nan"]) == 2
     assert "finite" in capsys.readouterr().err
     assert main(["check", str(f)]) == 2

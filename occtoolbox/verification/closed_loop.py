@@ -52,6 +52,8 @@ MAX_PATH_STEPS = 5e11
 #: moves it by at most this fraction, or by no more than the two flights' CIs combined (the
 #: accuracy issue asks for a time-step bias under 0.5%).
 DT_SETTLED = 0.005
+#: The normal quantile of a two-sided 95% confidence interval.
+Z95 = 1.96
 
 _KERNELS: dict = {}
 
@@ -323,6 +325,25 @@ class ClosedLoopResult:
         return sum(flags) if flags else None
 
     @property
+    def mean_bias(self) -> tuple[float, float]:
+        """The relative bias of U averaged over the states, and its standard error:
+        ``(mean of U / MC - 1, sqrt(sum se_i^2) / n)``, ``se_i`` that state's bias's standard error
+        from its CI (states without a finite bias left out; NaNs where none is left).
+
+        Each state's verdict (:attr:`StateCheck.within`) weighs its bias against its own CI, which
+        a few thousand runs make as wide as the 2% it is judged by; then a U that is off by 1% at
+        every state fails at a few states of 20 or none, as the noise falls. The mean over the
+        states has a standard error ``sqrt(n)`` times smaller, so it measures a bias common to
+        them that the count cannot (docs/validation.md, "How many runs the check needs").
+        """
+        rows = [(s.bias, (1.0 + s.bias) * 0.5 * (s.ci95[1] - s.ci95[0]) / (Z95 * s.mc_mean))
+                for s in self.states if math.isfinite(s.bias) and math.isfinite(s.ci95[1] - s.ci95[0])]
+        if not rows:
+            return math.nan, math.nan
+        bias, se = np.array(rows).T
+        return float(bias.mean()), float(math.sqrt(float(np.sum(se**2))) / bias.size)
+
+    @property
     def dt_settled(self) -> int | None:
         """States whose flown mean settled when dt was halved (``None`` without the dt check)."""
         flags = [s.dt_settled for s in self.states if s.dt_settled is not None]
@@ -334,6 +355,7 @@ class ClosedLoopResult:
                              "edges": self.edges, "avoid": self.avoid, "seed": self.seed,
                              "max_time": self.max_time},
                 "within": sum(s.within for s in self.states), "covered": self.covered,
+                "mean_bias": self.mean_bias[0], "mean_bias_se": self.mean_bias[1],
                 "avoid_walls": list(self.avoid_walls), "wall_note": self.wall_note(),
                 "dt_settled": self.dt_settled, "dt_note": self.dt_note(),
                 "seconds": round(self.seconds, 3)}
@@ -596,7 +618,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         times = t_end[sl][reached]
         if times.size >= 2:
             mean = float(times.mean())
-            half = 1.96 * float(times.std(ddof=1)) / math.sqrt(times.size)
+            half = Z95 * float(times.std(ddof=1)) / math.sqrt(times.size)
         else:
             mean, half = (float(times.mean()) if times.size else math.nan), math.inf
         state = {a.name: float(a.to_display(x0[d, j])) for d, a in enumerate(axes)}
