@@ -171,20 +171,29 @@ def test_accurate_file_is_closer_to_the_closed_loop_than_the_paper_chain():
     assert np.abs(sl).max() < 0.06, biases  # 2000 runs: the Monte Carlo CI alone is about 2%
 
 
+#: Paths a state in the as-flown accuracy test: CI95 half-widths of 0.6-1.4% of MC here.
+RUNS_AS_FLOWN = 16_000
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("sample_seed", [1, 2])
 def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed):
-    """The accuracy issue's measure at 20 random grid states, 4000 runs each, the closed loop as
-    flown (free edges: r beyond R_max is clipped for the lookup only, which bk_margin models) at
-    dt = 0.025, where Euler's bias is about 0.2% (docs/validation.md, "The policy as flown"):
-    |U - MC| <= max(2% of MC, CI95) at >= 19 of 20. Measured with `occtoolbox check`, which seeds
-    the sample and the closed loop alike: 20 and 20 of 20 (15 and 11 at dt 0.05 before the chains
-    read the policy along their paths)."""
+    """The accuracy issue's measure at 20 random grid states, the closed loop as flown (free edges:
+    r beyond R_max is clipped for the lookup only, which bk_margin models) at dt = 0.025, where the
+    flight has settled (halving dt again moved its mean by +0.01%; docs/validation.md, "How many
+    runs the check needs"): |U - MC| <= max(2% of MC, CI95) at >= 19 of 20 (measured 19 and 20;
+    the mean bias +1.26% +- 0.13% and +0.95% +- 0.18%).
+
+    With :data:`RUNS_AS_FLOWN` paths a state: at 4000 the CI95 half-width is about 1.9% of MC,
+    so the 2% floor no longer dominates it and a U that is 0.5-1% above the flight (as this one
+    is, measured with 16,000 runs) fails at two states or more of 20 about as often as not (seed
+    1 gave 20 of 20 on one build and 15 on the next, whose flight differed from it by -0.2 +- 0.2%
+    in the mean over the 20 states)."""
     from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
     controller, hjb, bk = _accurate()
     assert hjb.success and bk.success and bk.method == "kolmogorov-richardson"
-    result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=4000,
+    result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=RUNS_AS_FLOWN,
                          dt=0.025, seed=sample_seed, edges="free")
     assert sum(s.within for s in result.states) >= 19, result
 
