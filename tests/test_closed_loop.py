@@ -145,6 +145,7 @@ def test_noise_free_flights_arrive_where_they_cross_into_the_target():
     assert hjb.success and bk.success
     line = closed_loop(controller, np.array([[1.1, 1.0, 0.37]]), runs=2, dt=0.25)
     np.testing.assert_allclose([s.mc_mean for s in line.states], [1.1, 1.0, 0.37], rtol=1e-12)
+    assert line.runs_note() is None  # no noise: every CI is a point
     controller, hjb, bk = solve_segment(problem_from_dict(SHRINK, "shrink"))
     assert hjb.success and bk.success
     for dt in (0.25, 0.125, 0.01):
@@ -343,7 +344,10 @@ def test_check_command_json(tmp_path, capsys, brownian):
           for r in payload["states"]]
     assert payload["mean_bias_se"] == pytest.approx(math.hypot(*se) / len(se), rel=1e-9)
     assert main(["check", str(f), "--state", "x=0.5", "--runs", "300", "--dt", "0.01", "--quiet"]) == 0
-    assert "mean bias of U over the states" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "mean bias of U over the states" in out
+    # 300 runs: CI95 half-widths of several percent, more than half the 2% a state is judged by
+    assert "--runs 1200" in out and payload["runs_note"] and "--runs 1200" in payload["runs_note"]
     assert main(["check", str(f), "--state", "x=nan"]) == 2
     assert "finite" in capsys.readouterr().err
     assert main(["check", str(f)]) == 2

@@ -356,6 +356,7 @@ class ClosedLoopResult:
                              "max_time": self.max_time},
                 "within": sum(s.within for s in self.states), "covered": self.covered,
                 "mean_bias": self.mean_bias[0], "mean_bias_se": self.mean_bias[1],
+                "runs_note": self.runs_note(),
                 "avoid_walls": list(self.avoid_walls), "wall_note": self.wall_note(),
                 "dt_settled": self.dt_settled, "dt_note": self.dt_note(),
                 "seconds": round(self.seconds, 3)}
@@ -376,6 +377,25 @@ class ClosedLoopResult:
                 f"max({DT_SETTLED:.1%}, CI95) when dt was halved (median {np.median(changes):.1%}, "
                 f"up to {changes.max():.1%}): there dt = {self.dt:g} is too large for the flight to "
                 f"measure the controller; check again with a dt of {self.dt / 4:.3g} or less")
+
+    def runs_note(self, tol: float = 0.02) -> str | None:
+        """One line where the states' CI95 half-widths are more than half of ``tol`` (the 2% a state
+        is judged by) at the median, or None.
+
+        A state is within when ``|U - MC| <= max(tol MC, CI95)``. Once its CI is about as wide as
+        ``tol``, a U that is off by half of ``tol`` at every state is within at all of 20 states
+        on one seed and outside at several on the next (docs/validation.md, "How many runs the
+        check needs"); four times the runs halve the CI."""
+        tol = real("tol", tol, positive=True)
+        half = [0.5 * (s.ci95[1] - s.ci95[0]) / s.mc_mean for s in self.states
+                if math.isfinite(s.mc_mean) and s.mc_mean > 0 and math.isfinite(s.ci95[1])]
+        if not half or float(np.median(half)) <= 0.5 * tol:
+            return None
+        runs = max(s.runs for s in self.states)
+        return (f"the CI95 half-widths (median {np.median(half):.1%} of MC) are more than half the "
+                f"{tol:.0%} a state is judged by, so which states are within is partly chance; "
+                f"the mean bias is the firmer figure, and four times the runs (--runs "
+                f"{4 * runs}) halve the CIs")
 
     def wall_note(self, touched: float = WALL_TOUCHED) -> str | None:
         """One line on the states outside max(2%, CI95) whose paths crossed an avoid wall, or None.
