@@ -255,7 +255,7 @@ def test_the_mean_bias_and_its_standard_error_are_calibrated(brownian):
     closed form's flight."""
     means, errors = [], []
     for seed_ in range(40):
-        result = closed_loop(brownian, STATES, runs=300, dt=0.0025, edges="reflect", seed=seed_)
+        result = closed_loop(brownian, STATES, runs=300, dt=0.01, edges="reflect", seed=seed_)
         mean, se = result.mean_bias
         assert mean == pytest.approx(np.mean([s.bias for s in result.states]), rel=1e-12)
         means.append(mean)
