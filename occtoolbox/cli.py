@@ -322,8 +322,9 @@ def cmd_check(args) -> int:
     if np.isfinite(bias):
         rows.append(f"mean bias of U over the states {100 * bias:+.2f}% +- {100 * bias_se:.2f}% "
                     "(one standard error; positive: U above the flight)")
-    if result.runs_note():
-        rows.append(result.runs_note())
+    runs_note = result.runs_note()
+    if runs_note:
+        rows.append(runs_note)
     covered = result.covered
     if covered is not None:
         rows.append(f"the U error estimate covers |U - MC| (with the CI half-width) at {covered} of "

@@ -348,6 +348,8 @@ def test_check_command_json(tmp_path, capsys, brownian):
     assert "mean bias of U over the states" in out
     # 300 runs: CI95 half-widths of several percent, more than half the 2% a state is judged by
     assert "--runs 1200" in out and payload["runs_note"] and "--runs 1200" in payload["runs_note"]
+    with pytest.raises(ArgumentError, match="tol"):
+        closed_loop(brownian, STATES[:, :1], runs=20, dt=0.01, seed=1).runs_note(tol=-0.02)
     assert main(["check", str(f), "--state", "x=nan"]) == 2
     assert "finite" in capsys.readouterr().err
     assert main(["check", str(f)]) == 2

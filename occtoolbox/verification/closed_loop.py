@@ -255,6 +255,14 @@ class StateCheck:
         """|U - MC| <= max(2% of MC, the CI half-width): the accuracy target of the trust issue."""
         return self.within_of(0.02)
 
+    @property
+    def relative_half_width(self) -> float:
+        """The CI95 half-width as a fraction of MC (NaN where MC or its CI is not finite)."""
+        half = 0.5 * (self.ci95[1] - self.ci95[0])
+        if not (math.isfinite(half) and math.isfinite(self.mc_mean) and self.mc_mean > 0):
+            return math.nan
+        return half / self.mc_mean
+
     def within_of(self, tol: float, half_dt: bool = False) -> bool:
         """|U - MC| <= max(``tol`` MC, the CI half-width); with ``half_dt``, MC and its CI are the
         dt / 2 flight's (``closed_loop(dt_check=True)``; False without it)."""
@@ -336,8 +344,8 @@ class ClosedLoopResult:
         states has a standard error ``sqrt(n)`` times smaller, so it measures a bias common to
         them that the count cannot (docs/validation.md, "How many runs the check needs").
         """
-        rows = [(s.bias, (1.0 + s.bias) * 0.5 * (s.ci95[1] - s.ci95[0]) / (Z95 * s.mc_mean))
-                for s in self.states if math.isfinite(s.bias) and math.isfinite(s.ci95[1] - s.ci95[0])]
+        rows = [(s.bias, (1.0 + s.bias) * s.relative_half_width / Z95) for s in self.states
+                if math.isfinite(s.bias) and math.isfinite(s.relative_half_width)]
         if not rows:
             return math.nan, math.nan
         bias, se = np.array(rows).T
@@ -350,12 +358,13 @@ class ClosedLoopResult:
         return sum(flags) if flags else None
 
     def to_dict(self) -> dict:
+        bias, bias_se = self.mean_bias
         return {"states": [s.to_dict() for s in self.states],
                 "settings": {"dt": self.dt, "lookup": self.lookup, "value_lookup": self.value_lookup,
                              "edges": self.edges, "avoid": self.avoid, "seed": self.seed,
                              "max_time": self.max_time},
                 "within": sum(s.within for s in self.states), "covered": self.covered,
-                "mean_bias": self.mean_bias[0], "mean_bias_se": self.mean_bias[1],
+                "mean_bias": bias, "mean_bias_se": bias_se,
                 "runs_note": self.runs_note(),
                 "avoid_walls": list(self.avoid_walls), "wall_note": self.wall_note(),
                 "dt_settled": self.dt_settled, "dt_note": self.dt_note(),
@@ -387,8 +396,7 @@ class ClosedLoopResult:
         on one seed and outside at several on the next (docs/validation.md, "How many runs the
         check needs"); four times the runs halve the CI."""
         tol = real("tol", tol, positive=True)
-        half = [0.5 * (s.ci95[1] - s.ci95[0]) / s.mc_mean for s in self.states
-                if math.isfinite(s.mc_mean) and s.mc_mean > 0 and math.isfinite(s.ci95[1])]
+        half = [s.relative_half_width for s in self.states if math.isfinite(s.relative_half_width)]
         if not half or float(np.median(half)) <= 0.5 * tol:
             return None
         runs = max(s.runs for s in self.states)
