@@ -409,8 +409,9 @@ def _step_kernel_process(tmp_path, cache: str) -> dict:
     import subprocess
     import sys
 
-    env = {**os.environ, "OCCTOOLBOX_CACHE": str(tmp_path / cache),
-           "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
+    # numba's own cache stays the suite's, so that the other kernels load instead of compiling
+    # (that took 30 s); the step kernel's file is new under tmp_path, so its cache starts empty
+    env = {**os.environ, "OCCTOOLBOX_CACHE": str(tmp_path / cache)}
     done = subprocess.run([sys.executable, "-c", _STEP_KERNEL_RUN], env=env, cwd=tmp_path,
                           capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
