@@ -55,7 +55,8 @@ def main() -> None:
     parser.add_argument("--dt", type=float, default=0.05)
     parser.add_argument("--cells", type=float, default=3.0)
     parser.add_argument("--accuracy", choices=("fast", "accurate"))
-    parser.add_argument("--lookup", choices=("nearest", "linear"), default="nearest")
+    parser.add_argument("--lookup", choices=("nearest", "linear"),
+                        help="how the policy is flown (default: the controller's own)")
     parser.add_argument("--edges", choices=("free", "reflect"), default="free")
     parser.add_argument("--controller", help="a saved controller of the problem, flown as it is")
     parser.add_argument("--states-from", help="a problem file whose grid the states are drawn from")
@@ -86,9 +87,11 @@ def main() -> None:
               "accuracy": args.accuracy or "as the file says",
               "scheme": problem.scheme.name, "bk_method": problem.settings.bk_method,
               "states": problem.grid.size, "solve_seconds": solve_seconds, "hjb": hjb.status,
-              "bk": bk.status, "runs": args.runs, "dt": args.dt, "lookup": args.lookup,
+              "bk": bk.status, "runs": args.runs, "dt": args.dt,
+              "lookup": args.lookup or controller.lookup,
               "edges": args.edges, "sets": {}}
-    fly = {"runs": args.runs, "seed": 23, "lookup": args.lookup, "edges": args.edges,
+    fly = {"runs": args.runs, "seed": 23, "lookup": args.lookup or controller.lookup,
+           "edges": args.edges,
            "dt_check": True}
     flights = {name: (closed_loop(controller, states, dt=args.dt, **fly), tol)
                for name, (states, tol) in sets.items()}

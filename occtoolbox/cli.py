@@ -127,12 +127,13 @@ def cmd_query(args) -> int:
     U = float(controller.expected_time(x, args.value_lookup)[0])
     error = controller.expected_time_error(x, args.value_lookup)
     error = None if error is None or not np.isfinite(error[0]) else float(error[0])
-    u = controller.control(x, args.lookup)
+    lookup = args.lookup or controller.lookup
+    u = controller.control(x, lookup)
     u = float(u[0]) if u.ndim == 1 else u[0].tolist()
-    payload = {"V": V, "U": U, "U_error": error, "u": u}
+    payload = {"V": V, "U": U, "U_error": error, "u": u, "lookup": lookup}
     spread = (f" +- {error:.3g} (a posteriori estimate)" if error is not None else
               "   (no error estimate: solved with bk = 'kolmogorov')")
-    _emit(args, payload, f"state {args.state} (control: {args.lookup} lookup; V and U: "
+    _emit(args, payload, f"state {args.state} (control: {lookup} lookup; V and U: "
           f"{args.value_lookup})\nV = {V:.6g}\nU = {U:.6g}"
           f"{spread}\nu = {u}")
     return 0
@@ -604,8 +605,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = common(sub.add_parser("query", help="V, U and u of a saved controller at a state"))
     p.add_argument("file", help="controller file written by solve")
     p.add_argument("--state", required=True, help="e.g. r=204,phi=0,alpha=0 (file units)")
-    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest",
-                   help="how the control is read: as the controller flies it (default nearest)")
+    p.add_argument("--lookup", choices=("nearest", "linear"),
+                   help="how the control is read (default: as the controller is flown, the "
+                   "lookup its U is for: [solver] lookup)")
     p.add_argument("--value-lookup", choices=VALUE_LOOKUPS, default="linear",
                    help=VALUE_LOOKUP_HELP)
     p.set_defaults(func=cmd_query)
@@ -639,8 +641,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt-check", action="store_true", help="fly every state again at dt/2 and "
                    "mark (~) those whose mean moved by more than max(0.5%%, CI95): there dt is too "
                    "large to measure the controller (twice the time)")
-    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest",
-                   help="how the policy is read: as the controller flies it (default nearest)")
+    p.add_argument("--lookup", choices=("nearest", "linear"),
+                   help="how the policy is read (default: as the controller is flown, the lookup "
+                   "its U is for: [solver] lookup)")
     p.add_argument("--value-lookup", choices=VALUE_LOOKUPS, default="linear",
                    help=VALUE_LOOKUP_HELP.replace("V and U", "U and its error estimate"))
     p.add_argument("--seed", type=SEED, default=0)
@@ -730,8 +733,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--format", choices=("netcdf", "zarr", "c"), default="netcdf",
                    help="netcdf or zarr (the grids, through xarray), or c (C99 for an embedded "
                         "target: occ_controller.h and occ_controller.c)")
-    p.add_argument("--lookup", choices=("nearest", "linear"), default="nearest",
-                   help="with --format c: the lookup occ_control calls (both are in the file)")
+    p.add_argument("--lookup", choices=("nearest", "linear"),
+                   help="with --format c: the lookup occ_control calls (both are in the file; "
+                   "default: the controller's own, [solver] lookup)")
     p.add_argument("--out", required=True, help="file (.nc), or folder (zarr, c) to write")
     p.add_argument("--force", action="store_true", help="replace an existing output")
     p.set_defaults(func=cmd_export)

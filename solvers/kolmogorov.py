@@ -25,6 +25,7 @@ from occtoolbox.definition.sets import Box, cells_outside
 from occtoolbox.errors import AccuracyWarning, ArgumentError, warn_caller
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import PolicySolver, register
+from occtoolbox.solving.segment import corner_sum
 
 from . import linear
 from .common import chain_for, checked_policy, finish, policy_outcome
@@ -32,21 +33,31 @@ from .linear import PolicySystem, hierarchy_for
 
 
 class FlownLookup:
-    """``policy`` as the controller flies it, as a function of the state: the control of the nearest
-    node of the problem's grid (clipped at its edges, periodic axes wrapped) to where the table is
-    read (``SegmentProblem.policy_read_states``: off the target's faces). The index is the closed
-    loop's own (:func:`occtoolbox.core.table_kernels.nearest_index`)."""
+    """``policy`` as the controller flies it (``problem.settings.lookup``), as a function of the
+    state, read where the table is read (``SegmentProblem.policy_read_states``: off the target's
+    faces): with ``"nearest"``, the control of the nearest node of the problem's grid (clipped at
+    its edges, periodic axes wrapped; the index is the closed loop's own,
+    :func:`occtoolbox.core.table_kernels.nearest_index`); with ``"linear"``, the controls of the
+    cell's corners interpolated as ``SegmentController.control`` interpolates them (a heading along
+    the shorter arc), clipped at the edges the same way."""
 
     def __init__(self, problem, policy):
+        self._grid = problem.grid
         self._axes = problem.grid.lookup_arrays()
         self._band = problem.face_band
+        self._linear = problem.settings.lookup == "linear"
+        self._angles = problem.controls.periodic
         self.table = np.ascontiguousarray(
             problem.controls.values[problem.flown_policy(np.asarray(policy, dtype=np.int64))].T)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.ascontiguousarray(x, dtype=float)
         read = np.empty_like(x)
-        off_faces_all(x, self._band, False, read)
+        off_faces_all(x, self._band, self._linear, read)
+        if self._linear:
+            index, weight = self._grid.corner_weights(read)
+            return np.stack([corner_sum(row, index, weight, angle)
+                             for row, angle in zip(self.table, self._angles, strict=True)])
         index = np.empty(x.shape[1], dtype=np.int64)
         nearest_indices(read, *self._axes, index)
         return self.table[:, index]

@@ -27,7 +27,7 @@ def test_solve_and_query_json(tmp_path, capsys, problems_dir):
     assert set(data["hjb"]) == {"method", "iterations", "residual", "seconds"}
     assert data["states"] == 41
     code, q = run_json(capsys, ["query", str(out), "--state", "x=0", "--json"])
-    assert code == 0 and set(q) == {"V", "U", "U_error", "u"}
+    assert code == 0 and set(q) == {"V", "U", "U_error", "u", "lookup"}
     assert q["U_error"] is None  # the one-grid kolmogorov gives no estimate
     assert q["U"] == pytest.approx(data["U_max"])
     assert q["u"] == pytest.approx(0.5)

@@ -258,6 +258,8 @@ def test_near_the_target_the_graded_intercept_reads_as_the_closed_loop():
     y[0] = problem.grid.axes[0].from_display(x[0])
     result = closed_loop(controller, y, runs=4000, dt=0.05, seed=23)
     within = sum(s.within_of(0.05) for s in result.states)
+    print(f"graded intercept near the target ({result.lookup} lookup): {within} of 20 within 5%, "
+          f"mean bias {100 * result.mean_bias[0]:+.2f}% +- {100 * result.mean_bias[1]:.2f}%")
     assert within >= 14, [(s.U, s.mc_mean) for s in result.states]
 
 
@@ -318,6 +320,9 @@ def test_the_accurate_double_integrator_reads_as_the_closed_loop():
         y = np.stack([problem.grid.axes[d].from_display(x[d]) for d in range(2)])
         result = closed_loop(controller, y, runs=4000, dt=0.0005, seed=23)
         within = sum(s.within_of(tol) for s in result.states)
+        print(f"accurate double integrator, {name} ({result.lookup} lookup): {within} of 20 "
+              f"within, mean bias {100 * result.mean_bias[0]:+.2f}% +- "
+              f"{100 * result.mean_bias[1]:.2f}%")
         assert within >= need, (name, [(s.U, s.mc_mean) for s in result.states])
 
 

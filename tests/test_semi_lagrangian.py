@@ -181,8 +181,12 @@ def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed):
     """The accuracy issue's measure at 20 random grid states, the closed loop as flown (free edges:
     r beyond R_max is clipped for the lookup only, which bk_margin models) at dt = 0.025, where the
     flight has settled (halving dt again moved its mean by +0.01%; docs/validation.md, "How many
-    runs the check needs"): |U - MC| <= max(2% of MC, CI95) at >= 19 of 20 (measured 19 and 20;
-    the mean bias +1.26% +- 0.13% and +0.95% +- 0.18%).
+    runs the check needs"): |U - MC| <= max(2% of MC, CI95) at >= 19 of 20, and the mean bias
+    over the 20 states within 0.5% (the issue's allowance for the time step) plus three of its
+    standard errors. The controller is flown as its U assumes, its controls interpolated
+    (``[solver] lookup = "linear"``, the accurate preset's): flown by the nearest node, U was
+    +1.26% +- 0.13% and +0.95% +- 0.18% above the flight (19 and 20 of 20 within), the bias
+    of an extrapolation whose grids' errors fell by 1.69 per halving instead of 2.
 
     With :data:`RUNS_AS_FLOWN` paths a state: at 4000 the CI95 half-width is about 1.9% of MC,
     so the 2% floor no longer dominates it and a U that is 0.5-1% above the flight (as this one
@@ -195,7 +199,12 @@ def test_accurate_file_meets_the_accuracy_target_as_flown(sample_seed):
     assert hjb.success and bk.success and bk.method == "kolmogorov-richardson"
     result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=RUNS_AS_FLOWN,
                          dt=0.025, seed=sample_seed, edges="free")
+    assert result.lookup == "linear"
     assert sum(s.within for s in result.states) >= 19, result
+    bias, se = result.mean_bias
+    print(f"seed {sample_seed}: {sum(s.within for s in result.states)} of 20 within, mean bias "
+          f"{100 * bias:+.2f}% +- {100 * se:.2f}%, estimate covers {result.covered}")
+    assert abs(bias) <= 0.005 + 3 * se, (bias, se)
 
 
 @pytest.mark.slow
@@ -209,6 +218,7 @@ def test_accurate_file_error_estimate_covers_the_closed_loop(sample_seed):
     assert hjb.success and bk.success and controller.error_grid is not None
     result = closed_loop(controller, sample_states(controller, 20, sample_seed), runs=4000, dt=0.05,
                          seed=sample_seed, edges="free")
+    print(f"seed {sample_seed}: the estimate covers {result.covered} of 20")
     assert result.covered >= 18, result.to_dict()
 
 
@@ -234,6 +244,8 @@ def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
     result = closed_loop(controller, controller.problem.coordinates[:, pick], runs=4000, dt=0.05,
                          seed=3)
     off = [abs(s.bias) > 0.10 for s in result.states]
+    print(f"{flagged.size} flagged, r up to {controller.problem.coordinates[0, flagged].max():.1f}, "
+          f"{bk.info['uncertain_cells_from_target']} cells; {sum(off)} of 6 off by > 10%")
     assert sum(off) >= 4, result
 
 

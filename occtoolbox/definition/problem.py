@@ -27,6 +27,8 @@ DIFFUSION_FACTORS = {"ito": 0.5, "paper": 1.0}
 GENERATORS = tuple(DIFFUSION_FACTORS)
 #: ``SolverSettings.bk_margin`` value that derives the margins from the policy (occtoolbox.chains.edges).
 AUTO_MARGIN = "auto"
+#: How a controller's table is read when it is flown (``SolverSettings.lookup``).
+LOOKUPS = ("nearest", "linear")
 #: States per chunk where masks are computed without holding every coordinate.
 MASK_CHUNK = 1 << 20
 
@@ -129,6 +131,13 @@ class SolverSettings:
     reflects there, which makes U too short near an edge that the flown paths cross (docs/method.md,
     "Open edges"). ``bk_margin = "auto"`` derives them from the policy after the HJB
     (:func:`occtoolbox.chains.edges.derive_margins`): the accurate configuration of a problem file uses it.
+
+    ``lookup`` is how the controller is flown, the feedback law whose U the Kolmogorov backends
+    compute: ``"nearest"`` (the control of the nearest node, piecewise constant) or ``"linear"``
+    (the table's controls interpolated multilinearly, continuous). ``check``, ``query`` and the C
+    export fly the controller that way unless told otherwise. The accurate configuration of a noisy
+    problem uses ``"linear"``: its two-grid extrapolation assumes an error that falls like h, which
+    the discontinuous nearest-node law breaks (docs/validation.md, "The lookup U is computed for").
     """
 
     hjb_method: str = "mca-pi"
@@ -137,8 +146,10 @@ class SolverSettings:
     bk_tol: float = 1e-10
     max_iterations: int = 100_000
     bk_margin: tuple[tuple[str, float, float], ...] | str = ()
+    lookup: str = "nearest"
 
     def __post_init__(self) -> None:
+        choice("lookup", self.lookup, LOOKUPS)
         real("tol", self.tol, positive=True)
         real("bk_tol", self.bk_tol, positive=True)
         integer("max_iterations", self.max_iterations, minimum=1)
@@ -316,7 +327,7 @@ class SegmentProblem:
         target node from outside the target; there a coordinate less than a node outside a face
         is moved onto the last node outside that face (:func:`occtoolbox.definition.sets.face_band`).
         Returns a new array."""
-        choice("lookup", lookup, ("nearest", "linear"))  # any other name would read as nearest
+        choice("lookup", lookup, LOOKUPS)  # any other name would read as nearest
         x = np.ascontiguousarray(x, dtype=float)
         out = np.empty_like(x)
         off_faces_all(x, self.face_band, lookup == "linear", out)
@@ -366,6 +377,8 @@ class SegmentProblem:
             **({"bk_margin": self.settings.bk_margin if isinstance(self.settings.bk_margin, str)
                 else [list(m) for m in self.settings.bk_margin]}
                if self.settings.bk_margin else {}),
+            # U is the expected time of the controller flown this way (nearest: as before)
+            **({} if self.settings.lookup == "nearest" else {"lookup": self.settings.lookup}),
         }
 
     @cached_property

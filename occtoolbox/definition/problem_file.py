@@ -19,6 +19,7 @@ from occtoolbox.definition.grid import Axis, Grid, check_name, check_units
 from occtoolbox.definition.problem import (
     AUTO_MARGIN,
     GENERATORS,
+    LOOKUPS,
     Costs,
     SegmentProblem,
     SolverSettings,
@@ -41,7 +42,7 @@ AXIS_KEYS = {"name", "lo", "hi", "n", "step", "periodic", "units", "grade"}
 GRADE_KEYS = {"centre", "width"}
 CONTROL_KEYS = {"name", "lo", "hi", "n", "periodic"}
 COST_KEYS = {"running", "penalty", "discount"}
-SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin"}
+SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin", "lookup"}
 SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision", "storage"}
 #: The backends of an on-the-fly chain, unless ``[solver]`` names others (which are then checked
 #: against the storage, and refused by name if they need stored arrays).
@@ -51,11 +52,12 @@ ON_THE_FLY_SOLVERS = {"hjb": "mca-mpi-otf", "bk": "kolmogorov-otf"}
 #: names neither an accuracy nor a scheme gets ``"accurate"``; one that names only its scheme gets
 #: that scheme with the library's defaults (the paper file names ``upwind``).
 ACCURACY_PRESETS = {
-    # semi-Lagrangian (far less numerical diffusion), U from two grids extrapolated, and U computed
-    # beyond the edges the flown paths cross, found from the policy (docs/problem-files.md,
+    # semi-Lagrangian (far less numerical diffusion), U from two grids extrapolated, U computed
+    # beyond the edges the flown paths cross, found from the policy, and the controller flown with
+    # its controls interpolated, whose U the extrapolation gets right (docs/problem-files.md,
     # "Accuracy")
     "accurate": ({"name": "semi-lagrangian", "courant": 1.5},
-                 {"bk": "kolmogorov-richardson", "bk_margin": AUTO_MARGIN}),
+                 {"bk": "kolmogorov-richardson", "bk_margin": AUTO_MARGIN, "lookup": "linear"}),
     # the paper's upwind chain and U on one grid: several times cheaper, biased by the numerical
     # diffusion (docs/validation.md)
     "fast": ({"name": "upwind"}, {"bk": "kolmogorov"}),
@@ -67,6 +69,10 @@ DEFAULT_ACCURACY = "accurate"
 #: (tests/test_deterministic.py) U was within 2% of the exact minimum time at 79% of random states
 #: extrapolated and 95% on one grid.
 DETERMINISTIC_BK = ("kolmogorov-richardson", "kolmogorov")
+#: The lookup a deterministic problem of the accurate preset is flown with: one grid's U needs no
+#: continuous feedback law, and on the boat the nearest node's flight is the closer to U (median
+#: bias +0.15% and +0.11% against +0.62% and +0.52% interpolated, docs/validation.md).
+DETERMINISTIC_LOOKUP = "nearest"
 
 
 def read_toml(path: Path) -> dict:
@@ -200,7 +206,8 @@ def problem_from_dict(data: Mapping, path: str | Path = "<dict>") -> SegmentProb
         # the accurate preset's two-grid U assumes an error expansion in h that a deterministic
         # problem's U lacks: there one grid's U is the closer (DETERMINISTIC_BK)
         problem = replace(problem, settings=_settings(
-            path, {**solver_table, "bk": DETERMINISTIC_BK[1]}, grid))
+            path, {**solver_table, "bk": DETERMINISTIC_BK[1],
+                   "lookup": (solver or {}).get("lookup", DETERMINISTIC_LOOKUP)}, grid))
     if target is not None and (problem.target_mask | problem.avoid_mask).all():
         raise ProblemFileError(path, "avoid", "the avoid set covers every grid state outside the "
                                "target, so no state is left to control; shrink the [[avoid]] entries")
@@ -538,7 +545,7 @@ def _with_accuracy(path, scheme: Mapping, solver: Mapping, has_target: bool) -> 
     if not has_target:  # no expected time to compute, so the preset's U keys do not apply
         preset_solver = {}
     if scheme.get("storage") == "on-the-fly":  # the preset's U backend needs stored arrays
-        preset_solver = {k: v for k, v in preset_solver.items() if k != "bk"}
+        preset_solver = {k: v for k, v in preset_solver.items() if k not in ("bk", "lookup")}
     return {**preset_scheme, **scheme}, {**preset_solver, **solver}
 
 
@@ -558,6 +565,11 @@ def _settings(path, table: Mapping, grid: Grid) -> SolverSettings:
     if "max_iterations" in table:
         kwargs["max_iterations"] = int(number(path, "solver.max_iterations", table["max_iterations"],
                                                positive=True, integer=True))
+    if "lookup" in table:
+        if table["lookup"] not in LOOKUPS:
+            raise ProblemFileError(path, "solver.lookup", f"must be one of {list(LOOKUPS)} (how the "
+                                   f"controller is flown), got {table['lookup']!r}")
+        kwargs["lookup"] = table["lookup"]
     return SolverSettings(**kwargs)
 
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 import json
 
 from occtoolbox.definition.grid import UNITS
-from occtoolbox.definition.problem import AUTO_MARGIN, GENERATORS
+from occtoolbox.definition.problem import AUTO_MARGIN, GENERATORS, LOOKUPS
 from occtoolbox.definition.problem_file import (
     ACCURACY_PRESETS,
     AXIS_KEYS,
@@ -89,6 +89,9 @@ def problem_schema() -> dict:
         "tol": POSITIVE, "bk_tol": POSITIVE,
         "max_iterations": {"type": "integer", "minimum": 1},
         "bk_margin": margin,
+        "lookup": {"enum": list(LOOKUPS), "description": "how the controller is flown, whose U "
+                   "is computed: 'nearest' node or 'linear' interpolation of the controls "
+                   "(the accurate preset of a noisy problem: 'linear')"},
     }, SOLVER_KEYS)
     scheme = object_schema({
         "accuracy": {"enum": list(ACCURACY_PRESETS)},

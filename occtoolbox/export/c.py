@@ -300,13 +300,14 @@ def _index_type(controls: int) -> tuple[str, int]:
 
 
 def export_c(controller, path: str | Path, overwrite: bool = False,
-             lookup: str = "nearest") -> dict:
+             lookup: str | None = None) -> dict:
     """Write ``controller`` as ``occ_controller.h`` and ``occ_controller.c`` in the folder ``path``.
 
     Parameters
     ----------
     lookup : {"nearest", "linear"}
-        What ``occ_control`` calls; both lookups are always in the file.
+        What ``occ_control`` calls; both lookups are always in the file. Default: the
+        controller's own (:attr:`~occtoolbox.solving.segment.SegmentController.lookup`).
 
     Returns
     -------
@@ -314,6 +315,7 @@ def export_c(controller, path: str | Path, overwrite: bool = False,
         ``file`` (the folder), ``files``, ``format``, ``variables``, and ``bytes``: the table as
         written (``index``, ``values``, ``total``) and ``total_float32``, with float control values.
     """
+    lookup = controller.lookup if lookup is None else lookup
     if lookup not in ("nearest", "linear"):
         raise ArgumentError(f"lookup must be 'nearest' or 'linear', got {lookup!r}")
     graded = [a.name for a in controller.grid.axes if a.grade is not None]

@@ -61,15 +61,17 @@ def is_exported_zarr(path: Path) -> bool:
 
 
 def export_controller(controller: SegmentController, path: str | Path, format: str = "netcdf",
-                      overwrite: bool = False, lookup: str = "nearest") -> dict:
+                      overwrite: bool = False, lookup: str | None = None) -> dict:
     """Write ``controller`` as netCDF (``.nc``), zarr (a folder) or C99 (a folder of
     ``occ_controller.h`` and ``occ_controller.c``, :mod:`occtoolbox.export.c`); returns what was
     written.
 
     Parameters
     ----------
-    lookup : {"nearest", "linear"}
-        For ``format="c"``: the lookup ``occ_control`` calls (both are in the file).
+    lookup : {"nearest", "linear"}, optional
+        For ``format="c"``: the lookup ``occ_control`` calls (both are in the file); default the
+        controller's own (:attr:`SegmentController.lookup`). netCDF and zarr record it as the
+        attribute ``lookup`` and leave the reading to the reader.
 
     Returns
     -------
@@ -92,19 +94,21 @@ def export_controller(controller: SegmentController, path: str | Path, format: s
         raise ArgumentError(f"path must be a file or folder path, got {type(path).__name__}")
     if not str(path).strip():  # Path("") is the working folder, which nobody means by it
         raise ArgumentError("the output path is empty (CLI: --out); give the file or folder to write")
+    if format == "c" and lookup is None:
+        lookup = controller.lookup
     return FORMATS[format](controller, Path(path), overwrite, lookup)
 
 
-def _grid_data(format: str, lookup: str) -> None:
+def _grid_data(format: str, lookup: str | None) -> None:
     """netCDF and zarr hold the grids themselves; the lookup is the reader's."""
-    if lookup != "nearest":
+    if lookup not in (None, "nearest"):
         raise ArgumentError(f"lookup is an option of format 'c' only; {format} holds the grids, and "
                             "the reader chooses how to look them up")
     _need("xarray", f"export to {format}")
 
 
 def _export_netcdf(controller: SegmentController, path: Path, overwrite: bool,
-                   lookup: str) -> dict:
+                   lookup: str | None) -> dict:
     _grid_data("netcdf", lookup)
     check_output_file(path, overwrite, hint="overwrite=True (CLI: --force)")
     engine = next(((e, f) for m, e, f in NETCDF_ENGINES
@@ -127,7 +131,7 @@ def _export_netcdf(controller: SegmentController, path: Path, overwrite: bool,
             "netcdf_format": engine[1], "variables": sorted(dataset.data_vars)}
 
 
-def _export_zarr(controller: SegmentController, path: Path, overwrite: bool, lookup: str) -> dict:
+def _export_zarr(controller: SegmentController, path: Path, overwrite: bool, lookup: str | None) -> dict:
     _grid_data("zarr", lookup)
     _need("zarr", "export to zarr")
     if path.exists() and not overwrite:

@@ -21,7 +21,7 @@ from occtoolbox.core.checks import require_memory
 from occtoolbox.core.progress import Progress
 from occtoolbox.definition.problem import SegmentProblem
 from occtoolbox.definition.sets import BOUNDARY_TOLERANCE
-from occtoolbox.errors import ArgumentError, ResourceError
+from occtoolbox.errors import AccuracyWarning, ArgumentError, ResourceError, warn_caller
 from occtoolbox.solving.segment import SegmentController
 from occtoolbox.supervision.supervisor import BAD_TIMES_MESSAGE, SwitchingSupervisor, SwitchLog
 
@@ -336,6 +336,18 @@ def check_size(runs: int, n_vehicles: int, steps: int) -> None:
                    8.0 * runs * (8 * n_vehicles + 12), "use fewer runs and combine several seeds")
 
 
+def _check_lookup(controllers: Sequence[SegmentController], options: SimulationOptions) -> None:
+    """Warn where a segment's U is for another lookup than the one the simulation flies: the
+    supervisor then compares times that are not the flown ones (about 1% apart on the accurate
+    intercept, docs/validation.md, "The lookup U is computed for")."""
+    other = sorted({c.lookup for c in controllers} - {options.lookup})
+    if other:
+        warn_caller(f"the simulation flies the segments by {options.lookup} lookup, but their U is "
+                    f"the expected time flown by {' and '.join(other)} lookup; set [simulation] "
+                    f"lookup = {other[0]!r} in the scenario (SimulationOptions.lookup) to fly them "
+                    "as their U assumes", AccuracyWarning)
+
+
 def simulate(controllers: SegmentController | Sequence[SegmentController], scenario: Scenario,
              options: SimulationOptions | None = None, supervisor: SwitchingSupervisor | None = None,
              progress: bool = False) -> SimulationResult:
@@ -361,6 +373,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         raise ArgumentError(f"got {len(controllers)} controllers for {n_vehicles} vehicles")
     fleet = Fleet.from_controllers(controllers)
     _check_steering(fleet, options)
+    _check_lookup(controllers, options)
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
     runs, steps = options.runs, options.steps

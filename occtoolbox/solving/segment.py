@@ -18,7 +18,7 @@ from occtoolbox.core.checks import choice, require_memory
 from occtoolbox.core.table_kernels import ANGLE_CANCELLED
 from occtoolbox.definition.dynamics import ControlSet, wrap_angle
 from occtoolbox.definition.grid import Axis, Grid
-from occtoolbox.definition.problem import SegmentProblem
+from occtoolbox.definition.problem import LOOKUPS, SegmentProblem
 from occtoolbox.definition.problem_file import problem_from_dict
 from occtoolbox.errors import (
     ArgumentError,
@@ -37,7 +37,6 @@ FORMAT = "occtoolbox-controller"
 #: gives none); version 2 files, without it, still load. Both: one digest over the metadata
 #: (definition included) and the arrays.
 FORMAT_VERSION = 3
-LOOKUPS = ("nearest", "linear")
 #: The arrays of a controller file, their dtypes, and the members of its zip archive, per version.
 ARRAYS = {"V": np.dtype("<f8"), "policy": np.dtype("<i4"), "U": np.dtype("<f8"),
           "U_error": np.dtype("<f8")}
@@ -169,9 +168,19 @@ class SegmentController:
             return None
         return self._lookup(self.error_grid, x, lookup)
 
-    def control(self, x, lookup: str = "nearest") -> np.ndarray:
-        """Control at ``x``: shape ``(n,)`` for a scalar control, ``(n, m)`` otherwise."""
+    @property
+    def lookup(self) -> str:
+        """How this controller is flown: the lookup of the policy its U was computed for
+        (``[solver] lookup``; ``"nearest"`` for files that do not say)."""
+        if self.problem is not None:
+            return self.problem.settings.lookup
+        return str((self.description or {}).get("lookup", "nearest"))
+
+    def control(self, x, lookup: str | None = None) -> np.ndarray:
+        """Control at ``x``: shape ``(n,)`` for a scalar control, ``(n, m)`` otherwise; read with
+        ``lookup``, by default the controller's own (:attr:`lookup`)."""
         values = self.controls.values
+        lookup = self.lookup if lookup is None else lookup
         choice("lookup", lookup, LOOKUPS)
         if self.problem is not None:  # off the target's faces, as every flight reads the table
             x = self.problem.policy_read_states(self.grid.as_points(x), lookup)
@@ -179,7 +188,7 @@ class SegmentController:
             out = values[self.policy_grid[self.grid.nearest_index(x)]]
         else:
             index, weight = self.grid.corner_weights(x)
-            out = np.stack([_corner_sum(values[self.policy_grid, c], index, weight, angle)
+            out = np.stack([corner_sum(values[self.policy_grid, c], index, weight, angle)
                             for c, angle in enumerate(self.controls.periodic)], axis=1)
         return out[:, 0] if values.shape[1] == 1 else out
 
@@ -281,6 +290,8 @@ class SegmentController:
                        str(description.get("scheme", {}).get("name", "upwind"))),
             "control_names": ",".join(self.controls.names),
             "control_values": json.dumps(self.controls.values.tolist()),
+            # the feedback law U is the expected time of: read the policy this way
+            "lookup": self.lookup,
             "occtoolbox_version": __version__,
             "description": json.dumps(_jsonable(description), sort_keys=True),
             "stages": json.dumps(_jsonable({k: dict(v) for k, v in self.stages.items()})),
@@ -377,7 +388,7 @@ class SegmentController:
                                       "again") from None
 
 
-def _corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
+def corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
     """Multilinear interpolation from the corner indices and weights of ``Grid.corner_weights``,
     summed corner by corner as ``Grid.interpolate`` sums them.
 

@@ -31,6 +31,7 @@ from occtoolbox.core.checks import MAX_SEED, boolean, choice, finite_points, int
 from occtoolbox.core.progress import Progress
 from occtoolbox.core.table_kernels import angle_lookup, grid_lookup, in_box, off_faces
 from occtoolbox.definition.expressions import python_source
+from occtoolbox.definition.problem import LOOKUPS
 from occtoolbox.definition.sets import BGK, box_arrays, face_band, segment_entry
 from occtoolbox.errors import ArgumentError, DynamicsError, ResourceError
 
@@ -461,7 +462,7 @@ def default_dt(problem, samples: int = 20_000, fraction: float = 0.25) -> float:
 
 
 def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
-                lookup: str = "nearest", seed_: int = 0, max_time: float | None = None,
+                lookup: str | None = None, seed_: int = 0, max_time: float | None = None,
                 edges: str = "free", avoid: str = "pass", correction: bool = True,
                 progress: bool = False, record: int = 0, dt_check: bool = False,
                 value_lookup: str = "linear", **kwargs) -> ClosedLoopResult:
@@ -477,8 +478,9 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
         Paths per state.
     dt : float, optional
         Euler-Maruyama step; default :func:`default_dt`.
-    lookup : {'nearest', 'linear'}
-        How the policy is read between grid points: as the controller flies it.
+    lookup : {'nearest', 'linear'}, optional
+        How the policy is read between grid points; default the controller's own
+        (:attr:`~occtoolbox.solving.segment.SegmentController.lookup`, the one its U is for).
     seed_ : int
         Seed of the noise (also accepted as ``seed=``).
     max_time : float, optional
@@ -523,7 +525,7 @@ def closed_loop(controller, states, runs: int = 4000, dt: float | None = None,
     grid = problem.grid
     x0 = grid.require_inside(finite_points(states, grid.names))
     runs = integer("runs", runs, minimum=2, maximum=10**7)
-    choice("lookup", lookup, ("nearest", "linear"))
+    lookup = controller.lookup if lookup is None else choice("lookup", lookup, LOOKUPS)
     choice("edges", edges, EDGES)
     choice("avoid", avoid, AVOID_MODES)
     seed_ = seed("seed", seed_)
@@ -687,7 +689,7 @@ def avoid_walls(problem) -> tuple[str, ...]:
 
 
 def closed_loop_paths(controller, state, count: int, *, dt: float | None = None, seed_: int = 0,
-                      lookup: str = "nearest", max_time: float | None = None) -> np.ndarray:
+                      lookup: str | None = None, max_time: float | None = None) -> np.ndarray:
     """``count`` closed-loop paths from one state, as :func:`closed_loop` flies them, for pictures
     (:meth:`occtoolbox.solving.segment.SegmentController.plot`): shape ``(count, ndim, steps + 1)``, internal
     units; a path that ended keeps its last state."""
