@@ -18,14 +18,13 @@ import numpy as np
 from occtoolbox.chains.chain import TARGET, policy_chain
 from occtoolbox.chains.edges import derive_margins
 from occtoolbox.core.progress import Progress
-from occtoolbox.core.table_kernels import nearest_indices, off_faces_all
+from occtoolbox.core.table_kernels import off_faces_all, table_lookups
 from occtoolbox.definition.expressions import Expression
 from occtoolbox.definition.problem import AUTO_MARGIN
 from occtoolbox.definition.sets import Box, cells_outside
 from occtoolbox.errors import AccuracyWarning, ArgumentError, warn_caller
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import PolicySolver, register
-from occtoolbox.solving.segment import corner_sum
 
 from . import linear
 from .common import chain_for, checked_policy, finish, policy_outcome
@@ -35,18 +34,16 @@ from .linear import PolicySystem, hierarchy_for
 class FlownLookup:
     """``policy`` as the controller flies it (``problem.settings.lookup``), as a function of the
     state, read where the table is read (``SegmentProblem.policy_read_states``: off the target's
-    faces): with ``"nearest"``, the control of the nearest node of the problem's grid (clipped at
-    its edges, periodic axes wrapped; the index is the closed loop's own,
-    :func:`occtoolbox.core.table_kernels.nearest_index`); with ``"linear"``, the controls of the
-    cell's corners interpolated as ``SegmentController.control`` interpolates them (a heading along
-    the shorter arc), clipped at the edges the same way."""
+    faces) and as the closed loop reads it (:func:`occtoolbox.core.table_kernels.table_lookups`):
+    with ``"nearest"``, the control of the nearest node of the problem's grid (clipped at its
+    edges, periodic axes wrapped); with ``"linear"``, the controls of the cell's corners
+    interpolated (a heading along the shorter arc), clipped at the edges the same way."""
 
     def __init__(self, problem, policy):
-        self._grid = problem.grid
         self._axes = problem.grid.lookup_arrays()
         self._band = problem.face_band
         self._linear = problem.settings.lookup == "linear"
-        self._angles = problem.controls.periodic
+        self._angles = np.array(problem.controls.periodic, dtype=np.bool_)
         self.table = np.ascontiguousarray(
             problem.controls.values[problem.flown_policy(np.asarray(policy, dtype=np.int64))].T)
 
@@ -54,13 +51,9 @@ class FlownLookup:
         x = np.ascontiguousarray(x, dtype=float)
         read = np.empty_like(x)
         off_faces_all(x, self._band, self._linear, read)
-        if self._linear:
-            index, weight = self._grid.corner_weights(read)
-            return np.stack([corner_sum(row, index, weight, angle)
-                             for row, angle in zip(self.table, self._angles, strict=True)])
-        index = np.empty(x.shape[1], dtype=np.int64)
-        nearest_indices(read, *self._axes, index)
-        return self.table[:, index]
+        out = np.empty((self.table.shape[0], x.shape[1]))
+        table_lookups(self.table, read, *self._axes, self._linear, self._angles, out)
+        return out
 
 
 def flown_chain(problem, policy, grid):

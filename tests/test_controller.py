@@ -60,7 +60,7 @@ def test_an_angle_lookup_is_the_direction_of_its_corners_unit_vectors():
     import math
 
     from occtoolbox.core.table_kernels import angle_lookup
-    from occtoolbox.solving.segment import corner_sum
+    from occtoolbox.solving.segment import _corner_sum
 
     values = np.array([0.196, 2.356, 2.356, -2.356])  # flat order of a 2 x 2 grid
     weight = np.array([[0.003, 0.495, 0.003, 0.499]])  # corners in the kernel's bit order
@@ -68,7 +68,7 @@ def test_an_angle_lookup_is_the_direction_of_its_corners_unit_vectors():
     expected = math.atan2(float((weight * np.sin(values[corners])).sum()),
                           float((weight * np.cos(values[corners])).sum()))
     assert abs(abs(expected) - math.pi) < 0.02
-    ours = float(corner_sum(values, corners, weight, True)[0])
+    ours = float(_corner_sum(values, corners, weight, True)[0])
     assert ours == pytest.approx(expected, abs=1e-12)
     lo, step = np.zeros(2), np.ones(2)
     n, periodic = np.array([2, 2]), np.zeros(2, dtype=np.bool_)
@@ -84,7 +84,7 @@ def test_an_angle_lookup_is_the_direction_of_its_corners_unit_vectors():
     assert kernel == pytest.approx(own, abs=1e-12) and abs(abs(kernel) - math.pi) < 0.05
     opposite = np.array([0.5, 0.5 - math.pi, 0.5, 0.5 - math.pi])
     even = np.array([[0.25, 0.25, 0.25, 0.26]])
-    assert float(corner_sum(opposite, corners, even, True)[0]) == pytest.approx(0.5 - math.pi)
+    assert float(_corner_sum(opposite, corners, even, True)[0]) == pytest.approx(0.5 - math.pi)
 
 
 def test_save_load_roundtrip(tmp_path, small_intercept_controller, small_intercept):

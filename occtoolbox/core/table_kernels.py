@@ -85,6 +85,20 @@ def angle_lookup(values, X, i, lo, step, n, periodic, linear):
     return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
+@njit(cache=True, nogil=True, error_model="numpy")
+def table_lookups(table, X, lo, step, n, periodic, linear, angles, out):
+    """``out[c, i]``: row ``c`` of ``table`` (one flat table per control component) at state
+    ``X[:, i]``, read as the closed loop reads it (:func:`grid_lookup`, or :func:`angle_lookup`
+    where ``angles[c]``). Serial and free of the GIL: its callers (the semi-Lagrangian chain's
+    blocks) already run in threads."""
+    for i in range(X.shape[1]):
+        for c in range(table.shape[0]):
+            if angles[c]:
+                out[c, i] = angle_lookup(table[c], X, i, lo, step, n, periodic, linear)
+            else:
+                out[c, i] = grid_lookup(table[c], X, i, lo, step, n, periodic, linear)
+
+
 @njit(cache=True, error_model="numpy")
 def corner_weight(X, i, lo, step, n, periodic, corner):
     """Flat index and multilinear weight of one of the ``2 ** ndim`` cell corners around ``X[:, i]``

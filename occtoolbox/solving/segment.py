@@ -188,7 +188,7 @@ class SegmentController:
             out = values[self.policy_grid[self.grid.nearest_index(x)]]
         else:
             index, weight = self.grid.corner_weights(x)
-            out = np.stack([corner_sum(values[self.policy_grid, c], index, weight, angle)
+            out = np.stack([_corner_sum(values[self.policy_grid, c], index, weight, angle)
                             for c, angle in enumerate(self.controls.periodic)], axis=1)
         return out[:, 0] if values.shape[1] == 1 else out
 
@@ -388,7 +388,7 @@ class SegmentController:
                                       "again") from None
 
 
-def corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
+def _corner_sum(table: np.ndarray, index: np.ndarray, weight: np.ndarray, angle: bool) -> np.ndarray:
     """Multilinear interpolation from the corner indices and weights of ``Grid.corner_weights``,
     summed corner by corner as ``Grid.interpolate`` sums them.
 
