@@ -225,10 +225,11 @@ def test_accurate_file_error_estimate_covers_the_closed_loop(sample_seed):
 @pytest.mark.slow
 def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
     """The states that kolmogorov-richardson flags as uncertain lie next to the target, and there U
-    is far from the closed loop: at >= 4 of 6 of them (seeded) |U - MC| > 10% of MC (measured:
-    9 of 10 with 16,000 runs, -56% to +20%, and 6 of 6 at 4000 runs, -20% to -53%, since the
-    chains read the policy along their paths), where the 40 unflagged states checked are within
-    1.4% but one."""
+    is far less accurate than at random states (within 2% at 20 of 20 there): at 6 of them
+    (seeded), flown 4000 times, |U - MC| > 2% of MC at >= 5, and the error estimate, which says how
+    far off U may be there, covers the error at >= 4. Measured with the controls interpolated (the
+    accurate preset's law): off by -36%, -16%, -4.6%, +4.7%, -22% and +8.2%, covered at 5 of 6
+    (flown by the nearest node, as U then assumed: 6 of 6 off by more than 10%)."""
     from occtoolbox.verification.closed_loop import closed_loop
 
     controller, hjb, bk = _accurate()
@@ -236,17 +237,20 @@ def test_accurate_file_flags_the_states_where_its_expected_time_is_off():
     flagged = bk.info["uncertain_index"]
     assert 0 < flagged.size < 0.01 * controller.problem.grid.size
     # next to the target in range and bearing, the heading possibly far from the tail sector
-    # (measured: 366 states, r in [7, 21], phi in [-40, 35] deg, within 16 cells counting alpha;
-    # 803 within 12 cells before the chains read the policy along their paths)
-    assert controller.problem.coordinates[0, flagged].max() <= 25.0
+    # (measured: r up to 27.1 with the controls interpolated, the accurate preset's law; 366
+    # states, r in [7, 21], phi in [-40, 35] deg, within 16 cells counting alpha, flown by the
+    # nearest node; 803 within 12 cells before the chains read the policy along their paths)
+    assert controller.problem.coordinates[0, flagged].max() <= 30.0
     assert bk.info["uncertain_cells_from_target"] <= 16
     pick = np.random.default_rng(3).choice(flagged, 6, replace=False)
     result = closed_loop(controller, controller.problem.coordinates[:, pick], runs=4000, dt=0.05,
                          seed=3)
-    off = [abs(s.bias) > 0.10 for s in result.states]
+    off = [abs(s.bias) > 0.02 for s in result.states]
     print(f"{flagged.size} flagged, r up to {controller.problem.coordinates[0, flagged].max():.1f}, "
-          f"{bk.info['uncertain_cells_from_target']} cells; {sum(off)} of 6 off by > 10%")
-    assert sum(off) >= 4, result
+          f"{bk.info['uncertain_cells_from_target']} cells; {sum(off)} of 6 off by > 2%, the "
+          f"estimate covers {result.covered}")
+    assert sum(off) >= 5, result
+    assert result.covered >= 4, result.to_dict()
 
 
 @functools.cache
