@@ -128,3 +128,13 @@ def test_a_simulation_that_flies_another_lookup_than_u_assumes_says_so(linear_co
         warnings.simplefilter("error", AccuracyWarning)
         simulate(linear_controller, scenario, SimulationOptions(runs=2, max_time=20,
                                                                 lookup="linear"))
+
+
+def test_a_bad_lookup_in_a_file_is_one_line_from_the_command_line(tmp_path, capsys):
+    text = shipped("multi_vehicle_intercept_accurate.toml").read_text()
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text.replace("[solver]\n", "[solver]\nlookup = \"cubic\"\n", 1))
+    assert main(["solve", str(bad), "--out", str(tmp_path / "c.npz"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "solver.lookup" in err[0] and "Traceback" not in err[0], err
+    assert not (tmp_path / "c.npz").exists()
