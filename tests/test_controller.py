@@ -87,6 +87,55 @@ def test_an_angle_lookup_is_the_direction_of_its_corners_unit_vectors():
     assert float(_corner_sum(opposite, corners, even, True)[0]) == pytest.approx(0.5 - math.pi)
 
 
+def _corner_by_definition(x, lo, step, n, periodic, corner):
+    """Flat index and weight of one cell corner around ``x``, computed alone: the reference of
+    ``cell_corners`` (bit ``d`` of ``corner`` picks the upper node on axis ``d``)."""
+    import math
+
+    flat, weight = 0, 1.0
+    for d in range(len(x)):
+        t = (x[d] - lo[d]) / step[d]
+        if periodic[d]:
+            t = t % n[d]
+            k = math.floor(t)
+        else:
+            t = min(max(t, 0.0), n[d] - 1.0)
+            k = min(math.floor(t), n[d] - 2)
+        w = t - k
+        if (corner >> d) & 1:
+            k = (k + 1) % n[d] if periodic[d] else k + 1
+        else:
+            w = 1.0 - w
+        flat = flat * int(n[d]) + int(k)
+        weight *= w
+    return flat, weight
+
+
+def test_cell_corners_are_each_corner_computed_alone():
+    """The compiled corners (each axis's cell found once, every corner built from it) equal each
+    corner computed on its own, bit for bit, at random states, at nodes, beyond the clipped edges
+    and across the periodic seam; and the linear lookups built on them are those corners' sums."""
+    from occtoolbox.core.table_kernels import cell_corners, corner_arrays, grid_lookup
+
+    rng = np.random.default_rng(7)
+    lo, step = np.array([5.0, -np.pi, -np.pi]), np.array([199 / 99, np.pi / 36, np.pi / 36])
+    n, periodic = np.array([100, 72, 72]), np.array([False, True, True])
+    span = n * step
+    X = rng.uniform(lo - 0.3 * span, lo + 1.3 * span, (400, 3)).T  # beyond the edges too
+    nodes = lo[:, None] + step[:, None] * rng.integers(0, n, (50, 3)).T  # on nodes, the last too
+    X = np.ascontiguousarray(np.hstack([X, nodes, [[lo[0] + span[0] - step[0]], [np.pi], [-np.pi]]]))
+    flats, weights = corner_arrays(3)
+    values = rng.standard_normal(int(n.prod()))
+    for i in range(X.shape[1]):
+        cell_corners(X, i, lo, step, n, periodic, flats, weights)
+        want = [_corner_by_definition(X[:, i], lo, step, n, periodic, c) for c in range(8)]
+        assert flats.tolist() == [f for f, _ in want]
+        assert weights.tolist() == [w for _, w in want]  # exact: the same operations in order
+        assert weights.sum() == pytest.approx(1.0, abs=1e-14) and weights.min() >= 0.0
+        total = sum(w * values[f] for f, w in want if w != 0.0)
+        assert grid_lookup(values, X, i, lo, step, n, periodic, True) == total
+
+
 def test_save_load_roundtrip(tmp_path, small_intercept_controller, small_intercept):
     c = small_intercept_controller
     f = c.save(tmp_path / "c.npz")

@@ -44,15 +44,11 @@ def grid_lookup(values, X, i, lo, step, n, periodic, linear):
 
     Bounded axes are clipped to the grid, periodic ones wrapped.
     """
-    ndim = X.shape[0]
     if not linear:
         return values[nearest_index(X, i, lo, step, n, periodic)]
-    acc = 0.0
-    for corner in range(2 ** ndim):
-        flat, weight = corner_weight(X, i, lo, step, n, periodic, corner)
-        if weight != 0.0:
-            acc += weight * values[flat]
-    return acc
+    flats, weights = corner_arrays(X.shape[0])
+    cell_corners(X, i, lo, step, n, periodic, flats, weights)
+    return corner_sum(values, flats, weights, 0)
 
 
 #: A linear lookup of an angle takes the heaviest corner's value where the weighted unit vectors
@@ -66,66 +62,100 @@ def angle_lookup(values, X, i, lo, step, n, periodic, linear):
     """:func:`grid_lookup` of an angle table (radians, ``ControlSet.periodic``): a linear lookup is
     the direction of the corners' weighted unit vectors (the heaviest corner's value where they
     cancel), wrapped into ``[-pi, pi)``, as ``SegmentController.control`` computes it."""
-    ndim = X.shape[0]
     if not linear:
         return values[nearest_index(X, i, lo, step, n, periodic)]
-    cos_sum = 0.0
-    sin_sum = 0.0
-    heaviest = values[corner_weight(X, i, lo, step, n, periodic, 0)[0]]
-    most = -1.0
-    for corner in range(2 ** ndim):
-        flat, weight = corner_weight(X, i, lo, step, n, periodic, corner)
-        cos_sum += weight * math.cos(values[flat])
-        sin_sum += weight * math.sin(values[flat])
-        if weight > most:
-            most = weight
-            heaviest = values[flat]
-    angle = (heaviest if math.hypot(cos_sum, sin_sum) <= ANGLE_CANCELLED
-             else math.atan2(sin_sum, cos_sum))
-    return (angle + math.pi) % (2 * math.pi) - math.pi
+    flats, weights = corner_arrays(X.shape[0])
+    cell_corners(X, i, lo, step, n, periodic, flats, weights)
+    return corner_angle(values, flats, weights)
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def table_lookups(table, X, lo, step, n, periodic, linear, angles, out):
     """``out[c, i]``: row ``c`` of ``table`` (one flat table per control component) at state
     ``X[:, i]``, read as the closed loop reads it (:func:`grid_lookup`, or :func:`angle_lookup`
-    where ``angles[c]``). Serial and free of the GIL: its callers (the semi-Lagrangian chain's
-    blocks) already run in threads."""
+    where ``angles[c]``), the cell's corners found once for all rows. Serial and free of the GIL:
+    its callers (the semi-Lagrangian chain's blocks) already run in threads."""
+    flats, weights = corner_arrays(X.shape[0])
     for i in range(X.shape[1]):
+        if not linear:
+            flat = nearest_index(X, i, lo, step, n, periodic)
+            for c in range(table.shape[0]):
+                out[c, i] = table[c, flat]
+            continue
+        cell_corners(X, i, lo, step, n, periodic, flats, weights)
         for c in range(table.shape[0]):
-            if angles[c]:
-                out[c, i] = angle_lookup(table[c], X, i, lo, step, n, periodic, linear)
-            else:
-                out[c, i] = grid_lookup(table[c], X, i, lo, step, n, periodic, linear)
+            out[c, i] = (corner_angle(table[c], flats, weights) if angles[c]
+                         else corner_sum(table[c], flats, weights, 0))
 
 
 @njit(cache=True, error_model="numpy")
-def corner_weight(X, i, lo, step, n, periodic, corner):
-    """Flat index and multilinear weight of one of the ``2 ** ndim`` cell corners around ``X[:, i]``
-    (bit ``d`` of ``corner`` picks the upper node on axis ``d``).
+def corner_arrays(ndim):
+    """Work arrays for :func:`cell_corners`: flat indices and weights of ``2 ** ndim`` corners."""
+    return np.empty(2 ** ndim, dtype=np.int64), np.empty(2 ** ndim)
 
+
+@njit(cache=True, error_model="numpy")
+def cell_corners(X, i, lo, step, n, periodic, flats, weights):
+    """Flat indices and multilinear weights of the ``2 ** ndim`` corners of the cell around
+    ``X[:, i]``, into ``flats`` and ``weights`` (bit ``d`` of a corner's number picks the upper
+    node on axis ``d``). Bounded axes are clipped to the grid (a state on the last node is the
+    upper corner of the last cell, weight 1), periodic ones wrapped.
+
+    Each axis's cell and fraction are found once, and each corner's weight is the product of its
+    axes' factors in axis order; tests/test_controller.py holds it to that per-corner definition.
     Tables on one grid share them: a caller interpolating several tables computes them once.
     """
-    weight = 1.0
-    flat = 0
+    flats[0] = 0
+    weights[0] = 1.0
+    count = 1
     for d in range(X.shape[0]):
         t = (X[d, i] - lo[d]) / step[d]
         if periodic[d]:
             t = t % n[d]
             k = int(math.floor(t))
+            upper = (k + 1) % n[d]
         else:
             t = min(max(t, 0.0), n[d] - 1.0)
             k = min(int(math.floor(t)), n[d] - 2)
+            upper = k + 1
         w = t - k
-        if (corner >> d) & 1:
-            k += 1
-            if periodic[d]:
-                k = k % n[d]
-        else:
-            w = 1.0 - w
-        flat = flat * n[d] + k
-        weight *= w
-    return flat, weight
+        for j in range(count):  # corner j + count: corner j with bit d set (the upper node)
+            flat = flats[j] * n[d]
+            flats[j + count] = flat + upper
+            weights[j + count] = weights[j] * w
+            flats[j] = flat + k
+            weights[j] = weights[j] * (1.0 - w)
+        count *= 2
+
+
+@njit(cache=True, error_model="numpy")
+def corner_sum(values, flats, weights, start):
+    """The multilinear value of the table at ``values[start:]`` from :func:`cell_corners`'
+    corners (zero weights skipped, as a clipped edge gives them, so they read nothing)."""
+    acc = 0.0
+    for corner in range(flats.shape[0]):
+        if weights[corner] != 0.0:
+            acc += weights[corner] * values[start + flats[corner]]
+    return acc
+
+
+@njit(cache=True, error_model="numpy")
+def corner_angle(values, flats, weights):
+    """:func:`angle_lookup`'s linear value from :func:`cell_corners`' corners."""
+    cos_sum = 0.0
+    sin_sum = 0.0
+    heaviest = values[flats[0]]
+    most = -1.0
+    for corner in range(flats.shape[0]):
+        value = values[flats[corner]]
+        cos_sum += weights[corner] * math.cos(value)
+        sin_sum += weights[corner] * math.sin(value)
+        if weights[corner] > most:
+            most = weights[corner]
+            heaviest = value
+    angle = (heaviest if math.hypot(cos_sum, sin_sum) <= ANGLE_CANCELLED
+             else math.atan2(sin_sum, cos_sum))
+    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 @njit(cache=True, error_model="numpy")

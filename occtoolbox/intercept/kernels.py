@@ -17,7 +17,15 @@ import math
 import numpy as np
 from numba import njit, prange
 
-from occtoolbox.core.table_kernels import corner_weight, grid_lookup, in_box, nearest_index, off_faces
+from occtoolbox.core.table_kernels import (
+    cell_corners,
+    corner_arrays,
+    corner_sum,
+    grid_lookup,
+    in_box,
+    nearest_index,
+    off_faces,
+)
 
 TWO_PI = 2.0 * math.pi
 
@@ -153,6 +161,7 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
     runs, N = gx.shape
     X = np.empty((lo.shape[1], runs))
     read = np.empty_like(X)
+    flats, weights = corner_arrays(X.shape[0])
     n_events = 0
     n_record = 0
     factor = 1.0 - p
@@ -173,18 +182,11 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
                 # U where the state is, the controls off the target's faces (off_faces)
                 off_faces(X, i, band[j], linear, read, i)
                 if linear:  # each table summed over its corners as grid_lookup does
-                    u = 0.0
-                    w = 0.0
-                    acc = 0.0
-                    for corner in range(2 ** X.shape[0]):
-                        flat, weight = corner_weight(X, i, lo[j], step[j], n[j], periodic[j], corner)
-                        if weight != 0.0:
-                            u += weight * U[a + flat]
-                        flat, weight = corner_weight(read, i, lo[j], step[j], n[j], periodic[j],
-                                                     corner)
-                        if weight != 0.0:
-                            w += weight * turn[a + flat]
-                            acc += weight * accel[a + flat]
+                    cell_corners(X, i, lo[j], step[j], n[j], periodic[j], flats, weights)
+                    u = corner_sum(U, flats, weights, a)
+                    cell_corners(read, i, lo[j], step[j], n[j], periodic[j], flats, weights)
+                    w = corner_sum(turn, flats, weights, a)
+                    acc = corner_sum(accel, flats, weights, a)
                 else:
                     u = U[a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])]
                     flat = a + nearest_index(read, i, lo[j], step[j], n[j], periodic[j])
