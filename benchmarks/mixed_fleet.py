@@ -5,7 +5,7 @@ Both run the same number of steps (no switching, and a horizon too short for any
 the ratio is the cost of reading 5 tables instead of one. The fresh-process wall time of
 ``occtoolbox simulate problems/mixed_fleet_scenario.toml`` (controllers cached) is timed too.
 
-    python benchmarks/mixed_fleet.py [--runs 1000] [--steps 300] [--repeat 5] [--json]
+    python benchmarks/mixed_fleet.py [--runs 1000] [--steps 300] [--repeat 5] [--lookup L] [--json]
 """
 
 from __future__ import annotations
@@ -45,6 +45,8 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=1000)
     parser.add_argument("--steps", type=int, default=300)
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--lookup", choices=("nearest", "linear"),
+                        help="how the tables are read (default: the scenario's)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
 
@@ -55,8 +57,9 @@ def main() -> None:
     # five different tables: the fleet's three kinds, and copies for the vehicles sharing one
     distinct = [replace(c) if i in (1, 4) else c for i, c in enumerate(kinds)]
     assert len({id(c) for c in distinct}) == 5
-    shared = kinds[2]                                     # the paper's controller, for all five
-    options = SimulationOptions(runs=args.runs, seed=1, dt=1.0, max_time=float(args.steps))
+    shared = kinds[2]                          # the paper problem's controller, for all five
+    options = SimulationOptions(runs=args.runs, seed=1, dt=1.0, max_time=float(args.steps),
+                                lookup=args.lookup or mixed.simulation.lookup)
     t_shared = per_step(shared, mixed, options, args.repeat)
     t_mixed = per_step(distinct, mixed, options, args.repeat)
 
@@ -69,6 +72,7 @@ def main() -> None:
     result = {
         "machine": machine(),
         "runs": args.runs, "steps": options.steps + 1, "vehicles": len(mixed.vehicles),
+        "lookup": options.lookup,
         "shared_ms_per_step": round(1e3 * t_shared, 4),
         "mixed_ms_per_step": round(1e3 * t_mixed, 4),
         "ratio": round(t_mixed / t_shared, 3), "bar_ratio": 2.0,

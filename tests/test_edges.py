@@ -159,11 +159,15 @@ def test_bad_accuracy_keys_are_refused_by_name(scheme, solver, key):
         problem_from_dict(_small(scheme, solver))
 
 
-def test_the_shipped_paper_files_keep_the_papers_chain(problems_dir):
+def test_the_shipped_paper_file_keeps_the_papers_chain(problems_dir):
+    """The paper's file keeps the paper's upwind chain; the accurate file and the mixed fleet's
+    kinds, which extend it, get the accurate configuration."""
     from occtoolbox.definition.problem_file import load_problem
 
-    for name in ("multi_vehicle_intercept", "intercept_fast_erratic", "intercept_slow_calm"):
+    paper = load_problem(problems_dir / "multi_vehicle_intercept.toml")
+    assert paper.scheme.name == "upwind" and paper.settings.bk_method == "kolmogorov"
+    for name in ("multi_vehicle_intercept_accurate", "intercept_fast_erratic", "intercept_slow_calm"):
         problem = load_problem(problems_dir / f"{name}.toml")
-        assert problem.scheme.name == "upwind" and problem.settings.bk_method == "kolmogorov"
-    accurate = load_problem(problems_dir / "multi_vehicle_intercept_accurate.toml")
-    assert accurate.settings.bk_margin == AUTO_MARGIN
+        assert problem.scheme.name == "semi-lagrangian"
+        assert problem.settings.bk_method == "kolmogorov-richardson"
+        assert problem.settings.bk_margin == AUTO_MARGIN

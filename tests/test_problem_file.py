@@ -193,20 +193,24 @@ def test_evaluation_reusing_control_free_parts_is_exact():
 
 
 # ---------------------------------------------------------------- extends
-def test_the_fleet_kinds_are_the_problems_they_were():
-    """Rewritten as two parameters over the paper's file, each kind is the same discrete problem
-    as when it was written out in full (the hashes of before the rewrite)."""
+def test_the_fleet_kinds_are_the_accurate_file_with_two_parameters():
+    """Each fleet kind resolves to the accurate intercept file with only its name, description, v_G
+    and sigma changed: the same grid, chain, U recipe and lookup, so the fleet's kinds differ only
+    in the ground vehicle, and each is solved as accurately as the others."""
     from occtoolbox.problems import path
 
-    expected = {
-        "intercept_fast_erratic": "05207813eb1984992517e24810a1d614a1cd3e7b2460a0dfb67625e8baba1c4b",
-        "intercept_slow_calm": "2634c937e9e8cda61f736648d0260e5c4c25e6ab42aefe575edcaf2b7dbd1131"}
-    paper = load_problem(path("multi_vehicle_intercept.toml"))
-    for name, digest in expected.items():
+    accurate = load_problem(path("multi_vehicle_intercept_accurate.toml"))
+    kinds = {"intercept_fast_erratic": (0.7, "20*pi/180"), "intercept_slow_calm": (0.3, "5*pi/180")}
+    for name, (speed, noise) in kinds.items():
         problem = load_problem(path(f"{name}.toml"))
-        assert problem.hash == digest and problem.name == name
-        assert "extends" not in problem.definition
-        assert problem.grid == paper.grid and problem.scheme == paper.scheme
+        assert problem.name == name and "extends" not in problem.definition
+        assert problem.hash != accurate.hash
+        assert problem.grid == accurate.grid and problem.scheme == accurate.scheme
+        assert problem.settings == accurate.settings and problem.settings.lookup == "linear"
+        mine, base = dict(problem.definition), dict(accurate.definition)
+        assert mine["parameters"] == {**base["parameters"], "v_G": speed, "sigma": noise}
+        same = {k for k in base if k not in ("name", "description", "parameters")}
+        assert {k: mine.get(k) for k in same} == {k: base[k] for k in same}
 
 
 _BASE = """name = "base"

@@ -130,6 +130,18 @@ def advance(px, py, pth, pv, gx, gy, gth, gw, turn, accel, noise, running, speed
                   speed_hi, v_g, steering, dt)
 
 
+@njit(cache=True, error_model="numpy")
+def _linear_reads(U, turn, accel, start, X, read, i, lo, step, n, periodic):
+    """U at ``X[:, i]`` and both controls at ``read[:, i]`` of the tables at ``start``, read
+    multilinearly, as :func:`~occtoolbox.core.table_kernels.grid_lookup` reads them. Its own work
+    arrays: held by :func:`run_steps` itself, they slowed its nearest-node steps by a fifth."""
+    flats, weights = corner_arrays(X.shape[0])
+    cell_corners(X, i, lo, step, n, periodic, flats, weights)
+    u = corner_sum(U, flats, weights, start)
+    cell_corners(read, i, lo, step, n, periodic, flats, weights)
+    return u, corner_sum(turn, flats, weights, start), corner_sum(accel, flats, weights, start)
+
+
 @njit(cache=True, nogil=True)
 def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, size, lo, step, n,
               periodic, U, turn, accel, target_lo, target_hi, span, tol, band, linear, speed_lo,
@@ -161,7 +173,6 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
     runs, N = gx.shape
     X = np.empty((lo.shape[1], runs))
     read = np.empty_like(X)
-    flats, weights = corner_arrays(X.shape[0])
     n_events = 0
     n_record = 0
     factor = 1.0 - p
@@ -182,11 +193,8 @@ def run_steps(k0, k_stop, steps, dt, px, py, pth, pv, gx, gy, gth, gw, start, si
                 # U where the state is, the controls off the target's faces (off_faces)
                 off_faces(X, i, band[j], linear, read, i)
                 if linear:  # each table summed over its corners as grid_lookup does
-                    cell_corners(X, i, lo[j], step[j], n[j], periodic[j], flats, weights)
-                    u = corner_sum(U, flats, weights, a)
-                    cell_corners(read, i, lo[j], step[j], n[j], periodic[j], flats, weights)
-                    w = corner_sum(turn, flats, weights, a)
-                    acc = corner_sum(accel, flats, weights, a)
+                    u, w, acc = _linear_reads(U, turn, accel, a, X, read, i, lo[j], step[j], n[j],
+                                              periodic[j])
                 else:
                     u = U[a + nearest_index(X, i, lo[j], step[j], n[j], periodic[j])]
                     flat = a + nearest_index(read, i, lo[j], step[j], n[j], periodic[j])
