@@ -30,14 +30,6 @@ def nearest_index(X, i, lo, step, n, periodic):
     return flat
 
 
-@njit(cache=True, nogil=True, error_model="numpy")
-def nearest_indices(X, lo, step, n, periodic, out):
-    """:func:`nearest_index` of every column of ``X`` into ``out``. Serial and free of the GIL:
-    its callers (the semi-Lagrangian chain's blocks) already run in threads."""
-    for i in range(X.shape[1]):
-        out[i] = nearest_index(X, i, lo, step, n, periodic)
-
-
 @njit(cache=True, error_model="numpy")
 def grid_lookup(values, X, i, lo, step, n, periodic, linear):
     """Nearest or multilinear value of the flat table ``values`` at state ``X[:, i]``.
