@@ -163,7 +163,7 @@ def cmd_simulate(args) -> int:
     text = "\n".join([
         f"scenario     {args.scenario} ({'switching' if scenario.switching else 'no switching'}, "
         f"p = {scenario.p})",
-        f"runs         {s['runs']}  (seed {options.seed}, dt {options.dt}, {options.lookup} lookup)",
+        f"runs         {s['runs']}  (seed {options.seed}, dt {options.dt}, {result.lookup} lookup)",
         f"mean time    {s['mean_time']:.2f}  95% CI [{s['ci95'][0]:.2f}, {s['ci95'][1]:.2f}]"
         "  (captured runs)",
         f"switches     histogram {s['switch_histogram']}, max {s['max_switches']}",

@@ -63,7 +63,9 @@ def test_simulate_json(small_files, capsys, tmp_path, monkeypatch):
     _problem, scenario = small_files
     code, s = run_json(capsys, ["simulate", str(scenario), "--json", "--quiet", "--runs", "40"])
     assert code == 0
-    assert set(s) == {"runs", "mean_time", "ci95", "switch_histogram", "max_switches", "uncaptured"}
+    assert set(s) == {"runs", "mean_time", "ci95", "switch_histogram", "max_switches", "uncaptured",
+                      "lookup"}
+    assert s["lookup"] == "nearest"  # the scenario's [simulation] lookup
     assert s["runs"] == 40 and sum(s["switch_histogram"]) + s["uncaptured"] == 40
     code, n = run_json(capsys, ["simulate", str(scenario), "--json", "--quiet", "--runs", "40",
                                 "--no-switching"])

@@ -306,3 +306,38 @@ def test_compiled_observation_reads_controls_off_the_target_faces(small_intercep
     assert moved.sum() > 50 and (~inside[:, 0]).sum() > 50  # the rule is exercised
     np.testing.assert_allclose(u[:, 0], c.control(x, lookup), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(U[:, 0], c.expected_time(x, lookup), rtol=1e-12, atol=1e-9)
+
+
+def _flown_by(controller, lookup: str):
+    """``controller`` with its U said to be for ``lookup`` (``[solver] lookup``)."""
+    problem = controller.problem
+    return replace(controller, problem=problem.with_(settings=replace(problem.settings,
+                                                                      lookup=lookup)))
+
+
+def test_a_simulation_flies_the_controllers_own_lookup_unless_told(small_intercept_controller,
+                                                                   problems_dir):
+    """With no ``[simulation] lookup`` the segments are flown by the lookup their U is for: the
+    same runs as that lookup named, bit for bit, for either lookup. Controllers of both lookups
+    then cannot be flown as their U assume, and the simulation refuses, naming the key; a lookup
+    named by hand against the controllers' is flown, with a warning."""
+    from occtoolbox import AccuracyWarning
+
+    scenario = load_scenario(problems_dir / "five_vehicle_scenario.toml")
+    options = SimulationOptions(runs=60, seed=3, max_time=2000)
+    captures = {}
+    for lookup in ("nearest", "linear"):
+        controller = _flown_by(small_intercept_controller, lookup)
+        own = simulate(controller, scenario, options)
+        named = simulate(controller, scenario, replace(options, lookup=lookup))
+        assert own.lookup == named.lookup == lookup == own.summary()["lookup"]
+        np.testing.assert_array_equal(own.capture_time, named.capture_time)
+        captures[lookup] = own.capture_time
+    assert not np.array_equal(captures["nearest"], captures["linear"])
+    linear = _flown_by(small_intercept_controller, "linear")
+    both = [small_intercept_controller, linear] * 2 + [linear]
+    with pytest.raises(ArgumentError, match=r"linear and nearest lookup.*\[simulation\] lookup"):
+        simulate(both, scenario, options)
+    with pytest.warns(AccuracyWarning, match="their U is the expected time flown by linear"):
+        result = simulate(linear, scenario, replace(options, lookup="nearest"))
+    np.testing.assert_array_equal(result.capture_time, captures["nearest"])

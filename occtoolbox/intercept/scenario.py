@@ -41,6 +41,10 @@ MAX_WORK = 1e11
 class SimulationOptions:
     """Time step, runs and lookup. Paper mode: ``dt=1``, explicit Euler, nearest lookup.
 
+    ``lookup`` is how the segments' tables are read; ``None`` (the default) flies them as their U
+    assumes, by each controller's own lookup (``SegmentController.lookup``: nearest for the paper's
+    upwind files, linear for the accurate configuration), which must then be the same for all.
+
     ``steering_tau``, where given, makes every ground vehicle steer with a turn rate that is an
     Ornstein-Uhlenbeck process of that correlation time, whatever its segment problem models, with
     ``sigma_omega = sigma / steering_tau`` so that its long-run heading diffusion stays ``sigma``:
@@ -51,7 +55,7 @@ class SimulationOptions:
     runs: int = 1000
     seed: int = 0
     max_time: float = 5000.0
-    lookup: str = "nearest"
+    lookup: str | None = None
     record_run: int | None = 0
     steering_tau: float | None = None
 
@@ -60,7 +64,8 @@ class SimulationOptions:
         object.__setattr__(self, "runs", integer("runs", self.runs, minimum=1, maximum=10**9))
         object.__setattr__(self, "seed", seed("seed", self.seed))
         object.__setattr__(self, "max_time", real("max_time", self.max_time, positive=True))
-        choice("lookup", self.lookup, LOOKUPS)
+        if self.lookup is not None:
+            choice("lookup", self.lookup, LOOKUPS)
         if self.steering_tau is not None:
             object.__setattr__(self, "steering_tau", real("steering_tau", self.steering_tau,
                                                           positive=True))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +64,8 @@ class SimulationResult:
     captured_by: np.ndarray
     max_time: float
     record: dict | None = None
+    #: The lookup the segments were flown by (:func:`flown_lookup`).
+    lookup: str = "nearest"
 
     def __repr__(self) -> str:
         mean, (lo, hi) = self.mean_time()
@@ -102,6 +104,7 @@ class SimulationResult:
             "switch_histogram": hist.tolist(),
             "max_switches": int(self.switches.max()) if self.switches.size else 0,
             "uncaptured": self.uncaptured,
+            "lookup": self.lookup,
         }
 
 
@@ -336,16 +339,30 @@ def check_size(runs: int, n_vehicles: int, steps: int) -> None:
                    8.0 * runs * (8 * n_vehicles + 12), "use fewer runs and combine several seeds")
 
 
-def _check_lookup(controllers: Sequence[SegmentController], options: SimulationOptions) -> None:
-    """Warn where a segment's U is for another lookup than the one the simulation flies: the
-    supervisor then compares times that are not the flown ones (about 1% apart on the accurate
-    intercept, docs/validation.md, "The lookup U is computed for")."""
-    other = sorted({c.lookup for c in controllers} - {options.lookup})
+def flown_lookup(controllers: Sequence[SegmentController], options: SimulationOptions) -> str:
+    """The lookup the simulation flies: ``options.lookup``, or with ``None`` the controllers' own.
+
+    Where a segment's U is for another lookup than the one flown, the supervisor compares times that
+    are not the flown ones (about 1% apart on the accurate intercept, docs/validation.md, "The
+    lookup U is computed for"): a lookup set by hand is then warned of, and ``None`` over
+    controllers of both lookups is refused, since the kernels fly one lookup for every vehicle.
+    """
+    own = sorted({c.lookup for c in controllers})
+    if options.lookup is None:
+        if len(own) > 1:
+            raise ArgumentError(
+                f"the segments' U are expected times flown by {' and '.join(own)} lookup, and a "
+                "simulation flies every segment by one lookup; set [simulation] lookup in the "
+                "scenario (SimulationOptions.lookup) to the one to fly, or solve the segments with "
+                "the same [solver] lookup")
+        return own[0]
+    other = [name for name in own if name != options.lookup]
     if other:
         warn_caller(f"the simulation flies the segments by {options.lookup} lookup, but their U is "
                     f"the expected time flown by {' and '.join(other)} lookup; set [simulation] "
-                    f"lookup = {other[0]!r} in the scenario (SimulationOptions.lookup) to fly them "
-                    "as their U assumes", AccuracyWarning)
+                    f"lookup = {other[0]!r} in the scenario (SimulationOptions.lookup), or leave "
+                    "it out, to fly them as their U assumes", AccuracyWarning)
+    return options.lookup
 
 
 def simulate(controllers: SegmentController | Sequence[SegmentController], scenario: Scenario,
@@ -373,7 +390,7 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
         raise ArgumentError(f"got {len(controllers)} controllers for {n_vehicles} vehicles")
     fleet = Fleet.from_controllers(controllers)
     _check_steering(fleet, options)
-    _check_lookup(controllers, options)
+    options = replace(options, lookup=flown_lookup(controllers, options))
     supervisor = supervisor or SwitchingSupervisor(scenario.p, scenario.threshold, scenario.switching)
 
     runs, steps = options.runs, options.steps
@@ -398,7 +415,8 @@ def simulate(controllers: SegmentController | Sequence[SegmentController], scena
     record = drive(state, fleet, supervisor, options, rng, rec, bar)
     switches = supervisor.log.counts(runs)
     capture, captured_by = state.capture, state.captured_by
-    return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record)
+    return SimulationResult(capture, switches, supervisor.log, captured_by, options.max_time, record,
+                            options.lookup)
 
 
 def _check_steering(fleet: Fleet, options: SimulationOptions) -> None:

@@ -301,7 +301,7 @@ def _draw_scenario(spec: StudySpec, cell: Mapping, draw: int, controller) -> tup
     options = replace(base.simulation, runs=spec.runs, record_run=None,
                       seed=int(np.random.SeedSequence([spec.seed, draw, 1]).generate_state(1)[0]),
                       dt=float(cell.get("dt", base.simulation.dt)),
-                      lookup=str(cell.get("lookup", base.simulation.lookup)))
+                      lookup=cell.get("lookup", base.simulation.lookup))
     threshold = cell.get("threshold", base.threshold)
     threshold = None if threshold in (None, 0, 0.0) else float(threshold)
     scenario = replace(base, p=float(cell.get("p", base.p)), threshold=threshold, simulation=options,
@@ -399,7 +399,7 @@ def _cell_rows(spec: StudySpec, index: int, cell: Mapping, controller, threads: 
                 **{f"in_{k}": v for k, v in cell.items()},
                 "p": scenario.p, "threshold": scenario.threshold or 0.0,
                 "vehicles": len(scenario.vehicles), "dt": scenario.simulation.dt,
-                "lookup": scenario.simulation.lookup, "runs": scenario.simulation.runs,
+                "lookup": result.lookup, "runs": scenario.simulation.runs,
                 "seed": scenario.simulation.seed, "rejected_draws": rejected,
                 "mean_time": mean, "ci_lo": lo, "ci_hi": hi,
                 "mean_switches": float(result.switches.mean()),
