@@ -123,11 +123,14 @@ def test_a_simulation_that_flies_another_lookup_than_u_assumes_says_so(linear_co
 
     scenario = load_scenario(shipped("five_vehicle_scenario.toml"))
     with pytest.warns(AccuracyWarning, match=r"\[simulation\] lookup = 'linear'"):
-        simulate(linear_controller, scenario, SimulationOptions(runs=2, max_time=20))
+        simulate(linear_controller, scenario, SimulationOptions(runs=2, max_time=20,
+                                                                lookup="nearest"))
     with warnings.catch_warnings():
         warnings.simplefilter("error", AccuracyWarning)
-        simulate(linear_controller, scenario, SimulationOptions(runs=2, max_time=20,
-                                                                lookup="linear"))
+        for lookup in ("linear", None):  # named, or the controller's own
+            result = simulate(linear_controller, scenario,
+                              SimulationOptions(runs=2, max_time=20, lookup=lookup))
+            assert result.lookup == "linear"
 
 
 def test_a_bad_lookup_in_a_file_is_one_line_from_the_command_line(tmp_path, capsys):
