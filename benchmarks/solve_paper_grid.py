@@ -5,9 +5,11 @@
 
 Prints states, method, iterations, seconds per stage (chain, HJB, Kolmogorov) and peak RSS. It also
 times the reference Gauss-Seidel value-iteration kernel, always on the paper's upwind chain, for a
-fixed number of sweeps in the same run, so speed-ups are ratios measured side by side rather than
-absolute times. Unless ``--no-cli``, it then times ``occtoolbox solve FILE`` in a fresh process, as a
-user runs it (wall time from start to file written, and that process's peak RSS).
+fixed number of sweeps in the same run (and, on an upwind chain, one fine line Gauss-Seidel sweep
+of the optimal policy's system with the smoother's compact rows and without), so speed-ups are
+ratios measured side by side rather than absolute times. Unless ``--no-cli``, it then times
+``occtoolbox solve FILE`` in a fresh process, as a user runs it (wall time from start to file
+written, and that process's peak RSS).
 
 ``--problem problems/multi_vehicle_intercept_accurate.toml`` times the semi-Lagrangian file;
 ``--problem problems/intercept_correlated_5d.toml --method mca-pi-otf`` the 5-D on-the-fly one
@@ -36,6 +38,7 @@ from occtoolbox.chains.chain import MarkovChain
 from occtoolbox.problems import path as shipped
 from occtoolbox.solvers import kernels
 from occtoolbox.solvers.common import sweep_orders
+from occtoolbox.solvers.linear import LineSmoother, PolicySystem, hierarchy_for
 
 from _machine import machine, peak_rss_mb
 
@@ -54,6 +57,35 @@ def reference_sweeps(chain, sweeps: int) -> float:
         kernels.bellman_gs_sweep(V, policy, chain.prob, chain.neighbours, chain.dt, chain.cost_dt,
                                  chain.discount, forward)
     return (time.perf_counter() - start) / sweeps
+
+
+def line_sweeps(chain, policy, sweeps: int) -> dict | None:
+    """Milliseconds per line Gauss-Seidel sweep of the fine level of ``policy``'s HJB system, with
+    the smoother's compact off-line rows (the default) and reading the whole stencil (``lean``, the
+    on-the-fly solvers' choice), alternated three times; None where the chain has no line smoother."""
+    free = chain.free_mask(hjb=True)
+    hierarchy = hierarchy_for(chain, free)
+    if hierarchy is None:
+        return None
+    system = PolicySystem(chain, policy, free, chain.boundary_values(hjb=True), chain.cost_dt,
+                          chain.discount, hierarchy)
+    weights, nbr, diag = system.ops[0]
+    compact = system.lines[0]
+    if compact is None:
+        return None
+    lean = LineSmoother(weights, nbr, diag, hierarchy.shapes[0], hierarchy.line_axis,
+                        system.blocks[0], compact=False)
+    b = np.random.default_rng(0).normal(size=chain.n_states)
+    best = {"compact": np.inf, "lean": np.inf}
+    for _ in range(3):
+        for name, smoother in (("compact", compact), ("lean", lean)):
+            x = np.zeros_like(b)
+            smoother.sweep(weights, nbr, b, x, True)  # compiled and paged in outside the timing
+            start = time.perf_counter()
+            for _ in range(sweeps):
+                smoother.sweep(weights, nbr, b, x, True)
+            best[name] = min(best[name], (time.perf_counter() - start) / sweeps)
+    return {name: round(1e3 * seconds, 3) for name, seconds in best.items()}
 
 
 def bytecode_as_installed() -> bool:
@@ -101,6 +133,7 @@ def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
     stored_upwind = isinstance(chain, MarkovChain) and chain.structured
     yardstick = chain if stored_upwind else build_chain(load_problem(shipped(PAPER)))
     per_sweep = reference_sweeps(yardstick, reference) if reference else None
+    lines = line_sweeps(chain, hjb.policy, reference) if reference and stored_upwind else None
     return {
         "machine": machine(),
         "problem": problem.name,
@@ -116,6 +149,7 @@ def run(problem_file: str, method: str, reference: int, cli: bool) -> dict:
         "reference_gs_sweep_seconds": None if per_sweep is None else round(per_sweep, 5),
         "hjb_in_reference_sweeps": None if per_sweep is None else round(hjb.seconds / per_sweep, 1),
         "bk_in_reference_sweeps": None if per_sweep is None else round(bk.seconds / per_sweep, 1),
+        "line_sweep_ms": lines,
         "peak_rss_mb": round(peak, 1),
         "cli": fresh_process(problem_file, method) if cli else None,
     }
@@ -153,6 +187,10 @@ def main() -> None:
         print(f"reference    one Gauss-Seidel sweep {1e3 * r['reference_gs_sweep_seconds']:.1f} ms: "
               f"HJB = {r['hjb_in_reference_sweeps']} sweeps, Kolmogorov = "
               f"{r['bk_in_reference_sweeps']} sweeps")
+    if r["line_sweep_ms"]:
+        ls = r["line_sweep_ms"]
+        print(f"line sweep   fine level, compact rows {ls['compact']:.2f} ms, whole stencil (lean) "
+              f"{ls['lean']:.2f} ms")
     print(f"peak RSS     {r['peak_rss_mb']:.0f} MiB (after HJB and Kolmogorov)")
     if r["cli"]:
         c = r["cli"]

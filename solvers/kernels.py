@@ -171,16 +171,16 @@ def gs_sweep_blocks(weights, nbr, inv_diag, b, x, starts, forward):
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def line_factor(weights, nbr, diag, line_start, stride, length, col, lower, inv_m, upper_c, sm_q,
-                sm_corner, sm_denom):
+def line_factor(weights, nbr, diag, line_start, stride, length, col, factors, sm_corner, sm_denom):
     """Factor the tridiagonal (cyclic where periodic) line blocks of ``diag*x - W x`` along one axis.
 
     Line ``L`` holds states ``line_start[L] + a*stride``, ``a < length``; ``col`` is the stencil
     column of the ``+1`` neighbour and ``col + 1`` that of the ``-1`` one. Couplings to the state
     itself (walls) join the diagonal. A periodic line's corner couplings are handled by
-    Sherman-Morrison with ``gamma = -d_0``: ``sm_q`` solves the modified system for the rank-one
-    vector and ``sm_denom`` is ``1 + v.q``. Per state the factors are the lower coefficient, the
-    inverse pivot and the Thomas upper ratio.
+    Sherman-Morrison with ``gamma = -d_0``: ``factors[:, 3]`` solves the modified system for the
+    rank-one vector and ``sm_denom`` is ``1 + v.q``. Per state ``factors`` holds, side by side so
+    that a sweep reads them as one stream, the lower coefficient, the inverse pivot, the Thomas upper
+    ratio and that vector.
     """
     J = weights.shape[1]
     for L in prange(line_start.shape[0]):
@@ -207,55 +207,78 @@ def line_factor(weights, nbr, diag, line_start, stride, length, col, lower, inv_
                 up = 0.0
                 dd -= corner_lo * corner_up / (-d0)
             m = dd - lo * prev_c
-            lower[s] = lo
-            inv_m[s] = 1.0 / m
+            factors[s, 0] = lo
+            factors[s, 1] = 1.0 / m
             prev_c = up / m
-            upper_c[s] = prev_c
+            factors[s, 2] = prev_c
         # q solves the modified system for u = (gamma, 0, ..., 0, corner_up)
         gamma = -d0
         prev = 0.0
         for a in range(length):
             s = base + a * stride
             u = gamma if a == 0 else (corner_up if a == length - 1 else 0.0)
-            prev = (u - lower[s] * prev) * inv_m[s]
-            sm_q[s] = prev
+            prev = (u - factors[s, 0] * prev) * factors[s, 1]
+            factors[s, 3] = prev
         for a in range(length - 2, -1, -1):
             s = base + a * stride
-            sm_q[s] -= upper_c[s] * sm_q[s + stride]
+            factors[s, 3] -= factors[s, 2] * factors[s + stride, 3]
         last = base + (length - 1) * stride
         sm_corner[L] = corner_lo / gamma
-        sm_denom[L] = 1.0 + sm_q[base] + sm_corner[L] * sm_q[last]
+        sm_denom[L] = 1.0 + factors[base, 3] + sm_corner[L] * factors[last, 3]
+
+
+@njit(cache=True, parallel=True, nogil=True)
+def line_pack(weights, nbr, col, off_weights, off_nbr):
+    """The couplings off the line (every stencil column but ``col`` and ``col + 1``) as compact
+    rows for :func:`line_gs_sweep`, a wall's coupling to the state itself as weight 0."""
+    n, J = nbr.shape
+    for s in prange(n):
+        k = 0
+        for j in range(J):
+            if j == col or j == col + 1:
+                continue
+            t = nbr[s, j]
+            off_nbr[s, k] = t
+            off_weights[s, k] = 0.0 if t == s else weights[s, j]
+            k += 1
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _line_solve(weights, nbr, b, x, base, stride, length, col, lower, inv_m, upper_c, sm_q,
-                corner, denom, y):
+def _line_solve(weights, nbr, skip, factors, b, x, base, stride, length, corner, denom, y):
     J = weights.shape[1]
     prev = 0.0
     for a in range(length):
         s = base + a * stride
         acc = b[s]
-        for j in range(J):
-            if j == col or j == col + 1:
-                continue
-            t = nbr[s, j]
-            if t != s:
-                acc += weights[s, j] * x[t]
-        prev = (acc - lower[s] * prev) * inv_m[s]
+        if skip < 0:  # compact rows: off the line only, walls as weight 0, so no test per entry
+            for j in range(J):
+                acc += weights[s, j] * x[nbr[s, j]]
+        else:
+            for j in range(J):
+                if j == skip or j == skip + 1:
+                    continue
+                t = nbr[s, j]
+                if t != s:
+                    acc += weights[s, j] * x[t]
+        prev = (acc - factors[s, 0] * prev) * factors[s, 1]
         y[a] = prev
     for a in range(length - 2, -1, -1):
-        y[a] -= upper_c[base + a * stride] * y[a + 1]
+        y[a] -= factors[base + a * stride, 2] * y[a + 1]
     f = (y[0] + corner * y[length - 1]) / denom
     for a in range(length):
         s = base + a * stride
-        x[s] = y[a] - f * sm_q[s]
+        x[s] = y[a] - f * factors[s, 3]
 
 
 @njit(cache=True, parallel=True, nogil=True)
-def line_gs_sweep(weights, nbr, b, x, line_start, stride, length, col, lower, inv_m, upper_c, sm_q,
-                  sm_corner, sm_denom, blocks, forward):
+def line_gs_sweep(weights, nbr, skip, factors, b, x, line_start, stride, length, sm_corner,
+                  sm_denom, blocks, forward):
     """Line Gauss-Seidel: solve each line exactly with the others' latest values.
 
+    ``weights`` and ``nbr`` are either the level's whole stencil, with ``skip`` the column of the
+    line's ``+1`` neighbour (that column and the next are the line's own), or the compact
+    off-line rows of :func:`line_pack`, with ``skip = -1``: those read about a third fewer bytes
+    and test nothing per entry, which made a sweep of the paper grid about 1.45 times faster.
     ``blocks`` are line-index starts of an even number of blocks (see :func:`gs_sweep_blocks`); the
     two colours run in turn, the blocks of a colour in parallel.
     """
@@ -271,8 +294,8 @@ def line_gs_sweep(weights, nbr, b, x, line_start, stride, length, col, lower, in
             y = np.empty(length)
             for i in range(hi - lo):
                 L = lo + i if forward else hi - 1 - i
-                _line_solve(weights, nbr, b, x, line_start[L], stride, length, col, lower, inv_m,
-                            upper_c, sm_q, sm_corner[L], sm_denom[L], y)
+                _line_solve(weights, nbr, skip, factors, b, x, line_start[L], stride, length,
+                            sm_corner[L], sm_denom[L], y)
 
 
 @njit(cache=True, parallel=True, nogil=True)

@@ -287,10 +287,15 @@ class LineSmoother:
     Strong coupling along one axis (the paper problem's heading diffusion is 8-14 times its other
     couplings) makes point Gauss-Seidel a poor smoother; solving whole lines along that axis removes
     the anisotropy. On the paper grid it cut the Kolmogorov solve from 86 to 36 GMRES iterations.
+
+    With ``compact`` (the default) the smoother keeps its own copy of the couplings off the line
+    (:func:`kernels.line_pack`), ``12 (J - 2)`` bytes a state for a stencil of ``J`` columns, and
+    sweeps about 1.45 times faster with the same results to the bit; without it, it reads the
+    level's stencil and stores only its factors (the on-the-fly solvers' memory budget).
     """
 
     def __init__(self, weights, nbr, diag, shape: tuple[int, ...], axis: int,
-                 state_blocks: np.ndarray | None):
+                 state_blocks: np.ndarray | None, compact: bool = True):
         n = diag.shape[0]
         idx = np.arange(n).reshape(shape)
         self.line_start = np.ascontiguousarray(np.take(idx, 0, axis=axis).ravel().astype(np.int64))
@@ -301,15 +306,23 @@ class LineSmoother:
             self.blocks = np.array([0, self.line_start.size], dtype=np.int64)
         else:
             self.blocks = np.searchsorted(self.line_start, state_blocks).astype(np.int64)
-        self.lower, self.inv_m, self.upper, self.q = (np.empty(n) for _ in range(4))
+        self.factors = np.empty((n, 4))
         self.corner, self.denom = np.empty(self.line_start.size), np.empty(self.line_start.size)
         kernels.line_factor(weights, nbr, diag, self.line_start, self.stride, self.length, self.col,
-                            self.lower, self.inv_m, self.upper, self.q, self.corner, self.denom)
+                            self.factors, self.corner, self.denom)
+        self.rows: tuple[np.ndarray, np.ndarray] | None = None
+        if compact:
+            J = nbr.shape[1]
+            self.rows = (np.empty((n, J - 2)), np.empty((n, J - 2), dtype=np.int32))
+            kernels.line_pack(weights, nbr, self.col, *self.rows)
 
     def sweep(self, weights, nbr, b, x, forward: bool) -> None:
-        kernels.line_gs_sweep(weights, nbr, b, x, self.line_start, self.stride, self.length,
-                              self.col, self.lower, self.inv_m, self.upper, self.q, self.corner,
-                              self.denom, self.blocks, forward)
+        """One sweep on ``A x = b`` in place; ``weights`` and ``nbr`` are the level's stencil."""
+        skip = self.col
+        if self.rows is not None:
+            (weights, nbr), skip = self.rows, -1
+        kernels.line_gs_sweep(weights, nbr, skip, self.factors, b, x, self.line_start, self.stride,
+                              self.length, self.corner, self.denom, self.blocks, forward)
 
 
 def strongest_axis(chain: MarkovChain) -> int:
@@ -325,12 +338,18 @@ MIN_LINE = 3
 
 
 class PolicySystem:
-    """Scaled linear system of one policy, with its multigrid preconditioner, ready to solve."""
+    """Scaled linear system of one policy, with its multigrid preconditioner, ready to solve.
+
+    ``overwrite_chain`` lets the system take a one-control chain's probabilities as its weights;
+    ``wide`` builds Galerkin levels for a stencil wider than nearest neighbours; ``lean`` keeps the
+    line smoothers from copying the couplings they sweep (:class:`LineSmoother`'s ``compact``),
+    for solvers held to a memory budget a state.
+    """
 
     def __init__(self, chain: MarkovChain, policy: np.ndarray, free: np.ndarray,
                  boundary: np.ndarray, cost_dt: np.ndarray, discount: float,
                  hierarchy: Hierarchy | None, overwrite_chain: bool = False,
-                 wide: bool = False):
+                 wide: bool = False, lean: bool = False):
         n, J = chain.n_states, chain.prob.shape[2]
         self.free = free
         self.boundary = boundary
@@ -370,7 +389,8 @@ class PolicySystem:
             for level, shape in enumerate(hierarchy.shapes):
                 if shape[axis] >= MIN_LINE:
                     w, nbr, d = self.ops[level]
-                    self.lines[level] = LineSmoother(w, nbr, d, shape, axis, self.blocks[level])
+                    self.lines[level] = LineSmoother(w, nbr, d, shape, axis, self.blocks[level],
+                                                     compact=not lean)
         # the coarsest level is factorised; with a hierarchy but no coarse level (a small problem)
         # that is the fine system itself, and the preconditioner is a direct solve
         self.coarse_lu = (splu(_as_csc(*self.ops[-1])) if hierarchy is not None or self.aggs

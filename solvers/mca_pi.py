@@ -184,6 +184,7 @@ class PolicyIteration(HJBSolver):
             system = PolicySystem(chain, policy, free, boundary, chain.cost_dt, chain.discount,
                                   hierarchy)
             V_new, info = system.solve(V, lin_tol, maxiter=2000, progress=NO_PROGRESS)
+            del system  # freed before the next policy's is built, not after
             krylov += info.iterations
             updates += 1
             if not (info.converged and np.all(np.isfinite(V_new))):

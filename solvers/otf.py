@@ -232,7 +232,7 @@ class PolicyRows:
         return linear.PolicySystem(chain, zero, free, boundary,
                                    chain.cost_dt if hjb else chain.dt,
                                    chain.discount if hjb else 0.0, self.hierarchy,
-                                   overwrite_chain=True)
+                                   overwrite_chain=True, lean=True)
 
 
 #: Krylov vectors per GMRES cycle of the on-the-fly policy solves: the basis is ``RESTART + 1``

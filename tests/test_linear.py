@@ -74,6 +74,30 @@ def test_line_sweep_is_block_gauss_seidel(forward):
     np.testing.assert_allclose(x, np.linalg.solve(A, b), rtol=1e-10, atol=1e-10)
 
 
+@pytest.mark.parametrize("axis", [1, 2])
+def test_compact_line_sweep_equals_the_lean_one_to_the_bit(axis):
+    """The compact rows of the off-line couplings (the default) give the same sweeps, bit for bit,
+    as reading the level's whole stencil, walls that couple a state to itself included."""
+    rng = np.random.default_rng(2)
+    shape = (6, 8, 10)
+    weights, nbr, diag = grid_stencil(shape, (False, True, False), rng, shift=0.5)
+    walls = nbr == np.arange(nbr.shape[0])[:, None]
+    weights[walls] = rng.uniform(0.1, 1.0, int(walls.sum()))  # reflecting walls: self-couplings
+    diag = weights.sum(axis=1) + 0.5
+    b = rng.normal(size=weights.shape[0])
+    blocks = smoother_blocks(np.indices(shape).reshape(3, -1)[0], shape[0], nbr)
+    compact = LineSmoother(weights, nbr, diag, shape, axis, blocks)
+    lean = LineSmoother(weights, nbr, diag, shape, axis, blocks, compact=False)
+    assert compact.rows is not None and lean.rows is None
+    x_compact, x_lean = np.zeros_like(b), np.zeros_like(b)
+    for forward in (True, False, True, False):
+        compact.sweep(weights, nbr, b, x_compact, forward)
+        lean.sweep(weights, nbr, b, x_lean, forward)
+        assert np.array_equal(x_compact, x_lean)
+    A = dense(weights, nbr, diag)
+    assert np.abs(b - A @ x_compact).max() < 0.5 * np.abs(b).max()  # and it does smooth
+
+
 def test_smoother_blocks_refuse_far_neighbours():
     """Parallel blocks are only valid when neighbours lie in the same or an adjacent block."""
     first = np.repeat(np.arange(40), 1000)
