@@ -7,15 +7,19 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from occtoolbox import SDE, Axis, Box, ControlSet, Costs, Grid, ProblemFileError, SegmentProblem, SolveOptions
 from occtoolbox.chains.chain import build_chain
 from occtoolbox.chains.semi_lagrangian import bridge_hit
 from occtoolbox.definition.problem_file import load_problem, problem_from_dict, read_toml
 from occtoolbox.definition.scheme import Scheme
-from occtoolbox.errors import ArgumentError
+from occtoolbox.definition.sets import cells_outside, face_corner_weights, target_faces
+from occtoolbox.errors import AccuracyWarning, ArgumentError
 from occtoolbox.problems import path
 from occtoolbox.solving.segment import solve_segment
+from occtoolbox.verification.closed_loop import closed_loop, sample_states
 
 from reference_problems import brownian_exact, brownian_exit
 
@@ -300,3 +304,98 @@ def test_a_noise_free_line_is_charged_its_exact_time():
     np.testing.assert_allclose(controller.time_grid.ravel()[free], x[free] - 0.5, atol=1e-9)
     # the grid with every step doubled gets the same exact times, so the estimate is 0
     assert controller.error_grid is not None and controller.error_grid.max() <= 1e-9
+
+
+def test_a_point_beside_a_face_between_nodes_reads_the_face_where_it_is():
+    """1-D, nodes every 0.2, the box [-0.5, 0.5]: the face lies half-way between the nodes -0.6
+    and -0.4. A point outside interpolates between the outer node and the face (its distances to
+    them), not the inner node; a node, a point in the box and a point beside a face on a node keep
+    their plain weights."""
+    grid = Grid((Axis("x", -1.0, 1.0, 11),))
+    faces = target_faces(grid, Box.of(x=(-0.5, 0.5)))
+    z = np.array([[-0.55, 0.58, -0.6, -0.45, 0.7]])
+    index, weight, face = face_corner_weights(grid, faces, z)
+    nodes = grid.axes[0].points[index]
+    np.testing.assert_allclose(nodes[:2], [[-0.6, -0.4], [0.4, 0.6]])
+    np.testing.assert_allclose(weight[0], [0.5, 0.0])  # half-way from -0.6 to the face at -0.5
+    np.testing.assert_allclose(face[:2], [0.5, 0.2])
+    np.testing.assert_allclose(weight[1], [0.0, 0.8])  # 0.02 from 0.6, 0.08 from the face
+    plain_index, plain = grid.corner_weights(z[:, 2:])
+    np.testing.assert_array_equal(index[2:], plain_index)
+    np.testing.assert_allclose(weight[2:], plain, atol=1e-15)
+    assert np.all(face[2:] == 0.0)
+    # the point's mean is kept: the face takes its share at x = -0.5 and 0.5
+    np.testing.assert_allclose((weight[:2] * nodes[:2]).sum(axis=1) + face[:2] * [-0.5, 0.5],
+                               z[0, :2])
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.booleans())
+def test_face_weights_are_a_chain_step_that_never_reads_a_box_node_from_outside(seed, periodic):
+    """3-D, a bounded and a periodic axis (or two bounded ones) and a box anywhere: for every point
+    the weights are non-negative and with the face's share sum to one; a point outside the box
+    puts no weight on a box node unless that node lies on a face; where the point's cell holds no
+    box node the weights are the plain multilinear ones."""
+    rng = np.random.default_rng(seed)
+    axes = (Axis("x", -1.0, 1.0, int(rng.integers(5, 12))),
+            Axis("y", -np.pi, np.pi, int(rng.integers(6, 14)), periodic=True) if periodic else
+            Axis("y", -1.0, 1.0, int(rng.integers(5, 12))),
+            Axis("z", 0.0, 1.0, int(rng.integers(4, 9))))
+    grid = Grid(axes)
+    bounds = {}
+    for axis in axes:
+        lo = rng.uniform(axis.lo, axis.hi)
+        bounds[axis.name] = (lo, min(lo + rng.uniform(0.1, 0.6) * (axis.hi - axis.lo), axis.hi))
+    box = Box.of(**bounds)
+    faces = target_faces(grid, box)
+    z = np.stack([rng.uniform(a.lo, a.hi, 4000) for a in axes])
+    index, weight, face = face_corner_weights(grid, faces, z)
+    assert weight.min() >= 0.0 and face.min() >= 0.0
+    np.testing.assert_allclose(weight.sum(axis=1) + face, 1.0, atol=1e-12)
+    coords = grid.coordinates()
+    in_box = box.contains(grid, coords)
+    outside = ~box.contains(grid, z)
+    on_face = np.zeros(grid.size, dtype=bool)
+    for d, axis in enumerate(axes):
+        span = axis.hi - axis.lo if axis.periodic else np.inf
+        for face_at in bounds[axis.name]:
+            gap = coords[d] - face_at
+            gap = np.mod(gap + span / 2, span) - span / 2 if axis.periodic else gap
+            on_face |= np.abs(gap) <= 1e-9  # on a periodic axis, pi is -pi
+    reads_box = (weight > 0) & in_box[index] & ~on_face[index]
+    assert not reads_box[outside].any()
+    plain_index, plain = grid.corner_weights(z)
+    np.testing.assert_array_equal(index, plain_index)
+    untouched = ~(in_box[index] & (plain > 0)).any(axis=1)
+    np.testing.assert_allclose(weight[untouched], plain[untouched], atol=1e-14)
+    assert np.all(face[untouched] == 0.0)
+
+
+@pytest.mark.slow
+def test_a_box_whose_faces_lie_between_nodes_meets_the_targets_as_flown():
+    """A held-out problem as a user would write it: a unicycle at unit speed, noise on position
+    (0.3) and heading, five turn rates, to the box [-0.45, 0.45]^2 on a 41^2 x 18 grid, whose
+    faces lie half-way between the nodes 0.3 and 0.6. Against its own closed loop (2000 runs,
+    dt 0.01): the random states within max(2%, CI95) at 14 of 16 or more, and the mean bias within
+    5% beside the target (2 cells). Measured 15 of 16 (mean -0.79% +- 0.10%) and -3.4% +- 0.5%;
+    with the faces read at the box's inner nodes, as before, 10 of 16 (-1.74%) and -11.8%."""
+    data = {"name": "noisy_unicycle", "parameters": {"v": 1.0, "s": 0.3},
+            "axis": [{"name": "x", "lo": -6.0, "hi": 6.0, "n": 41},
+                     {"name": "y", "lo": -6.0, "hi": 6.0, "n": 41},
+                     {"name": "th", "lo": -180, "hi": 180, "step": 20, "periodic": True,
+                      "units": "deg"}],
+            "control": [{"name": "w", "lo": -1.0, "hi": 1.0, "n": 5}],
+            "drift": {"x": "v*cos(th)", "y": "v*sin(th)", "th": "w"},
+            "diffusion": {"x": "s", "y": "s", "th": "0.3"},
+            "target": {"x": [-0.45, 0.45], "y": [-0.45, 0.45]}, "costs": {"running": 1}}
+    with pytest.warns(AccuracyWarning):
+        controller, hjb, bk = solve_segment(problem_from_dict(data))
+    assert hjb.success and bk.success
+    problem = controller.problem
+    cells = cells_outside(problem.target, problem.grid, problem.coordinates)
+    near = np.flatnonzero(~problem.target_mask & (cells <= 2 + 1e-9))
+    chosen = np.sort(np.random.default_rng(3).choice(near, 16, replace=False))
+    beside = closed_loop(controller, problem.coordinates[:, chosen], runs=2000, dt=0.01, seed_=5)
+    assert abs(beside.mean_bias[0]) <= 0.05, beside.mean_bias
+    spread = closed_loop(controller, sample_states(controller, 16, 1), runs=2000, dt=0.01, seed_=5)
+    assert sum(s.within_of(0.02) for s in spread.states) >= 14, [s.bias for s in spread.states]

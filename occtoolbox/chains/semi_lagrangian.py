@@ -33,7 +33,14 @@ import numba
 import numpy as np
 
 from occtoolbox.core.checks import require_memory
-from occtoolbox.definition.sets import Box, segment_entry, union_contains
+from occtoolbox.definition.sets import (
+    Box,
+    TargetFaces,
+    face_corner_weights,
+    segment_entry,
+    target_faces,
+    union_contains,
+)
 from occtoolbox.errors import DynamicsError
 
 
@@ -246,6 +253,7 @@ class _Setup(NamedTuple):
     target_node: int  # where the target branch points (-1: no target)
     in_avoid: np.ndarray  # grid states inside the avoid set
     watch: Box | None  # the target on the axes without noise, watched along the drift
+    faces: TargetFaces | None  # the target as the interpolation reads it (None: no target)
 
 
 def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
@@ -288,11 +296,14 @@ def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
                 rate = spread * m * sigma[d] ** 2
                 hit = np.maximum(hit, bridge_hit(problem, d, x, z, taken, since, rate))
         z = np.where(stays | (hit >= 1.0), clipped, _mirror(grid, z))
-        idx, w = grid.corner_weights(z)
+        # the target's faces where they are, not at its nodes: a point beside a face that lies
+        # between nodes sends that part of its weight to the target at the face
+        idx, w, at_face = face_corner_weights(grid, setup.faces, z) if has_target else (
+            *grid.corner_weights(z), 0.0)
         cols = slice(i * corners_per, (i + 1) * corners_per)
         prob[:, cols] = np.where(moving[:, None], w * ((1.0 - hit) / branches)[:, None], 0.0)
         nbr[:, cols] = idx
-        to_target += hit / branches
+        to_target += (hit + (1.0 - hit) * at_face) / branches
     prob[:, -1] = np.where(moving, to_target, 0.0)
     nbr[:, -1] = max(setup.target_node, 0)
     return prob, nbr, np.where(moving, taken, np.inf)
@@ -327,7 +338,8 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
         union_contains(problem.avoid, grid, problem.coordinates) if problem.avoid else
         np.zeros(n, dtype=bool),
         # the noisy axes are handled by the branches and their bridges
-        _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None)
+        _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None,
+        target_faces(grid, problem.target) if has_target else None)
     prob = np.empty((n, K, J), dtype=dtype)
     nbr = np.empty((n, K, J), dtype=np.int32)
     dt = np.empty((n, K))

@@ -202,6 +202,133 @@ def corner_table(x, lo, step, n, periodic, span, index_out, weight_out):
             weight_out[i, corner] = w
 
 
+@njit(cache=True, parallel=True, nogil=True)
+def face_corner_table(x, lo, step, n, periodic, span, node_in, box_lo, box_hi, tol, index_out,
+                      weight_out, face_out):
+    """:func:`corner_table` with the target box's faces where they are, not at its nodes.
+
+    A point outside the box whose cell holds box nodes would read them at the value they have,
+    zero, as if the box reached out to them: up to a cell too far. On each axis where the point
+    lies outside the box and its cell straddles a face (one node in the box's range ``node_in[d]``,
+    one not), the face replaces the inner node: the point is interpolated between the outer node
+    (weight ``c / (a + c)``, with ``a`` and ``c`` its distances to that node and to the face) and
+    the face (``a / (a + c)``). A corner of that product that lies in the box (faces on the
+    straddled axes, box nodes on the others) is the target, and its weight goes to ``face_out``;
+    any other lies off the grid on the straddled axes and is split onto their two nodes linearly.
+    Weights stay non-negative, sum to one and keep the point's mean, so the chain stays locally
+    consistent (a Dirichlet condition at the face, as Shortley and Weller's stencil puts it).
+    Points with no straddled axis get :func:`corner_table`'s weights and ``face_out`` 0.
+    """
+    ndim, count = x.shape
+    corners = index_out.shape[1]
+    for i in prange(count):
+        lower = np.empty(ndim, dtype=np.int64)
+        frac = np.empty(ndim)
+        inner = np.full(ndim, -1, dtype=np.int64)  # bit of the node in the box's range; -1: none
+        keep_out = np.empty(ndim)  # weight of the outer node against the face
+        split_in = np.empty(ndim)  # share of a face corner that goes to the inner node
+        for d in range(ndim):
+            if periodic[d]:
+                t = (lo[d] + (x[d, i] - lo[d]) % span[d] - lo[d]) / step[d]
+                k = int(math.floor(t))
+            else:
+                t = min(max((x[d, i] - lo[d]) / step[d], 0.0), n[d] - 1.0)
+                k = min(int(math.floor(t)), n[d] - 2)
+            lower[d] = k
+            f = t - k
+            frac[d] = f
+            k1 = (k + 1) % n[d] if periodic[d] else k + 1
+            in0 = node_in[d, k]
+            in1 = node_in[d, k1]
+            if in0 == in1 or not (box_lo[d] > -math.inf or box_hi[d] < math.inf):
+                continue
+            z = lo[d] + t * step[d]
+            width = box_hi[d] - box_lo[d]
+            if periodic[d]:
+                off = (z - box_lo[d]) % span[d]
+                if off <= width + tol[d] or off >= span[d] - tol[d]:
+                    continue  # inside the box's range on this axis
+            elif box_lo[d] - tol[d] <= z <= box_hi[d] + tol[d]:
+                continue
+            if in1:  # the face lies above the point: the inner node's lower face
+                x1 = lo[d] + (k + 1) * step[d]
+                rel = (x1 - box_lo[d]) % span[d] if periodic[d] else x1 - box_lo[d]
+                a = f * step[d]
+                b = (1.0 - f) * step[d]
+                c = (x1 - rel) - z
+            else:  # below it: the inner node's upper face
+                x0 = lo[d] + k * step[d]
+                rel = (x0 - box_lo[d]) % span[d] if periodic[d] else x0 - box_lo[d]
+                a = (1.0 - f) * step[d]
+                b = f * step[d]
+                c = z - (x0 + (width - rel))
+            if not (0.0 < c < b - tol[d]):
+                continue  # the face on the inner node: the plain weights are exact
+            inner[d] = 1 if in1 else 0
+            keep_out[d] = c / (a + c)
+            split_in[d] = (a + c) / (a + b)
+        for corner in range(corners):
+            flat = 0
+            for d in range(ndim):
+                kk = lower[d] + ((corner >> d) & 1)
+                if periodic[d]:
+                    kk = kk % n[d]
+                flat = flat * n[d] + kk
+            index_out[i, corner] = flat
+            weight_out[i, corner] = 0.0
+        face_out[i] = 0.0
+        straddled = 0
+        for d in range(ndim):
+            if inner[d] >= 0:
+                straddled += 1
+        # corner patterns: on a straddled axis bit 1 is the face and 0 the outer node; elsewhere
+        # the bit is the node, as in corner_table
+        for pattern in range(corners):
+            w = 1.0
+            on_box = straddled > 0
+            for d in range(ndim):
+                bit = (pattern >> d) & 1
+                if inner[d] >= 0:
+                    w = w * ((1.0 - keep_out[d]) if bit else keep_out[d])
+                    if not bit:
+                        on_box = False
+                else:
+                    w = w * (frac[d] if bit else 1.0 - frac[d])
+                    kk = lower[d] + bit
+                    if periodic[d]:
+                        kk = kk % n[d]
+                    if not node_in[d, kk]:
+                        on_box = False
+            if w == 0.0:
+                continue
+            if on_box:
+                face_out[i] += w
+                continue
+            # a face corner off the box: split onto both nodes of each straddled axis it uses
+            for sub in range(corners):
+                ww = w
+                corner = 0
+                skip = False
+                for d in range(ndim):
+                    bit = (pattern >> d) & 1
+                    if inner[d] >= 0:
+                        outer_bit = 1 - inner[d]
+                        if bit:
+                            to_inner = (sub >> d) & 1
+                            ww = ww * (split_in[d] if to_inner else 1.0 - split_in[d])
+                            corner |= (inner[d] if to_inner else outer_bit) << d
+                        else:
+                            if (sub >> d) & 1:
+                                skip = True  # one sub-pattern per outer choice
+                            corner |= outer_bit << d
+                    else:
+                        if (sub >> d) & 1:
+                            skip = True
+                        corner |= bit << d
+                if not skip:
+                    weight_out[i, corner] += ww
+
+
 @njit(cache=True, error_model="numpy")
 def off_faces(X, i, band, linear, out, j):
     """Column ``j`` of ``out``: the state ``X[:, i]`` where the policy table is read for it.

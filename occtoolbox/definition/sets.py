@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -207,6 +208,51 @@ def segment_entry(grid: Grid, lo: np.ndarray, hi: np.ndarray, start: np.ndarray,
 #: Rows of :func:`face_band`'s array, per axis.
 BAND_ROWS = ("centre", "span", "node_below", "nearest_below", "face_below", "face_above",
              "nearest_above", "node_above")
+
+
+class TargetFaces(NamedTuple):
+    """A target box as :func:`occtoolbox.core.table_kernels.face_corner_table` reads it."""
+
+    node_in: np.ndarray  # (ndim, largest n): whether each axis' nodes lie in the box's range
+    lo: np.ndarray  # the box's bounds per axis (box_arrays: infinite where it leaves an axis free)
+    hi: np.ndarray
+    tol: np.ndarray  # the boundary tolerance per axis
+
+
+def target_faces(grid: Grid, target: Box) -> TargetFaces:
+    """The target's bounds and which nodes of each axis lie in its range, with
+    :meth:`Box.contains`'s tolerance, for interpolation that keeps the faces where they are."""
+    lo, hi = box_arrays(grid, target)
+    node_in = np.zeros((grid.ndim, max(a.n for a in grid.axes)), dtype=np.bool_)
+    for d, axis in enumerate(grid.axes):
+        tol = BOUNDARY_TOLERANCE * axis.step
+        points = axis.points
+        if axis.periodic:
+            span = axis.hi - axis.lo
+            offset = np.mod(points - lo[d], span)
+            node_in[d, :axis.n] = (offset <= hi[d] - lo[d] + tol) | (offset >= span - tol)
+        else:
+            node_in[d, :axis.n] = (points >= lo[d] - tol) & (points <= hi[d] + tol)
+    return TargetFaces(node_in, lo, hi, BOUNDARY_TOLERANCE * np.asarray(grid.steps, dtype=float))
+
+
+def face_corner_weights(grid: Grid, faces: TargetFaces, x: np.ndarray):
+    """:meth:`Grid.corner_weights` of the points ``x`` with the target's faces where they are
+    (:func:`occtoolbox.core.table_kernels.face_corner_table`): corner indices and weights, both
+    ``(n, 2^ndim)``, and the weight ``(n,)`` that goes to the target at its faces."""
+    from occtoolbox.core.table_kernels import face_corner_table
+
+    x = np.ascontiguousarray(grid.as_points(x), dtype=float)
+    n, corners = x.shape[1], 2 ** grid.ndim
+    index = np.empty((n, corners), dtype=np.int64)
+    weight = np.empty((n, corners))
+    face = np.empty(n)
+    axes = grid.axes
+    face_corner_table(x, np.array([a.lo for a in axes]), np.asarray(grid.steps, dtype=float),
+                      np.array([a.n for a in axes], dtype=np.int64), grid.periodic,
+                      np.array([a.hi - a.lo for a in axes]), faces.node_in, faces.lo, faces.hi,
+                      faces.tol, index, weight, face)
+    return index, weight, face
 
 
 def face_band(grid: Grid, target: Region | None) -> np.ndarray:
