@@ -181,10 +181,17 @@ def finish(method: str, value, policy, iterations: int, residual: float, seconds
            status: str | None = None, chain=None) -> SolveResult:
     """Assemble the result and apply ``options.on_failure`` when it did not converge.
 
-    With a ``chain``, the returned policy is :func:`final_policy` of ``value``.
+    With a ``chain``, the returned policy is :func:`final_policy` of ``value``. On a chain of
+    several step lengths (``Scheme.courants``) the policy holds the controls, and
+    ``info["actions"]`` the chain's actions (control and step length) they came from.
     """
     if chain is not None and value is not None and np.size(value) == chain.n_states:
         policy = final_policy(chain, value, TIE_FACTOR * options.tol)
+    if chain is not None and chain.step_lengths > 1 and policy is not None:
+        # the policy is the controls; the step lengths picked with them stay in info, for the
+        # Kolmogorov solve on the same chain (solve_segment hands them on)
+        info = {**(info or {}), "actions": policy}
+        policy = chain.control_of(policy)
     result = SolveResult(
         method=method, value=value, policy=policy, iterations=int(iterations),
         residual=float(residual), seconds=float(seconds),

@@ -114,8 +114,10 @@ def _evaluation(problem, policy, name: str) -> tuple:
 
 
 def _checked_policy(problem, policy) -> np.ndarray:
-    """``policy`` as int64, refused unless it is one control index per state of the grid."""
-    return checked_policy(policy, problem.grid.size, problem.controls.size)
+    """``policy`` as int64, refused unless it is one control index per state of the grid, or, on
+    a chain of several step lengths (``Scheme.courants``), one of the chain's actions."""
+    return checked_policy(policy, problem.grid.size,
+                          problem.controls.size * problem.scheme.step_lengths)
 
 
 def _solve_on(problem, policy, chain, grid, options: SolveOptions, value0, name: str,
@@ -128,6 +130,7 @@ def _solve_on(problem, policy, chain, grid, options: SolveOptions, value0, name:
         chain = chain_for(problem, chain)
         _require_target(chain)
         return _policy_solve(chain, policy, options, value0, name)
+    policy = policy % problem.controls.size  # the flown law reads the controls alone
     on_grid, flown = flown_chain(problem, policy, grid)
     _require_target(flown)
     guess = None if value0 is None else problem.grid.interpolate_onto(value0, on_grid.grid)
@@ -185,10 +188,13 @@ class Kolmogorov(PolicySolver):
             raise ArgumentError(f"{self.name} {why}; remove bk_margin")
         if chain is not None:
             chain = chain_for(problem, chain)  # refuses a chain of another problem
-        full_policy = _checked_policy(problem, policy)
+        actions = _checked_policy(problem, policy)
+        # the HJB chain holds each action (a control, and a step length where the scheme offers
+        # several); the grids flown here read the controls
+        full_policy = actions % problem.controls.size
         start = time.perf_counter()
         grid, info = _evaluation(problem, full_policy, self.name)
-        U, *rest = _solve_on(problem, full_policy, chain, grid, options, value0, self.name)
+        U, *rest = _solve_on(problem, actions, chain, grid, options, value0, self.name)
         converged, iterations, residual, bound, message = rest
         if converged and problem.scheme.name == "semi-lagrangian" and _needs_expressions(problem)[0]:
             estimate = coarse_estimate(problem, full_policy, grid, U, options, self.name)
@@ -315,7 +321,8 @@ class RichardsonKolmogorov(PolicySolver):
         if policy is None:
             raise ArgumentError(f"{self.name} needs the policy (an index into the control set per "
                                 "state)")
-        policy = _checked_policy(problem, policy)
+        # both grids fly the controls (of the HJB chain's actions, where it has step lengths)
+        policy = _checked_policy(problem, policy) % problem.controls.size
         if chain is not None:
             chain = chain_for(problem, chain)  # refuses a chain of another problem
         grid, edge_info = _evaluation(problem, policy, self.name)

@@ -14,7 +14,7 @@ Kolmogorov).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -62,10 +62,17 @@ class MarkovChain(ByStatus):
     shape: tuple[int, ...]
     periodic: tuple[bool, ...]
     problem_hash: str = ""
+    step_lengths: int = 1
 
     @property
     def n_controls(self) -> int:
+        """Actions per state: the controls, times :attr:`step_lengths` (action ``a`` is control
+        ``a % K`` held for the step of ``Scheme.courants[a // K]``)."""
         return self.dt.shape[1]
+
+    def control_of(self, actions: np.ndarray) -> np.ndarray:
+        """The control index of each action (the action itself on a chain of one step length)."""
+        return actions if self.step_lengths == 1 else actions % (self.n_controls // self.step_lengths)
 
     @property
     def structured(self) -> bool:
@@ -248,11 +255,22 @@ def build_chain(problem: SegmentProblem, dtype=None):
     if problem.scheme.on_the_fly:
         return build_on_the_fly(problem)
     fields = ControlFields(problem)
-    dtype = problem.scheme.dtype if dtype is None else dtype
-    prob, neighbours, dt = TRANSITIONS[problem.scheme.name](problem, fields, dtype)
+    scheme = problem.scheme
+    dtype = scheme.dtype if dtype is None else dtype
+    build = TRANSITIONS[scheme.name]
+    if scheme.courants:
+        # each step length's chain in turn, side by side along the actions
+        parts = [build(replace(problem, scheme=scheme.with_courant(c)), fields, dtype)
+                 for c in scheme.courants]
+        prob, neighbours, dt = (np.concatenate(arrays, axis=1) for arrays in zip(*parts, strict=True))
+        del parts
+    else:
+        prob, neighbours, dt = build(problem, fields, dtype)
     grid, x = problem.grid, problem.coordinates
+    K = problem.controls.size
     return _assemble(problem, prob, neighbours, dt, lambda k: problem.costs.running_values(
-        problem.sde, grid.names, problem.controls.names, x, problem.controls.values[k]))
+        problem.sde, grid.names, problem.controls.names, x, problem.controls.values[k % K]),
+        scheme.step_lengths)
 
 
 def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None,
@@ -291,7 +309,8 @@ def policy_chain(problem: SegmentProblem, controls: np.ndarray, dtype=None,
     return _assemble(problem, prob, neighbours, dt, lambda k: c)
 
 
-def _assemble(problem: SegmentProblem, prob, neighbours, dt, running_cost) -> MarkovChain:
+def _assemble(problem: SegmentProblem, prob, neighbours, dt, running_cost,
+              step_lengths: int = 1) -> MarkovChain:
     """The chain from its transitions: costs (``running_cost(k)`` per control), status, checks."""
     moving = np.isfinite(dt)
     if _is_one(problem.costs.running):
@@ -312,7 +331,7 @@ def _assemble(problem: SegmentProblem, prob, neighbours, dt, running_cost) -> Ma
     chain = MarkovChain(
         prob, neighbours, dt, cost_dt, status, float(problem.costs.penalty),
         float(problem.costs.discount), _min_running_cost(problem, cost_dt, dt),
-        grid.shape, tuple(bool(a.periodic) for a in grid.axes), problem.hash,
+        grid.shape, tuple(bool(a.periodic) for a in grid.axes), problem.hash, step_lengths,
     )
     check_consistency(chain, problem)
     return chain

@@ -43,7 +43,8 @@ GRADE_KEYS = {"centre", "width"}
 CONTROL_KEYS = {"name", "lo", "hi", "n", "periodic"}
 COST_KEYS = {"running", "penalty", "discount"}
 SOLVER_KEYS = {"hjb", "bk", "tol", "bk_tol", "max_iterations", "bk_margin", "lookup"}
-SCHEME_KEYS = {"accuracy", "name", "courant", "max_step", "substeps", "precision", "storage"}
+SCHEME_KEYS = {"accuracy", "name", "courant", "courants", "max_step", "substeps", "precision",
+               "storage"}
 #: The backends of an on-the-fly chain, unless ``[solver]`` names others (which are then checked
 #: against the storage, and refused by name if they need stored arrays).
 ON_THE_FLY_SOLVERS = {"hjb": "mca-mpi-otf", "bk": "kolmogorov-otf"}
@@ -618,6 +619,13 @@ def _scheme(path, table: Mapping) -> Scheme:
         kwargs["precision"] = precision
     if "storage" in table:
         kwargs["storage"] = table["storage"]  # checked by _storage
+    if "courants" in table:
+        courants = table["courants"]
+        if not isinstance(courants, list) or not courants:
+            raise ProblemFileError(path, "scheme.courants", "must be a list of Courant numbers, "
+                                   f"e.g. [1, 2, 4, 8, 16, 32]; got {courants!r}")
+        kwargs["courants"] = tuple(number(path, f"scheme.courants[{i}]", c, positive=True)
+                                   for i, c in enumerate(courants))
     try:
         return Scheme(**kwargs)
     except ArgumentError as exc:

@@ -26,7 +26,7 @@ from occtoolbox.definition.problem_file import (
     SOLVER_KEYS,
     TOP_KEYS,
 )
-from occtoolbox.definition.scheme import PRECISIONS, SCHEME_NAMES, STORAGES
+from occtoolbox.definition.scheme import MAX_COURANTS, PRECISIONS, SCHEME_NAMES, STORAGES
 
 SCHEMA_URL = "https://occtoolbox.example/{}.schema.json"
 SCHEMA_ID = SCHEMA_URL.format("problem")
@@ -97,6 +97,11 @@ def problem_schema() -> dict:
         "accuracy": {"enum": list(ACCURACY_PRESETS)},
         "name": {"enum": list(SCHEME_NAMES)},
         "courant": POSITIVE, "max_step": POSITIVE,
+        "courants": {"type": "array", "items": {"type": "number", "exclusiveMinimum": 0,
+                                                "maximum": 50},
+                     "minItems": 1, "maxItems": MAX_COURANTS,
+                     "description": "several step lengths: every control held for each, the HJB "
+                                    "picks (semi-lagrangian, stored)"},
         "substeps": {"type": "integer", "minimum": 1},
         "precision": {"enum": list(PRECISIONS)},
         "storage": {"enum": list(STORAGES), "description": "'on-the-fly' computes the upwind "

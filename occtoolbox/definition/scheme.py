@@ -17,7 +17,8 @@ Both produce a :class:`occtoolbox.chains.chain.MarkovChain`, so every solver run
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
+from itertools import pairwise
 
 import numpy as np
 
@@ -62,6 +63,13 @@ class Scheme:
         problem's expressions, whenever a sweep needs it: the same chain, about 40 bytes per state
         instead of hundreds, at the price of evaluating the dynamics in every sweep
         (:mod:`occtoolbox.chains.on_the_fly`). Upwind scheme only.
+    courants : tuple of float
+        Semi-Lagrangian only, stored transitions: the chain offers every control held for a step of
+        each of these Courant numbers, and the HJB picks the pair (a step length is then part of
+        the action). Long steps cross many cells between two interpolations, so the numerical
+        diffusion, ``h^2 / tau`` per unit time, shrinks where the control stays put; short ones
+        keep the switches sharp. Empty (the default): one step, ``courant``. The chain holds
+        ``len(courants)`` times the transitions (docs/method.md, "Step lengths").
     """
 
     name: str = "upwind"
@@ -70,6 +78,7 @@ class Scheme:
     substeps: int = 4
     precision: str = "double"
     storage: str = "stored"
+    courants: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.name, str):
@@ -91,6 +100,11 @@ class Scheme:
         if self.storage == "on-the-fly" and self.precision != "double":
             raise ArgumentError("scheme precision applies to stored transitions; an on-the-fly chain "
                                 "stores none, so remove precision")
+        object.__setattr__(self, "courants", _ladder(self.courants))
+        if self.courants and (self.name != "semi-lagrangian" or self.on_the_fly):
+            raise ArgumentError("scheme courants offers several step lengths to the stored "
+                                "semi-lagrangian chain only; set name = \"semi-lagrangian\" and "
+                                "storage = \"stored\", or remove courants")
         if self.name == "upwind" and self._options() != _DEFAULT_OPTIONS:
             raise ArgumentError("courant, max_step and substeps apply to the semi-lagrangian "
                                 "scheme only; remove them or set name = \"semi-lagrangian\"")
@@ -119,7 +133,38 @@ class Scheme:
                      "substeps": self.substeps}
         if self.precision != "double":
             described["precision"] = self.precision
+        if self.courants:
+            described["courants"] = list(self.courants)
         return described
+
+    @property
+    def step_lengths(self) -> int:
+        """How many step lengths the chain offers per control (1 unless ``courants``)."""
+        return max(len(self.courants), 1)
+
+    def with_courant(self, courant: float) -> Scheme:
+        """This scheme with one step length, ``courant`` (a rung of :attr:`courants`)."""
+        return replace(self, courant=courant, courants=())
 
     def step_cap(self) -> float:
         return math.inf if self.max_step is None else self.max_step
+
+
+#: At most this many step lengths: each multiplies the chain's memory and the HJB's work.
+MAX_COURANTS = 8
+
+
+def _ladder(courants) -> tuple[float, ...]:
+    """``courants`` as a strictly increasing tuple of Courant numbers in (0, 50]."""
+    if isinstance(courants, (str, bytes)) or not hasattr(courants, "__iter__"):
+        raise ArgumentError(f"scheme courants must be a list of Courant numbers, e.g. [1, 2, 4, 8, "
+                            f"16, 32]; got {courants!r}")
+    values = tuple(real("scheme courants", c, positive=True) for c in courants)
+    if len(values) > MAX_COURANTS:
+        raise ArgumentError(f"scheme courants takes at most {MAX_COURANTS} step lengths, got "
+                            f"{len(values)}")
+    if any(c > 50 for c in values):
+        raise ArgumentError(f"scheme courants must be at most 50 cells, got {max(values):g}")
+    if any(b <= a for a, b in pairwise(values)):
+        raise ArgumentError(f"scheme courants must increase, got {list(values)}")
+    return values

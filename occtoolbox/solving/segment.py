@@ -586,7 +586,9 @@ def solve_segment(problem: SegmentProblem, method: str | None = None, bk_method:
         # out of reach in a minimum-time problem; GMRES on the stored chain starts from 0, as always
         minimum_time = isinstance(problem.costs.running, (int, float)) and problem.costs.running == 1
         start = hjb_result.value if problem.scheme.on_the_fly and minimum_time else None
-        bk_result = bk.solve(problem, hjb_result.policy, chain, options=bk_options, value0=start)
+        # on a chain of several step lengths, the actions: each control with the step it holds
+        held = hjb_result.info.get("actions", hjb_result.policy)
+        bk_result = bk.solve(problem, held, chain, options=bk_options, value0=start)
     else:  # a discounted problem: U = inf solves the Kolmogorov equation with no target, exactly
         bk_result = SolveResult(bk.name, np.full(problem.grid.size, np.inf), hjb_result.policy, 0,
                                 0.0, 0.0, CONVERGED, NO_TARGET_MESSAGE)

@@ -1,0 +1,99 @@
+"""Several step lengths on the semi-Lagrangian chain (``[scheme] courants``): the chain offers each
+control held for each step, and V comes out far closer to the exact minimum time."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from occtoolbox import ProblemFileError
+from occtoolbox.chains.chain import build_chain
+from occtoolbox.definition.problem_file import problem_from_dict, read_toml
+from occtoolbox.definition.scheme import Scheme
+from occtoolbox.errors import ArgumentError
+from occtoolbox.problems import path
+from occtoolbox.solving.segment import solve_segment
+
+from reference_problems import double_integrator_time, states_outside_box
+
+LADDER = [1, 2, 4, 8, 16, 32]
+
+
+def _double_integrator(n: int, courants=None) -> dict:
+    """The shipped double integrator without noise on an n x n grid, the accurate preset, U on the
+    problem's own grid (no margins), so that U is the chain's."""
+    data = read_toml(path("double_integrator_2d.toml"))
+    data["parameters"]["sigma"] = 0.0
+    data["axis"][0]["n"] = data["axis"][1]["n"] = n
+    data["scheme"] = {"accuracy": "accurate", **({"courants": courants} if courants else {})}
+    data["solver"]["bk_margin"] = {}
+    return data
+
+
+@pytest.mark.parametrize("courants, why", [
+    ((2.0, 1.0), "increase"), ((1.0, 60.0), "at most 50"), ((1.0,) * 9, "at most 8"),
+    ((0.0, 1.0), "positive"), ("1, 2", "list")])
+def test_a_ladder_of_step_lengths_is_refused_unless_it_makes_sense(courants, why):
+    with pytest.raises(ArgumentError, match=why):
+        Scheme(name="semi-lagrangian", courants=courants)
+
+
+def test_step_lengths_belong_to_the_stored_semi_lagrangian_chain():
+    with pytest.raises(ArgumentError, match="semi-lagrangian"):
+        Scheme(name="upwind", courants=(1.0, 2.0))
+    data = _double_integrator(41, LADDER)
+    data["scheme"] = {"accuracy": "fast", "courants": LADDER}
+    with pytest.raises(ProblemFileError, match="scheme"):
+        problem_from_dict(data)
+    data["scheme"] = {"accuracy": "accurate", "courants": "fast"}
+    with pytest.raises(ProblemFileError, match=r"scheme\.courants"):
+        problem_from_dict(data)
+
+
+def test_the_chain_of_several_step_lengths_is_each_steps_chain_side_by_side():
+    """Actions ``l K + k``: control k held for the step of courants[l], the same transitions to
+    the bit as the chain of that one step; the problem hash tells the two schemes apart."""
+    ladder = problem_from_dict(_double_integrator(41, [1.5, 6.0]))
+    chain = build_chain(ladder)
+    K = ladder.controls.size
+    assert chain.step_lengths == 2 and chain.n_controls == 2 * K
+    for rung, courant in enumerate((1.5, 6.0)):
+        data = _double_integrator(41)
+        data["scheme"]["courant"] = courant
+        single = build_chain(problem_from_dict(data))
+        actions = slice(rung * K, (rung + 1) * K)
+        np.testing.assert_array_equal(chain.prob[:, actions], single.prob)
+        np.testing.assert_array_equal(chain.neighbours[:, actions], single.neighbours)
+        np.testing.assert_array_equal(chain.dt[:, actions], single.dt)
+    np.testing.assert_array_equal(chain.control_of(np.arange(2 * K)), np.tile(np.arange(K), 2))
+    assert ladder.hash != problem_from_dict(_double_integrator(41)).hash
+
+
+def test_step_lengths_bring_v_and_u_to_the_exact_minimum_time():
+    """x'' = u, |u| <= 1, to the box [-0.05, 0.05]^2, 201^2 grid, against the closed form at 200
+    seeded states: V within 2% at 96.5% of them with the step lengths [1, 2, ..., 32] (median
+    +0.2%), 4% with the one step of courant 1.5 (median +4.5%). U, the chain's time of the
+    actions the HJB chose, is V up to the policy's ties; the controller keeps the controls
+    alone."""
+    x = states_outside_box(0.8, 0.05, 200, seed=1)
+    exact = double_integrator_time(x)
+    within = {}
+    for name, courants in (("one step", None), ("ladder", LADDER)):
+        problem = problem_from_dict(_double_integrator(201, courants))
+        controller, hjb, bk = solve_segment(problem)
+        assert hjb.success and bk.success
+        error = controller.value(x, "linear") / exact - 1.0
+        within[name] = float(np.mean(np.abs(error) <= 0.02))
+        if courants:
+            actions = hjb.info["actions"]
+            assert actions.max() >= problem.controls.size  # long steps were chosen
+            np.testing.assert_array_equal(hjb.policy, actions % problem.controls.size)
+            assert controller.policy_grid.max() < problem.controls.size
+            free = ~problem.target_mask
+            # the same chain and actions: U is V up to the ties the policy breaks (controls within
+            # 4 tol = 4e-6 of the best per step, over a path's few hundred steps)
+            np.testing.assert_allclose(controller.time_grid[free], controller.value_grid[free],
+                                       rtol=0, atol=1e-4)  # measured 7.9e-6
+            assert abs(float(np.median(error))) <= 0.005
+    assert within["ladder"] >= 0.9, within
+    assert within["one step"] <= 0.2, within
