@@ -1,7 +1,8 @@
 """Deterministic problems against their closed-form minimum time, grid by grid (issue 23, item 3).
 
     python benchmarks/deterministic.py [--sizes 101 201 401 801] [--states 200]
-                                       [--graded-width 0.1] [--graded-courant 3] [--json]
+                                       [--graded-width 0.1] [--graded-courant 3]
+                                       [--courants 1 2 4 8 16 32] [--json]
 
 The double integrator ``x'' = u``, ``|u| <= 1``, to the box ``[-0.05, 0.05]^2`` (the shipped
 ``double_integrator_2d.toml`` with ``sigma = 0`` and the default, accurate, configuration) on
@@ -11,7 +12,9 @@ and the fraction of seeded random states where V, U (linear lookup) and the cont
 states) are within 2% of the exact time T* (``tests/reference_problems.py``), with the median
 relative error. Each double-integrator size is solved a second time on a grid graded toward the
 box (``occtoolbox.definition.grading.graded``, both axes, ``--graded-width``) at ``courant =
---graded-courant``; its states are mapped onto that grid. Peak memory is that of this process.
+--graded-courant``; its states are mapped onto that grid. With ``--courants`` every problem is
+solved a second time with those step lengths (``[scheme] courants``, docs/method.md, "Step
+lengths"). Peak memory is that of this process.
 """
 
 from __future__ import annotations
@@ -62,6 +65,8 @@ def main() -> None:
     parser.add_argument("--states", type=int, default=200)
     parser.add_argument("--graded-width", type=float, default=0.1)
     parser.add_argument("--graded-courant", type=float, default=3.0)
+    parser.add_argument("--courants", type=float, nargs="+",
+                        help="also solve each problem with these step lengths")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     rows = []
@@ -73,6 +78,9 @@ def main() -> None:
         data["axis"][0]["n"] = data["axis"][1]["n"] = n
         del data["scheme"]
         rows.append(_row(f"double integrator, {n} x {n}", problem_from_dict(data), x, exact, 5e-4))
+        if args.courants:
+            rows.append(_row(f"  steps {args.courants}", problem_from_dict(
+                {**data, "scheme": {"accuracy": "accurate", "courants": args.courants}}), x, exact, 5e-4))
         data["scheme"] = {"accuracy": "accurate", "courant": args.graded_courant}
         width = args.graded_width
         data, grading = graded(data, {"x": (0.0, width), "v": (0.0, width)})
@@ -81,6 +89,11 @@ def main() -> None:
     boat = problem_from_dict(read_toml(path("boat_current_2d.toml")))
     xb = states_outside_box(3.5, 0.5, args.states, seed=1)
     rows.append(_row("boat in a current, shipped", boat, xb, boat_current_time(xb), 2e-3))
+    if args.courants:
+        data = read_toml(path("boat_current_2d.toml"))
+        data["scheme"] = {"accuracy": "accurate", "courants": args.courants}
+        rows.append(_row(f"  steps {args.courants}", problem_from_dict(data), xb,
+                         boat_current_time(xb), 2e-3))
     report = {"machine": machine(), "rows": rows, "peak_rss_mb": peak_rss_mb()}
     if args.json:
         print(json.dumps(report))
