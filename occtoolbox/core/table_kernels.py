@@ -166,6 +166,17 @@ def in_box(X, i, lo, hi, periodic, span, tol):
     return True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cell(z, lo, step, n, periodic, span):
+    """The lower node ``k`` of the cell that holds ``z`` on one axis, and ``z`` in cells from
+    ``lo`` (wrapped on a periodic axis, clipped to the grid on a bounded one)."""
+    if periodic:
+        t = (lo + (z - lo) % span - lo) / step
+        return int(math.floor(t)), t
+    t = min(max((z - lo) / step, 0.0), n - 1.0)
+    return min(int(math.floor(t)), n - 2), t
+
+
 @njit(cache=True, parallel=True, nogil=True)
 def corner_table(x, lo, step, n, periodic, span, index_out, weight_out):
     """:meth:`occtoolbox.definition.grid.Grid.corner_weights` for every column of ``x``, in parallel.
@@ -180,12 +191,7 @@ def corner_table(x, lo, step, n, periodic, span, index_out, weight_out):
         lower = np.empty(ndim, dtype=np.int64)
         frac = np.empty(ndim)
         for d in range(ndim):
-            if periodic[d]:
-                t = (lo[d] + (x[d, i] - lo[d]) % span[d] - lo[d]) / step[d]
-                k = int(math.floor(t))
-            else:
-                t = min(max((x[d, i] - lo[d]) / step[d], 0.0), n[d] - 1.0)
-                k = min(int(math.floor(t)), n[d] - 2)
+            k, t = _cell(x[d, i], lo[d], step[d], n[d], periodic[d], span[d])
             lower[d] = k
             frac[d] = t - k
         for corner in range(corners):
@@ -228,12 +234,7 @@ def face_corner_table(x, lo, step, n, periodic, span, node_in, box_lo, box_hi, t
         keep_out = np.empty(ndim)  # weight of the outer node against the face
         split_in = np.empty(ndim)  # share of a face corner that goes to the inner node
         for d in range(ndim):
-            if periodic[d]:
-                t = (lo[d] + (x[d, i] - lo[d]) % span[d] - lo[d]) / step[d]
-                k = int(math.floor(t))
-            else:
-                t = min(max((x[d, i] - lo[d]) / step[d], 0.0), n[d] - 1.0)
-                k = min(int(math.floor(t)), n[d] - 2)
+            k, t = _cell(x[d, i], lo[d], step[d], n[d], periodic[d], span[d])
             lower[d] = k
             f = t - k
             frac[d] = f
