@@ -186,26 +186,39 @@ def corner_table(x, lo, step, n, periodic, span, index_out, weight_out):
     factors in axis order), so the results are identical; tests/test_chain.py holds them to it.
     """
     ndim, count = x.shape
-    corners = index_out.shape[1]
-    for i in prange(count):
+    for chunk in prange((count + CORNER_CHUNK - 1) // CORNER_CHUNK):
+        # work arrays once a chunk: allocating them per point cost as much as the weights
         lower = np.empty(ndim, dtype=np.int64)
         frac = np.empty(ndim)
-        for d in range(ndim):
-            k, t = _cell(x[d, i], lo[d], step[d], n[d], periodic[d], span[d])
-            lower[d] = k
-            frac[d] = t - k
-        for corner in range(corners):
-            w = 1.0
-            flat = 0
+        for i in range(chunk * CORNER_CHUNK, min((chunk + 1) * CORNER_CHUNK, count)):
             for d in range(ndim):
-                bit = (corner >> d) & 1
-                k = lower[d] + bit
-                if periodic[d]:
-                    k = k % n[d]
-                flat = flat * n[d] + k
-                w = w * (frac[d] if bit else 1.0 - frac[d])
-            index_out[i, corner] = flat
-            weight_out[i, corner] = w
+                k, t = _cell(x[d, i], lo[d], step[d], n[d], periodic[d], span[d])
+                lower[d] = k
+                frac[d] = t - k
+            _corner_rows(i, lower, frac, n, periodic, index_out, weight_out, True)
+
+
+#: Points per task of :func:`corner_table` and :func:`face_corner_table`.
+CORNER_CHUNK = 2048
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _corner_rows(i, lower, frac, n, periodic, index_out, weight_out, weigh):
+    """Row ``i``'s corner indices from the cell's lower nodes, and, if ``weigh``, its multilinear
+    weights from the fractions ``frac`` (the product of the axes' factors in axis order); else 0."""
+    ndim = lower.shape[0]
+    for corner in range(index_out.shape[1]):
+        w = 1.0
+        flat = 0
+        for d in range(ndim):
+            bit = (corner >> d) & 1
+            k = lower[d] + bit
+            if periodic[d]:
+                k = k % n[d]
+            flat = flat * n[d] + k
+            w = w * (frac[d] if bit else 1.0 - frac[d])
+        index_out[i, corner] = flat
+        weight_out[i, corner] = w if weigh else 0.0
 
 
 @njit(cache=True, parallel=True, nogil=True)
@@ -226,108 +239,113 @@ def face_corner_table(x, lo, step, n, periodic, span, node_in, box_lo, box_hi, t
     Points with no straddled axis get :func:`corner_table`'s weights and ``face_out`` 0.
     """
     ndim, count = x.shape
-    corners = index_out.shape[1]
-    for i in prange(count):
+    for chunk in prange((count + CORNER_CHUNK - 1) // CORNER_CHUNK):
+        # work arrays once a chunk: allocating them per point cost more than the weights
         lower = np.empty(ndim, dtype=np.int64)
         frac = np.empty(ndim)
-        inner = np.full(ndim, -1, dtype=np.int64)  # bit of the node in the box's range; -1: none
+        inner = np.empty(ndim, dtype=np.int64)  # bit of the node in the box's range; -1: none
         keep_out = np.empty(ndim)  # weight of the outer node against the face
         split_in = np.empty(ndim)  # share of a face corner that goes to the inner node
+        for i in range(chunk * CORNER_CHUNK, min((chunk + 1) * CORNER_CHUNK, count)):
+            _face_corners(x, i, lo, step, n, periodic, span, node_in, box_lo, box_hi, tol,
+                          index_out, weight_out, face_out, lower, frac, inner, keep_out, split_in)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _face_corners(x, i, lo, step, n, periodic, span, node_in, box_lo, box_hi, tol, index_out,
+                  weight_out, face_out, lower, frac, inner, keep_out, split_in):
+    """Row ``i`` of :func:`face_corner_table`, in the work arrays ``lower`` ... ``split_in``."""
+    ndim = x.shape[0]
+    corners = index_out.shape[1]
+    straddled = 0
+    for d in range(ndim):
+        inner[d] = -1
+        k, t = _cell(x[d, i], lo[d], step[d], n[d], periodic[d], span[d])
+        lower[d] = k
+        f = t - k
+        frac[d] = f
+        k1 = (k + 1) % n[d] if periodic[d] else k + 1
+        in0 = node_in[d, k]
+        in1 = node_in[d, k1]
+        if in0 == in1 or not (box_lo[d] > -math.inf or box_hi[d] < math.inf):
+            continue
+        z = lo[d] + t * step[d]
+        width = box_hi[d] - box_lo[d]
+        if periodic[d]:
+            off = (z - box_lo[d]) % span[d]
+            if off <= width + tol[d] or off >= span[d] - tol[d]:
+                continue  # inside the box's range on this axis
+        elif box_lo[d] - tol[d] <= z <= box_hi[d] + tol[d]:
+            continue
+        if in1:  # the face lies above the point: the inner node's lower face
+            x1 = lo[d] + (k + 1) * step[d]
+            rel = (x1 - box_lo[d]) % span[d] if periodic[d] else x1 - box_lo[d]
+            a = f * step[d]
+            b = (1.0 - f) * step[d]
+            c = (x1 - rel) - z
+        else:  # below it: the inner node's upper face
+            x0 = lo[d] + k * step[d]
+            rel = (x0 - box_lo[d]) % span[d] if periodic[d] else x0 - box_lo[d]
+            a = (1.0 - f) * step[d]
+            b = f * step[d]
+            c = z - (x0 + (width - rel))
+        if not (0.0 < c < b - tol[d]):
+            continue  # the face on the inner node: the plain weights are exact
+        inner[d] = 1 if in1 else 0
+        keep_out[d] = c / (a + c)
+        split_in[d] = (a + c) / (a + b)
+        straddled += 1
+    face_out[i] = 0.0
+    # no face in the point's cell: corner_table's weights
+    _corner_rows(i, lower, frac, n, periodic, index_out, weight_out, straddled == 0)
+    if straddled == 0:
+        return
+    # corner patterns: on a straddled axis bit 1 is the face and 0 the outer node; elsewhere
+    # the bit is the node, as in corner_table
+    for pattern in range(corners):
+        w = 1.0
+        on_box = straddled > 0
         for d in range(ndim):
-            k, t = _cell(x[d, i], lo[d], step[d], n[d], periodic[d], span[d])
-            lower[d] = k
-            f = t - k
-            frac[d] = f
-            k1 = (k + 1) % n[d] if periodic[d] else k + 1
-            in0 = node_in[d, k]
-            in1 = node_in[d, k1]
-            if in0 == in1 or not (box_lo[d] > -math.inf or box_hi[d] < math.inf):
-                continue
-            z = lo[d] + t * step[d]
-            width = box_hi[d] - box_lo[d]
-            if periodic[d]:
-                off = (z - box_lo[d]) % span[d]
-                if off <= width + tol[d] or off >= span[d] - tol[d]:
-                    continue  # inside the box's range on this axis
-            elif box_lo[d] - tol[d] <= z <= box_hi[d] + tol[d]:
-                continue
-            if in1:  # the face lies above the point: the inner node's lower face
-                x1 = lo[d] + (k + 1) * step[d]
-                rel = (x1 - box_lo[d]) % span[d] if periodic[d] else x1 - box_lo[d]
-                a = f * step[d]
-                b = (1.0 - f) * step[d]
-                c = (x1 - rel) - z
-            else:  # below it: the inner node's upper face
-                x0 = lo[d] + k * step[d]
-                rel = (x0 - box_lo[d]) % span[d] if periodic[d] else x0 - box_lo[d]
-                a = (1.0 - f) * step[d]
-                b = f * step[d]
-                c = z - (x0 + (width - rel))
-            if not (0.0 < c < b - tol[d]):
-                continue  # the face on the inner node: the plain weights are exact
-            inner[d] = 1 if in1 else 0
-            keep_out[d] = c / (a + c)
-            split_in[d] = (a + c) / (a + b)
-        for corner in range(corners):
-            flat = 0
-            for d in range(ndim):
-                kk = lower[d] + ((corner >> d) & 1)
+            bit = (pattern >> d) & 1
+            if inner[d] >= 0:
+                w = w * ((1.0 - keep_out[d]) if bit else keep_out[d])
+                if not bit:
+                    on_box = False
+            else:
+                w = w * (frac[d] if bit else 1.0 - frac[d])
+                kk = lower[d] + bit
                 if periodic[d]:
                     kk = kk % n[d]
-                flat = flat * n[d] + kk
-            index_out[i, corner] = flat
-            weight_out[i, corner] = 0.0
-        face_out[i] = 0.0
-        straddled = 0
-        for d in range(ndim):
-            if inner[d] >= 0:
-                straddled += 1
-        # corner patterns: on a straddled axis bit 1 is the face and 0 the outer node; elsewhere
-        # the bit is the node, as in corner_table
-        for pattern in range(corners):
-            w = 1.0
-            on_box = straddled > 0
+                if not node_in[d, kk]:
+                    on_box = False
+        if w == 0.0:
+            continue
+        if on_box:
+            face_out[i] += w
+            continue
+        # a face corner off the box: split onto both nodes of each straddled axis it uses
+        for sub in range(corners):
+            ww = w
+            corner = 0
+            skip = False
             for d in range(ndim):
                 bit = (pattern >> d) & 1
                 if inner[d] >= 0:
-                    w = w * ((1.0 - keep_out[d]) if bit else keep_out[d])
-                    if not bit:
-                        on_box = False
-                else:
-                    w = w * (frac[d] if bit else 1.0 - frac[d])
-                    kk = lower[d] + bit
-                    if periodic[d]:
-                        kk = kk % n[d]
-                    if not node_in[d, kk]:
-                        on_box = False
-            if w == 0.0:
-                continue
-            if on_box:
-                face_out[i] += w
-                continue
-            # a face corner off the box: split onto both nodes of each straddled axis it uses
-            for sub in range(corners):
-                ww = w
-                corner = 0
-                skip = False
-                for d in range(ndim):
-                    bit = (pattern >> d) & 1
-                    if inner[d] >= 0:
-                        outer_bit = 1 - inner[d]
-                        if bit:
-                            to_inner = (sub >> d) & 1
-                            ww = ww * (split_in[d] if to_inner else 1.0 - split_in[d])
-                            corner |= (inner[d] if to_inner else outer_bit) << d
-                        else:
-                            if (sub >> d) & 1:
-                                skip = True  # one sub-pattern per outer choice
-                            corner |= outer_bit << d
+                    outer_bit = 1 - inner[d]
+                    if bit:
+                        to_inner = (sub >> d) & 1
+                        ww = ww * (split_in[d] if to_inner else 1.0 - split_in[d])
+                        corner |= (inner[d] if to_inner else outer_bit) << d
                     else:
                         if (sub >> d) & 1:
-                            skip = True
-                        corner |= bit << d
-                if not skip:
-                    weight_out[i, corner] += ww
+                            skip = True  # one sub-pattern per outer choice
+                        corner |= outer_bit << d
+                else:
+                    if (sub >> d) & 1:
+                        skip = True
+                    corner |= bit << d
+            if not skip:
+                weight_out[i, corner] += ww
 
 
 @njit(cache=True, error_model="numpy")
