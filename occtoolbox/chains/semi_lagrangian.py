@@ -256,9 +256,10 @@ class _Setup(NamedTuple):
     faces: TargetFaces | None  # the target as the interpolation reads it (None: no target)
 
 
-def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
-    """One step's jumps from the grid states ``x`` under ``drift``: probabilities ``(n, J)``,
-    neighbours ``(n, J)`` and holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at
+def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str, prob, nbr):
+    """One step's jumps from the grid states ``x`` under ``drift``, written into ``prob`` and
+    ``nbr`` (``(n, J)``, views of the chain's arrays: every column is written); returns the
+    holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at
     those states, ``in_avoid`` whether each lies in the avoid set. Every state's jumps depend on
     that state alone, so any block of states gives the rows of the whole grid's step."""
     grid = problem.grid
@@ -267,8 +268,6 @@ def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
     m = len(axes)
     branches = max(2 * m, 1)
     corners_per = 2 ** grid.ndim
-    prob = np.zeros((n, setup.jumps))
-    nbr = np.empty((n, setup.jumps), dtype=np.int32)
     has_target = setup.target_node >= 0
     spread = 2.0 * problem.diffusion_factor
     tau = step_length(problem, b, sigma, m)
@@ -306,7 +305,7 @@ def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str):
         to_target += (hit + (1.0 - hit) * at_face) / branches
     prob[:, -1] = np.where(moving, to_target, 0.0)
     nbr[:, -1] = max(setup.target_node, 0)
-    return prob, nbr, np.where(moving, taken, np.inf)
+    return np.where(moving, taken, np.inf)
 
 
 def transitions(problem, fields, dtype=np.float64, controls=None):
@@ -358,8 +357,9 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
             def drift(y):
                 return problem.sde.evaluate(y, u_sl(y) if along_path else u_sl)[0]
 
-            prob[sl, k], nbr[sl, k], dt[sl, k] = _step(problem, setup, drift, x[:, sl], b[:, sl],
-                                                       sigma[:, sl], setup.in_avoid[sl], what)
+            # written into the chain in place, without a copy of the block's rows
+            dt[sl, k] = _step(problem, setup, drift, x[:, sl], b[:, sl], sigma[:, sl],
+                              setup.in_avoid[sl], what, prob[sl, k], nbr[sl, k])
 
         # numpy and scipy's ufuncs release the GIL, so blocks run in parallel in threads; the
         # blocks' work arrays, not the whole grid's, are what the build holds on top of the chain
