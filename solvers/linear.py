@@ -281,6 +281,18 @@ def _as_csc(weights, nbr, diag):
     return (off + sp.diags(diag)).tocsc()
 
 
+def compact_pays(columns: int) -> bool:
+    """Whether :class:`LineSmoother`'s compact rows sweep faster than the stencil of ``columns``
+    columns: where the ``columns - 2`` couplings off the line are a power of two, a row fills
+    whole cache lines (on a 3-D grid 4 weights, 32 bytes: the paper sweep 4.6 -> 3.8-4.1 ms). On a
+    4-D grid the 6 of them straddle cache lines, and the strided line sweep read more of them than
+    the stencil's 8: 51 ms against 36 (``benchmarks/solve_paper_grid.py``, ``line_sweep_ms``).
+    A stored 5-D chain's 8 (whole lines, like the 4-D stencil's) was not measured: the 5-D file
+    is on the fly, whose solvers read the stencil anyway."""
+    off = columns - 2
+    return off > 0 and off & (off - 1) == 0
+
+
 class LineSmoother:
     """Line Gauss-Seidel along one axis of a full-grid level (see :func:`kernels.line_factor`).
 
@@ -290,8 +302,9 @@ class LineSmoother:
 
     With ``compact`` (the default) the smoother keeps its own copy of the couplings off the line
     (:func:`kernels.line_pack`), ``12 (J - 2)`` bytes a state for a stencil of ``J`` columns, and
-    sweeps about 1.45 times faster with the same results to the bit; without it, it reads the
-    level's stencil and stores only its factors (the on-the-fly solvers' memory budget).
+    sweeps about 1.45 times faster with the same results to the bit, where that pays
+    (:func:`compact_pays`); without it, it reads the level's stencil and stores only its factors
+    (the on-the-fly solvers' memory budget).
     """
 
     def __init__(self, weights, nbr, diag, shape: tuple[int, ...], axis: int,
@@ -311,8 +324,8 @@ class LineSmoother:
         kernels.line_factor(weights, nbr, diag, self.line_start, self.stride, self.length, self.col,
                             self.factors, self.corner, self.denom)
         self.rows: tuple[np.ndarray, np.ndarray] | None = None
-        if compact:
-            J = nbr.shape[1]
+        J = nbr.shape[1]
+        if compact and compact_pays(J):
             self.rows = (np.empty((n, J - 2)), np.empty((n, J - 2), dtype=np.int32))
             kernels.line_pack(weights, nbr, self.col, *self.rows)
 
