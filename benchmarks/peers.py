@@ -247,13 +247,20 @@ def hjb_peers(problem, chain) -> dict:
     return out
 
 
-def deterministic_problem(n_r: int, step: float, scheme: str = "upwind"):
+#: The step lengths of the ladder row (docs/method.md, "Step lengths").
+STEP_LADDER = (1.0, 2.0, 4.0, 8.0, 16.0, 32.0)
+
+
+def deterministic_problem(n_r: int, step: float, scheme: str = "upwind", courants=()):
     """The paper segment with a stationary vehicle (v_G = 0, sigma = 0): its minimum time T* is a
     Dubins shortest path, which OMPL computes exactly (occtoolbox.verification.validation). ``scheme`` is the
-    chain: the paper's upwind one, or the semi-Lagrangian one of the accurate file."""
+    chain: the paper's upwind one, or the semi-Lagrangian one of the accurate file, with the step
+    lengths ``courants`` if given."""
     data = paper_data(n_r, step, "multi_vehicle_intercept.toml" if scheme == "upwind" else
                       "multi_vehicle_intercept_accurate.toml")
     data["parameters"].update({"v_G": 0.0, "sigma": 0.0})
+    if courants:
+        data["scheme"] = {"accuracy": "accurate", "courants": list(courants)}
     return problem_from_dict(data, f"paper-deterministic-{scheme}-{n_r}-{step}")
 
 
@@ -301,6 +308,14 @@ def min_time_peers(n_r: int, step: float, count: int, horizon: float) -> dict:
         out[f"occtoolbox sigma=0 {scheme} chain (mca-vi, tol 1e-4)"] = {
             "seconds": round(seconds, 3), "iterations": hjb.iterations,
             **errors(chain_problem.grid.interpolate(hjb.value, x0))}
+    # the semi-Lagrangian chain with the HJB choosing among step lengths ([scheme] courants)
+    ladder = deterministic_problem(n_r, step, "semi-lagrangian", courants=STEP_LADDER)
+    t0 = time.perf_counter()
+    hjb = get_solver("mca-vi").solve(ladder, options=SolveOptions(tol=1e-4))
+    seconds = time.perf_counter() - t0
+    out[f"occtoolbox sigma=0 semi-lagrangian chain, steps {list(STEP_LADDER)} (mca-vi, tol "
+        "1e-4)"] = {"seconds": round(seconds, 3), "iterations": hjb.iterations,
+                    **errors(ladder.grid.interpolate(hjb.value, x0))}
     if importlib.util.find_spec("hj_reachability") is None:
         out["hj_reachability"] = "skipped: pip install hj-reachability (JAX, CPU)"
     else:

@@ -3,6 +3,8 @@ control held for each step, and V comes out far closer to the exact minimum time
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -52,14 +54,15 @@ def test_step_lengths_belong_to_the_stored_semi_lagrangian_chain():
 
 def test_the_chain_of_several_step_lengths_is_each_steps_chain_side_by_side():
     """Actions ``l K + k``: control k held for the step of courants[l], the same transitions to
-    the bit as the chain of that one step; the problem hash tells the two schemes apart."""
+    the bit as the chain of that one step, with at least a substep a cell (6 on the rung of 6);
+    the problem hash tells the two schemes apart."""
     ladder = problem_from_dict(_double_integrator(41, [1.5, 6.0]))
     chain = build_chain(ladder)
     K = ladder.controls.size
     assert chain.step_lengths == 2 and chain.n_controls == 2 * K
     for rung, courant in enumerate((1.5, 6.0)):
         data = _double_integrator(41)
-        data["scheme"]["courant"] = courant
+        data["scheme"].update(courant=courant, substeps=max(4, math.ceil(courant)))
         single = build_chain(problem_from_dict(data))
         actions = slice(rung * K, (rung + 1) * K)
         np.testing.assert_array_equal(chain.prob[:, actions], single.prob)
@@ -97,3 +100,36 @@ def test_step_lengths_bring_v_and_u_to_the_exact_minimum_time():
             assert abs(float(np.median(error))) <= 0.005
     assert within["ladder"] >= 0.9, within
     assert within["one step"] <= 0.2, within
+
+
+@pytest.mark.slow
+def test_step_lengths_bring_the_still_vehicle_intercept_to_the_dubins_time():
+    """The accurate intercept file with a still vehicle (v_G = sigma = 0), 100 x 72 x 72, against
+    OMPL's Dubins shortest path at 40 seeded states whose path stays clear of r <= 5 (the states
+    of docs/validation.md): V within 2% of T* at 97.5% of them with the step lengths [1, ..., 32]
+    (median +0.46%, -1.2% to +2.0%), at 10% with one step (median +14.7%)."""
+    pytest.importorskip("ompl")
+    from occtoolbox.solving.registry import get_solver
+    from occtoolbox.verification.validation import (
+        _variant,
+        dubins_intercept_states,
+        ompl_intercept_time,
+    )
+
+    data = _variant("multi_vehicle_intercept_accurate.toml",
+                    **{"parameters.sigma": 0.0, "parameters.v_G": 0.0})
+    data["scheme"] = {"accuracy": "accurate", "courants": LADDER}
+    problem = problem_from_dict(data)
+    hjb = get_solver("mca-pi").solve(problem)
+    assert hjb.success
+    target = [(lo, hi) for _, lo, hi in problem.target.bounds]
+    errors = []
+    for x0 in dubins_intercept_states(40, seed_=7):
+        exact, clear = ompl_intercept_time(x0, 1.0, 0.05, target, 5.0)
+        if clear >= 5.0:
+            value = problem.grid.interpolate(np.asarray(hjb.value), np.array(x0))[0]
+            errors.append(value / exact - 1.0)
+    errors = np.array(errors)
+    assert errors.size >= 30
+    assert np.mean(np.abs(errors) <= 0.02) >= 0.9, np.round(errors, 4)
+    assert abs(float(np.median(errors))) <= 0.01

@@ -90,8 +90,8 @@ class Scheme:
         if self.max_step is not None:
             object.__setattr__(self, "max_step",
                                real("scheme max_step", self.max_step, positive=True))
-        object.__setattr__(self, "substeps",
-                           integer("scheme substeps", self.substeps, minimum=1, maximum=64))
+        object.__setattr__(self, "substeps", integer("scheme substeps", self.substeps, minimum=1,
+                                                     maximum=MAX_SUBSTEPS))
         choice("scheme precision", self.precision, tuple(PRECISIONS))
         choice("scheme storage", self.storage, STORAGES)
         if self.storage == "on-the-fly" and self.name != "upwind":
@@ -143,13 +143,19 @@ class Scheme:
         return max(len(self.courants), 1)
 
     def with_courant(self, courant: float) -> Scheme:
-        """This scheme with one step length, ``courant`` (a rung of :attr:`courants`)."""
-        return replace(self, courant=courant, courants=())
+        """This scheme with one step length, ``courant`` (a rung of :attr:`courants`), followed by
+        at least one substep a cell: a long step tested against the avoid set and the target only
+        at ``substeps`` points cut through them (the paper intercept without noise, from (44.0,
+        -22°, 114°): V 23% under T* with 4 substeps on the rung of 32 cells, 0.3% with 32)."""
+        return replace(self, courant=courant, courants=(),
+                       substeps=max(self.substeps, min(MAX_SUBSTEPS, math.ceil(courant))))
 
     def step_cap(self) -> float:
         return math.inf if self.max_step is None else self.max_step
 
 
+#: The most midpoint substeps a step may take.
+MAX_SUBSTEPS = 64
 #: At most this many step lengths: each multiplies the chain's memory and the HJB's work.
 MAX_COURANTS = 8
 
