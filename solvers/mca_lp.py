@@ -35,7 +35,8 @@ class LinearProgram(HJBSolver):
 
     def can_solve(self, problem) -> tuple[bool, str]:
         free = ~(problem.target_mask | problem.avoid_mask)  # the chain's INTERIOR states
-        rows = int(free.sum()) * problem.controls.size
+        # a row per state and action: a control, with its step length where the scheme offers several
+        rows = int(free.sum()) * problem.controls.size * problem.scheme.step_lengths
         if rows > MAX_ROWS:
             return False, (f"the LP would have {rows:,} constraints (limit {MAX_ROWS:,}); an LP this "
                            "size can take hours. Use method='mca-pi' or 'mca-vi'")

@@ -72,6 +72,25 @@ def test_the_chain_of_several_step_lengths_is_each_steps_chain_side_by_side():
     assert ladder.hash != problem_from_dict(_double_integrator(41)).hash
 
 
+@pytest.mark.parametrize("method", ["mca-vi", "mca-lp"])
+def test_every_stored_hjb_backend_solves_the_chain_of_several_step_lengths(method):
+    """Value iteration and the LP against policy iteration on the 21^2 double integrator with the
+    steps [1, 2, 4]: the same V (measured 0 and 2.9e-14 apart), controls in the policy and the
+    chain's actions in info."""
+    from occtoolbox.solving.registry import available_solvers, get_solver
+
+    if method not in available_solvers("hjb"):
+        pytest.skip(f"{method} is not installed")
+    problem = problem_from_dict(_double_integrator(21, [1, 2, 4]))
+    reference = get_solver("mca-pi").solve(problem)
+    result = get_solver(method).solve(problem)
+    assert result.success and reference.success
+    np.testing.assert_allclose(result.value, reference.value, rtol=0, atol=1e-8)
+    K = problem.controls.size
+    assert result.policy.max() < K <= result.info["actions"].max()
+    np.testing.assert_array_equal(result.policy, result.info["actions"] % K)
+
+
 def test_step_lengths_bring_v_and_u_to_the_exact_minimum_time():
     """x'' = u, |u| <= 1, to the box [-0.05, 0.05]^2, 201^2 grid, against the closed form at 200
     seeded states: V within 2% at 96.5% of them with the step lengths [1, 2, ..., 32] (median
