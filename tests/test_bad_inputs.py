@@ -846,3 +846,23 @@ def test_sizes_beyond_any_float_are_reported_not_overflowed(tmp_path, capsys):
     assert "e+301 states" in err and "--coarsest" in err
     assert format_count(10**400) == "more than 1e308" and format_count(12345) == "12,345"
     assert format_bytes(10**400) == "more than 1e308 B" and format_bytes(2048) == "2 KB"
+
+
+@pytest.mark.parametrize("scheme, key, says", [
+    ('courants = [2, 1]', "scheme", "must increase"),
+    ('courants = [1, 60]', "scheme", "at most 50"),
+    ('courants = []', "scheme.courants", "list of Courant numbers"),
+    ('courants = "long"', "scheme.courants", "list of Courant numbers"),
+    ('courants = [1, "x"]', "scheme.courants[1]", "finite number"),
+    ('name = "upwind"\ncourants = [1, 2]', "scheme", "semi-lagrangian"),
+])
+def test_bad_step_lengths_are_refused_in_one_line(write, capsys, scheme, key, says):
+    """``[scheme] courants`` that is not an increasing list of Courant numbers in (0, 50], or that
+    is set on the upwind chain, is refused naming the file and the key, with no traceback."""
+    name = "" if "name" in scheme else 'name = "semi-lagrangian"\n'
+    f = write(BROWNIAN + f"[scheme]\n{name}{scheme}\n")
+    with pytest.raises(ProblemFileError) as info:
+        load_problem(f)
+    assert info.value.key == key and str(f) in str(info.value) and says in str(info.value)
+    err = one_line_error(capsys, ["solve", str(f), "--quiet"])
+    assert key in err and says in err
