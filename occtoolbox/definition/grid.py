@@ -258,6 +258,11 @@ class Grid:
         return (np.array([a.lo for a in self.axes]), self.steps,
                 np.array([a.n for a in self.axes], dtype=np.int64), self.periodic)
 
+    def corner_arrays(self) -> tuple[np.ndarray, ...]:
+        """:meth:`lookup_arrays` and each axis' span ``hi - lo``: the grid as
+        :func:`occtoolbox.core.table_kernels.corner_table` and its face-aware twin take it."""
+        return (*self.lookup_arrays(), np.array([a.hi - a.lo for a in self.axes]))
+
     def refined(self) -> Grid:
         """The grid with every step halved; it contains every node of this one (a bounded axis of
         ``n`` nodes gets ``2n - 1``, a periodic one ``2n``)."""
@@ -342,10 +347,7 @@ class Grid:
         n, corners = x.shape[1], 2 ** self.ndim
         index = np.empty((n, corners), dtype=np.int64)
         weight = np.empty((n, corners))
-        axes = self.axes
-        corner_table(x, np.array([a.lo for a in axes]), self.steps,
-                     np.array([a.n for a in axes], dtype=np.int64), self.periodic,
-                     np.array([a.hi - a.lo for a in axes]), index, weight)
+        corner_table(x, *self.corner_arrays(), index, weight)
         return index, weight
 
     def interpolate(self, values: np.ndarray, x) -> np.ndarray:

@@ -247,11 +247,8 @@ def face_corner_weights(grid: Grid, faces: TargetFaces, x: np.ndarray):
     index = np.empty((n, corners), dtype=np.int64)
     weight = np.empty((n, corners))
     face = np.empty(n)
-    axes = grid.axes
-    face_corner_table(x, np.array([a.lo for a in axes]), np.asarray(grid.steps, dtype=float),
-                      np.array([a.n for a in axes], dtype=np.int64), grid.periodic,
-                      np.array([a.hi - a.lo for a in axes]), faces.node_in, faces.lo, faces.hi,
-                      faces.tol, index, weight, face)
+    face_corner_table(x, *grid.corner_arrays(), faces.node_in, faces.lo, faces.hi, faces.tol,
+                      index, weight, face)
     return index, weight, face
 
 
