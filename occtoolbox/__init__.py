@@ -6,6 +6,9 @@ many such controllers with the Markov-inequality rule of Theorem 1.
 """
 
 from ._version import __version__
+from .core import kernel_cache  # noqa: F401  (first: it tells numba where the kernels' machine code goes)
+
+# isort: split
 from .chains.chain import MarkovChain, build_chain
 from .definition.dynamics import SDE, ControlSet
 from .definition.grid import Axis, Grid

@@ -1,12 +1,12 @@
 """Compile every numba kernel ahead of the first real run (``occtoolbox warmup``).
 
-The kernels are compiled on first use and kept in numba's on-disk cache (``__pycache__`` beside the
-installed sources, or numba's user cache where that is read-only). The first run after ``pip
-install`` therefore pays for the compilation of every kernel it touches. ``warm_up`` touches them
-all once, on small problems, so that the first ``solve``, ``check`` or study after it only loads
-them. It solves a coarse copy of the paper's segment with both schemes and both HJB solvers,
-evaluates U on one grid and on two, flies a closed loop with both lookups, and simulates the
-intercept with the compiled supervisor and with one driven from Python. Grids this small would
+The kernels are compiled on first use and kept in numba's on-disk cache, in occtoolbox's user cache
+folder (:mod:`occtoolbox.core.kernel_cache`; ``NUMBA_CACHE_DIR`` where that is set). The first run
+after ``pip install`` therefore pays for the compilation of every kernel it touches. ``warm_up``
+touches them all once, on small problems, so that the first ``solve``, ``check`` or study after it
+only loads them. It solves a coarse copy of the paper's segment with both schemes and both HJB
+solvers, evaluates U on one grid and on two, flies a closed loop with both lookups, and simulates
+the intercept with the compiled supervisor and with one driven from Python. Grids this small would
 build their chains with numpy; the chain kernels are forced, as a large grid would use them.
 """
 
