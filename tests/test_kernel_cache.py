@@ -7,6 +7,7 @@ import json
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -47,6 +48,7 @@ def _index_files(folder: Path) -> list[str]:
 
 @pytest.mark.skipif(sys.platform != "linux", reason="platformdirs reads XDG_CACHE_HOME on Linux")
 def test_kernels_are_cached_in_the_users_folder_and_loaded_from_it(tmp_path):
+    start = time.time()
     first = _run(tmp_path)
     second = _run(tmp_path)
     assert first["out"] == second["out"] == [0.0, 2.0, 4.0, 6.0] and first["index"] == 0
@@ -55,6 +57,9 @@ def test_kernels_are_cached_in_the_users_folder_and_loaded_from_it(tmp_path):
     names = _index_files(tmp_path / "xdg" / "occtoolbox" / "numba")
     assert any(n.startswith("kernels.scale_into-") for n in names)
     assert any(n.startswith("table_kernels.nearest_index-") for n in names)
+    # and nothing new beside the sources (an older install's files may be there)
+    beside = Path(solver_kernels.__file__).parent / "__pycache__"
+    assert all(f.stat().st_mtime < start for f in beside.glob("kernels.scale_into-*"))
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="platformdirs reads XDG_CACHE_HOME on Linux")

@@ -25,7 +25,7 @@ from pathlib import Path
 import platformdirs
 from numba.core import caching, config
 
-# numba >= 0.61 names these without the underscore
+# recent numba releases name these without the leading underscore, older ones with it
 _USER_PROVIDED = getattr(caching, "UserProvidedCacheLocator",
                          getattr(caching, "_UserProvidedCacheLocator", None))
 _CACHE_IMPL = getattr(caching, "CacheImpl", getattr(caching, "_CacheImpl", None))
