@@ -308,14 +308,16 @@ def min_time_peers(n_r: int, step: float, count: int, horizon: float) -> dict:
         out[f"occtoolbox sigma=0 {scheme} chain (mca-vi, tol 1e-4)"] = {
             "seconds": round(seconds, 3), "iterations": hjb.iterations,
             **errors(chain_problem.grid.interpolate(hjb.value, x0))}
-    # the semi-Lagrangian chain with the HJB choosing among step lengths ([scheme] courants)
+    # the semi-Lagrangian chain with the HJB choosing among step lengths ([scheme] courants): its
+    # long steps reach the target from everywhere, and policy iteration converges there, with the
+    # same V at these states as value iteration in a quarter of the time (docs/performance.md)
     ladder = deterministic_problem(n_r, step, "semi-lagrangian", courants=STEP_LADDER)
     t0 = time.perf_counter()
-    hjb = get_solver("mca-vi").solve(ladder, options=SolveOptions(tol=1e-4))
+    hjb = get_solver("mca-pi").solve(ladder, options=SolveOptions(tol=1e-4))
     seconds = time.perf_counter() - t0
-    out[f"occtoolbox sigma=0 semi-lagrangian chain, steps {list(STEP_LADDER)} (mca-vi, tol "
+    out[f"occtoolbox sigma=0 semi-lagrangian chain, steps {list(STEP_LADDER)} (mca-pi, tol "
         "1e-4)"] = {"seconds": round(seconds, 3), "iterations": hjb.iterations,
-                    **errors(ladder.grid.interpolate(hjb.value, x0))}
+                    "status": hjb.status, **errors(ladder.grid.interpolate(hjb.value, x0))}
     if importlib.util.find_spec("hj_reachability") is None:
         out["hj_reachability"] = "skipped: pip install hj-reachability (JAX, CPU)"
     else:
