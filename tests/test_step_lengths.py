@@ -4,12 +4,14 @@ control held for each step, and V comes out far closer to the exact minimum time
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from occtoolbox import ProblemFileError
 from occtoolbox.chains.chain import build_chain
+from occtoolbox.chains.semi_lagrangian import shared_rungs
 from occtoolbox.definition.problem_file import problem_from_dict, read_toml
 from occtoolbox.definition.scheme import Scheme
 from occtoolbox.errors import ArgumentError
@@ -70,6 +72,42 @@ def test_the_chain_of_several_step_lengths_is_each_steps_chain_side_by_side():
         np.testing.assert_array_equal(chain.dt[:, actions], single.dt)
     np.testing.assert_array_equal(chain.control_of(np.arange(2 * K)), np.tile(np.arange(K), 2))
     assert ladder.hash != problem_from_dict(_double_integrator(41)).hash
+
+
+@pytest.mark.parametrize("sigma", [0.0, 0.5])
+def test_steps_that_share_their_substeps_are_built_from_one_path_to_the_bit(sigma):
+    """On the ladder [1, 2, ..., 32] the rungs 4 to 32 take one-cell substeps, and are read off
+    the path of the rung of 32 (semi_lagrangian.shared_rungs); each is still the chain of its own
+    step to the bit, with noise (branches, bridges) and without (the entry into the box)."""
+    data = _double_integrator(41, LADDER)
+    data["parameters"]["sigma"] = sigma
+    ladder = problem_from_dict(data)
+    rungs = [replace(ladder, scheme=ladder.scheme.with_courant(c)) for c in LADDER]
+    assert shared_rungs(rungs) == [[2, 3, 4, 5], [0], [1]]
+    chain = build_chain(ladder)
+    K = ladder.controls.size
+    for rung, courant in enumerate(LADDER):
+        data = _double_integrator(41)
+        data["parameters"]["sigma"] = sigma
+        data["scheme"].update(courant=courant, substeps=max(4, math.ceil(courant)))
+        single = build_chain(problem_from_dict(data))
+        actions = slice(rung * K, (rung + 1) * K)
+        np.testing.assert_array_equal(chain.prob[:, actions], single.prob)
+        np.testing.assert_array_equal(chain.neighbours[:, actions], single.neighbours)
+        np.testing.assert_array_equal(chain.dt[:, actions], single.dt)
+
+
+def test_only_one_cell_substeps_of_uncapped_steps_are_shared():
+    def rungs(courants, **scheme):
+        data = _double_integrator(41, courants)
+        data["scheme"].update(scheme)
+        problem = problem_from_dict(data)
+        return [replace(problem, scheme=problem.scheme.with_courant(c)) for c in courants]
+
+    assert shared_rungs(rungs([1.5, 6.0])) == [[0], [1]]
+    assert shared_rungs(rungs([4, 8, 12, 16])) == [[0, 1, 3], [2]]
+    assert shared_rungs(rungs([8, 16], substeps=16)) == [[1], [0]]
+    assert shared_rungs(rungs(LADDER, max_step=0.5)) == [[i] for i in range(len(LADDER))]
 
 
 @pytest.mark.parametrize("method", ["mca-vi", "mca-lp"])

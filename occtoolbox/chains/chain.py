@@ -14,7 +14,7 @@ Kolmogorov).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -22,7 +22,6 @@ from occtoolbox.chains import kernels as chain_kernels
 from occtoolbox.chains import semi_lagrangian
 from occtoolbox.chains.on_the_fly import build_on_the_fly
 from occtoolbox.chains.states import AVOID, TARGET, ByStatus, describe_state
-from occtoolbox.core.checks import require_memory
 from occtoolbox.definition.problem import SegmentProblem
 from occtoolbox.errors import DimensionError, DynamicsError
 
@@ -260,15 +259,9 @@ def build_chain(problem: SegmentProblem, dtype=None):
     dtype = scheme.dtype if dtype is None else dtype
     build = TRANSITIONS[scheme.name]
     if scheme.courants:
-        # each step length's chain in turn, side by side along the actions
-        parts = [build(replace(problem, scheme=scheme.with_courant(scheme.courants[0])), fields,
-                       dtype)]
-        one = sum(array.nbytes for array in parts[0])
-        # every step's arrays, and the joined chain while they are copied into it
-        require_memory(f"the chain of {len(scheme.courants)} step lengths", 2 * one *
-                       len(scheme.courants), "use fewer step lengths ([scheme] courants)")
-        parts += [build(replace(problem, scheme=scheme.with_courant(c)), fields, dtype)
-                  for c in scheme.courants[1:]]
+        # each step length's chain (steps that share their substeps from one path), side by side
+        # along the actions
+        parts = semi_lagrangian.ladder_transitions(problem, fields, dtype)
         prob, neighbours, dt = (np.concatenate(arrays, axis=1) for arrays in zip(*parts, strict=True))
         del parts
     else:

@@ -27,6 +27,7 @@ state and control, so every solver runs on it unchanged.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import replace
 from typing import NamedTuple
 
 import numba
@@ -100,7 +101,7 @@ def entry_fraction(grid, box: Box, start: np.ndarray, end: np.ndarray) -> np.nda
 
 
 def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid: np.ndarray,
-                 watch: Box | None, what: str, exact_entry: bool = False):
+                 watch: Box | None, what: str, exact_entry: bool = False, ends=None):
     """Midpoint-rule path of ``drift`` (a function of the states) over ``tau``, stopped where it
     enters the avoid set or enters or leaves ``watch`` (the target on the axes without noise).
 
@@ -113,9 +114,14 @@ def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid:
     (:func:`entry_fraction`): charged to the end of the substep, a path that enters early in it
     would be charged up to a substep too much, and near the target that is a large part of a short
     time (the boat's states within 3 cells of its box, docs/validation.md, "Entering the target").
+
+    With ``ends`` (increasing substep counts, the last ``scheme.substeps``) it returns instead the
+    list of those three arrays as they stand after each of those substeps: the paths of shorter
+    steps made of the same substeps (:func:`shared_rungs`).
     """
     grid = problem.grid
     substeps = problem.scheme.substeps
+    records = []
     y = x.copy()
     n = x.shape[1]
     taken = np.zeros(n)
@@ -123,7 +129,7 @@ def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid:
     started_inside = watch.contains(grid, x) if watch is not None else np.ones(n, dtype=bool)
     since = np.where(started_inside, 0.0, np.inf)
     h = np.where(stopped, 0.0, tau / substeps)
-    for _ in range(substeps):
+    for done in range(substeps):
         b1 = drift(y)
         mid = _clip(grid, y + 0.5 * h * b1)
         b2 = drift(mid)
@@ -147,7 +153,9 @@ def follow_drift(problem, x: np.ndarray, drift, tau: np.ndarray, start_in_avoid:
             stopped = stopped | changed
         if problem.avoid:
             stopped |= ~start_in_avoid & union_contains(problem.avoid, grid, y)
-    return y, taken, since
+        if ends is not None and done + 1 in ends:
+            records.append((y.copy(), taken.copy(), since.copy()))
+    return (y, taken, since) if ends is None else records
 
 
 def _check_finite(problem, x, what: str, *drifts) -> None:
@@ -256,10 +264,13 @@ class _Setup(NamedTuple):
     faces: TargetFaces | None  # the target as the interpolation reads it (None: no target)
 
 
-def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str, prob, nbr):
-    """One step's jumps from the grid states ``x`` under ``drift``, written into ``prob`` and
-    ``nbr`` (``(n, J)``, views of the chain's arrays: every column is written); returns the
-    holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at
+def _steps(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str, rungs):
+    """The jumps of one or more steps from the grid states ``x`` under ``drift``, along one path.
+
+    ``rungs`` holds ``(substeps, prob, nbr)`` per step: the step ends after that many of
+    ``problem``'s substeps (its scheme's ``substeps`` for the last), and its jumps are written
+    into ``prob`` and ``nbr`` (``(n, J)``, views of the chain's arrays: every column is written).
+    Returns each step's holding times ``(n,)``. ``b`` and ``sigma`` are drift and diffusion at
     those states, ``in_avoid`` whether each lies in the avoid set. Every state's jumps depend on
     that state alone, so any block of states gives the rows of the whole grid's step."""
     grid = problem.grid
@@ -271,41 +282,45 @@ def _step(problem, setup: _Setup, drift, x, b, sigma, in_avoid, what: str, prob,
     has_target = setup.target_node >= 0
     spread = 2.0 * problem.diffusion_factor
     tau = step_length(problem, b, sigma, m)
-    moving = np.isfinite(tau) & ((np.abs(b) > 0).any(axis=0) | (sigma > 0).any(axis=0))
-    foot, taken, since = follow_drift(problem, x, drift, np.where(moving, tau, np.inf),
-                                      in_avoid, watch, what, exact_entry=m == 0)
-    moving &= taken > 0
-    branch_points = [(None, foot)] if m == 0 else []
-    for d in axes:
-        amplitude = sigma[d] * np.sqrt(spread * m * taken)
-        for sign in (1.0, -1.0):
-            z = foot.copy()
-            z[d] = z[d] + sign * amplitude
-            branch_points.append((d, z))
-    to_target = np.zeros(n)
-    for i, (d, z) in enumerate(branch_points):
-        # a point beyond an edge crossed whatever target or avoid set touches that edge (clip to
-        # test it); otherwise it is mirrored back, as a reflected diffusion is
-        clipped = _clip(grid, z.copy())
-        stays = union_contains(problem.avoid, grid, clipped) if problem.avoid else np.zeros(n, bool)
-        hit = np.zeros(n)
-        if has_target:
-            hit = problem.target.contains(grid, clipped).astype(float)
-            if d is not None:
-                rate = spread * m * sigma[d] ** 2
-                hit = np.maximum(hit, bridge_hit(problem, d, x, z, taken, since, rate))
-        z = np.where(stays | (hit >= 1.0), clipped, _mirror(grid, z))
-        # the target's faces where they are, not at its nodes: a point beside a face that lies
-        # between nodes sends that part of its weight to the target at the face
-        idx, w, at_face = face_corner_weights(grid, setup.faces, z) if has_target else (
-            *grid.corner_weights(z), 0.0)
-        cols = slice(i * corners_per, (i + 1) * corners_per)
-        prob[:, cols] = np.where(moving[:, None], w * ((1.0 - hit) / branches)[:, None], 0.0)
-        nbr[:, cols] = idx
-        to_target += (hit + (1.0 - hit) * at_face) / branches
-    prob[:, -1] = np.where(moving, to_target, 0.0)
-    nbr[:, -1] = max(setup.target_node, 0)
-    return np.where(moving, taken, np.inf)
+    can_move = np.isfinite(tau) & ((np.abs(b) > 0).any(axis=0) | (sigma > 0).any(axis=0))
+    ends = follow_drift(problem, x, drift, np.where(can_move, tau, np.inf), in_avoid, watch, what,
+                        exact_entry=m == 0, ends=[substeps for substeps, _, _ in rungs])
+    held = []
+    for (foot, taken, since), (_, prob, nbr) in zip(ends, rungs, strict=True):
+        moving = can_move & (taken > 0)
+        branch_points = [(None, foot)] if m == 0 else []
+        for d in axes:
+            amplitude = sigma[d] * np.sqrt(spread * m * taken)
+            for sign in (1.0, -1.0):
+                z = foot.copy()
+                z[d] = z[d] + sign * amplitude
+                branch_points.append((d, z))
+        to_target = np.zeros(n)
+        for i, (d, z) in enumerate(branch_points):
+            # a point beyond an edge crossed whatever target or avoid set touches that edge (clip
+            # to test it); otherwise it is mirrored back, as a reflected diffusion is
+            clipped = _clip(grid, z.copy())
+            stays = (union_contains(problem.avoid, grid, clipped) if problem.avoid else
+                     np.zeros(n, bool))
+            hit = np.zeros(n)
+            if has_target:
+                hit = problem.target.contains(grid, clipped).astype(float)
+                if d is not None:
+                    rate = spread * m * sigma[d] ** 2
+                    hit = np.maximum(hit, bridge_hit(problem, d, x, z, taken, since, rate))
+            z = np.where(stays | (hit >= 1.0), clipped, _mirror(grid, z))
+            # the target's faces where they are, not at its nodes: a point beside a face that lies
+            # between nodes sends that part of its weight to the target at the face
+            idx, w, at_face = face_corner_weights(grid, setup.faces, z) if has_target else (
+                *grid.corner_weights(z), 0.0)
+            cols = slice(i * corners_per, (i + 1) * corners_per)
+            prob[:, cols] = np.where(moving[:, None], w * ((1.0 - hit) / branches)[:, None], 0.0)
+            nbr[:, cols] = idx
+            to_target += (hit + (1.0 - hit) * at_face) / branches
+        prob[:, -1] = np.where(moving, to_target, 0.0)
+        nbr[:, -1] = max(setup.target_node, 0)
+        held.append(np.where(moving, taken, np.inf))
+    return held
 
 
 def transitions(problem, fields, dtype=np.float64, controls=None):
@@ -320,16 +335,72 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
     reads at every point of the path it follows (a lookup table as it is flown: the control changes
     where the path crosses into another cell).
     """
+    return _transitions([problem], fields, dtype, controls)[0]
+
+
+def ladder_transitions(problem, fields, dtype=np.float64) -> list[tuple]:
+    """:func:`transitions` for each step length of ``problem.scheme.courants``, in that order, each
+    rung with at least a substep a cell (``Scheme.with_courant``).
+
+    Rungs whose substeps are one and the same substep are built from one path
+    (:func:`shared_rungs`): the longest one's, read after each shorter one's substeps. Those are the
+    same operations on the same numbers, so each rung's arrays are those of its own build to the
+    bit; on the ladder [1, 2, 4, 8, 16, 32] the drift is followed for 40 substeps instead of 68.
+    """
+    rungs = [replace(problem, scheme=problem.scheme.with_courant(c)) for c in problem.scheme.courants]
+    fields = list(fields)
+    n, K = problem.grid.size, len(fields)
+    J = max(2 * len(noisy_axes(fields)), 1) * 2 ** problem.grid.ndim + 1
+    # every step's arrays, and the joined chain while they are copied into it
+    require_memory(f"the chain of {len(rungs)} step lengths",
+                   2 * len(rungs) * n * K * (J * (np.dtype(dtype).itemsize + 4) + 8),
+                   "use fewer step lengths ([scheme] courants)")
+    parts: dict[int, tuple] = {}
+    for group in shared_rungs(rungs):
+        parts.update(zip(group, _transitions([rungs[i] for i in group], fields, dtype), strict=True))
+    return [parts[i] for i in range(len(rungs))]
+
+
+def shared_rungs(rungs) -> list[list[int]]:
+    """Groups of rung indices (increasing) whose paths are the first substeps of the group's last.
+
+    A rung of courant ``c`` with ``c`` substeps takes substeps of ``tau / c``, the time to cross one
+    cell on the fastest axis (or the noise's share of one). Where ``c`` is a power of two, ``tau``
+    is ``c`` times the one-cell step exactly in floating point (scaling by a power of two rounds
+    nothing), so such rungs share their substeps bit for bit. A capped step (``max_step``) ends
+    where the cap says, and is built alone.
+    """
+    shareable, alone = [], []
+    for i, rung in enumerate(rungs):
+        scheme = rung.scheme
+        c = scheme.courant
+        power_of_two = c >= 1 and float(c).is_integer() and (int(c) & (int(c) - 1)) == 0
+        if power_of_two and scheme.substeps == int(c) and scheme.max_step is None:
+            shareable.append(i)
+        else:
+            alone.append([i])
+    return ([shareable] if shareable else []) + alone
+
+
+def _transitions(rungs, fields, dtype, controls=None) -> list[tuple]:
+    """``(prob, nbr, dt)`` of each problem of ``rungs`` (the same problem with step lengths that
+    end after the first substeps of the last one's: one problem, or a group of
+    :func:`shared_rungs`), from one path a state and control."""
+    problem = rungs[-1]
     fields = list(fields)  # every control's noise decides the branches, so all are needed at once
     grid = problem.grid
     n, K = grid.size, len(fields)
     axes = noisy_axes(fields)
     J = max(2 * len(axes), 1) * 2 ** grid.ndim + 1
-    # the chain (probabilities and int32 neighbours), the fixed-policy system (weights and
+    # the chains (probabilities and int32 neighbours), the fixed-policy system (weights and
     # neighbours) and the build's work arrays
-    require_memory(f"the semi-Lagrangian chain of {n:,} states x {K} controls x {J} jumps",
-                   n * (K * J * (np.dtype(dtype).itemsize + 4) + J * 12)
-                   + numba.get_num_threads() * min(n, BLOCK) * 60 * grid.ndim * 8,
+    what_for = (f"the semi-Lagrangian chain of {n:,} states x {K} controls x {J} jumps"
+                + (f" x {len(rungs)} step lengths" if len(rungs) > 1 else ""))
+    require_memory(what_for,
+                   n * (len(rungs) * K * J * (np.dtype(dtype).itemsize + 4) + J * 12)
+                   # a block's work arrays, and the path where each shorter step ends
+                   + numba.get_num_threads() * min(n, BLOCK) * (60 * grid.ndim
+                                                                + len(rungs) * (grid.ndim + 2)) * 8,
                    "use fewer grid points or controls, or the upwind scheme")
     has_target = problem.target is not None and bool(problem.target_mask.any())
     setup = _Setup(
@@ -339,9 +410,9 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
         # the noisy axes are handled by the branches and their bridges
         _restricted(problem.target, [grid.names[d] for d in axes]) if has_target else None,
         target_faces(grid, problem.target) if has_target else None)
-    prob = np.empty((n, K, J), dtype=dtype)
-    nbr = np.empty((n, K, J), dtype=np.int32)
-    dt = np.empty((n, K))
+    out = [(np.empty((n, K, J), dtype=dtype), np.empty((n, K, J), dtype=np.int32),
+            np.empty((n, K))) for _ in rungs]
+    ends = [rung.scheme.substeps for rung in rungs]
     controls = problem.controls.values if controls is None else controls
     x = problem.coordinates
     blocks = [slice(lo, min(lo + BLOCK, n)) for lo in range(0, n, BLOCK)]
@@ -357,12 +428,16 @@ def transitions(problem, fields, dtype=np.float64, controls=None):
             def drift(y):
                 return problem.sde.evaluate(y, u_sl(y) if along_path else u_sl)[0]
 
-            # written into the chain in place, without a copy of the block's rows
-            dt[sl, k] = _step(problem, setup, drift, x[:, sl], b[:, sl], sigma[:, sl],
-                              setup.in_avoid[sl], what, prob[sl, k], nbr[sl, k])
+            # written into the chains in place, without a copy of the block's rows
+            held = _steps(problem, setup, drift, x[:, sl], b[:, sl], sigma[:, sl],
+                          setup.in_avoid[sl], what,
+                          [(end, prob[sl, k], nbr[sl, k]) for end, (prob, nbr, _) in
+                           zip(ends, out, strict=True)])
+            for (_, _, dt), times in zip(out, held, strict=True):
+                dt[sl, k] = times
 
         # numpy and scipy's ufuncs release the GIL, so blocks run in parallel in threads; the
         # blocks' work arrays, not the whole grid's, are what the build holds on top of the chain
         with ThreadPoolExecutor(max(1, min(numba.get_num_threads(), len(blocks)))) as pool:
             list(pool.map(block_step, blocks))  # re-raises a block's exception (DynamicsError)
-    return prob, nbr, dt
+    return out
