@@ -54,6 +54,20 @@ def test_step_lengths_belong_to_the_stored_semi_lagrangian_chain():
         problem_from_dict(data)
 
 
+def _assert_each_rung_is_its_own_chain(chain, courants, K: int, sigma: float = 0.0) -> None:
+    """Actions ``l K ... (l + 1) K - 1`` of ``chain`` equal, to the bit, the chain of the 41^2
+    double integrator with the one step ``courants[l]`` and at least a substep a cell."""
+    for rung, courant in enumerate(courants):
+        data = _double_integrator(41)
+        data["parameters"]["sigma"] = sigma
+        data["scheme"].update(courant=courant, substeps=max(4, math.ceil(courant)))
+        single = build_chain(problem_from_dict(data))
+        actions = slice(rung * K, (rung + 1) * K)
+        np.testing.assert_array_equal(chain.prob[:, actions], single.prob)
+        np.testing.assert_array_equal(chain.neighbours[:, actions], single.neighbours)
+        np.testing.assert_array_equal(chain.dt[:, actions], single.dt)
+
+
 def test_the_chain_of_several_step_lengths_is_each_steps_chain_side_by_side():
     """Actions ``l K + k``: control k held for the step of courants[l], the same transitions to
     the bit as the chain of that one step, with at least a substep a cell (6 on the rung of 6);
@@ -62,14 +76,7 @@ def test_the_chain_of_several_step_lengths_is_each_steps_chain_side_by_side():
     chain = build_chain(ladder)
     K = ladder.controls.size
     assert chain.step_lengths == 2 and chain.n_controls == 2 * K
-    for rung, courant in enumerate((1.5, 6.0)):
-        data = _double_integrator(41)
-        data["scheme"].update(courant=courant, substeps=max(4, math.ceil(courant)))
-        single = build_chain(problem_from_dict(data))
-        actions = slice(rung * K, (rung + 1) * K)
-        np.testing.assert_array_equal(chain.prob[:, actions], single.prob)
-        np.testing.assert_array_equal(chain.neighbours[:, actions], single.neighbours)
-        np.testing.assert_array_equal(chain.dt[:, actions], single.dt)
+    _assert_each_rung_is_its_own_chain(chain, (1.5, 6.0), K)
     np.testing.assert_array_equal(chain.control_of(np.arange(2 * K)), np.tile(np.arange(K), 2))
     assert ladder.hash != problem_from_dict(_double_integrator(41)).hash
 
@@ -84,17 +91,7 @@ def test_steps_that_share_their_substeps_are_built_from_one_path_to_the_bit(sigm
     ladder = problem_from_dict(data)
     rungs = [replace(ladder, scheme=ladder.scheme.with_courant(c)) for c in LADDER]
     assert shared_rungs(rungs) == [[2, 3, 4, 5], [0], [1]]
-    chain = build_chain(ladder)
-    K = ladder.controls.size
-    for rung, courant in enumerate(LADDER):
-        data = _double_integrator(41)
-        data["parameters"]["sigma"] = sigma
-        data["scheme"].update(courant=courant, substeps=max(4, math.ceil(courant)))
-        single = build_chain(problem_from_dict(data))
-        actions = slice(rung * K, (rung + 1) * K)
-        np.testing.assert_array_equal(chain.prob[:, actions], single.prob)
-        np.testing.assert_array_equal(chain.neighbours[:, actions], single.neighbours)
-        np.testing.assert_array_equal(chain.dt[:, actions], single.dt)
+    _assert_each_rung_is_its_own_chain(build_chain(ladder), LADDER, ladder.controls.size, sigma)
 
 
 def test_only_one_cell_substeps_of_uncapped_steps_are_shared():
