@@ -10,6 +10,7 @@ import numpy as np
 from occtoolbox.chains.chain import build_chain
 from occtoolbox.core.progress import NO_PROGRESS, Progress
 from occtoolbox.core.threads import adaptive_threads
+from occtoolbox.definition.sets import Box
 from occtoolbox.errors import DynamicsError
 from occtoolbox.solving.options import SolveOptions
 from occtoolbox.solving.registry import HJBSolver, register
@@ -67,7 +68,8 @@ CASCADE_REL_TOL = 1e-3
 
 def coarser_problem(problem):
     """The same problem on its grid with every step doubled (:meth:`Grid.coarsened`), or None if
-    the grid cannot be coarsened or that would lose the target.
+    the grid cannot be coarsened or no coarse node lies in the target, even widened by half a
+    coarse step a side (a target between the coarse nodes is widened so).
 
     The cascade interpolates from level to level, so the grids need not nest. Keeping an even
     bounded axis whole, as the cascade once did, left the paper grid's first coarse level
@@ -79,7 +81,16 @@ def coarser_problem(problem):
         return None
     coarse = replace(problem, grid=grid)
     if coarse.target is not None and not coarse.target_mask.any():
-        return None
+        # a target narrower than a coarse cell (a point between the coarse nodes) is widened by
+        # half a coarse step a side, to the nodes around it: a level of the cascade only has to
+        # give policy iteration a first policy, and the fine level alone decides V. Without it
+        # the 181 x 181 x 96 Dubins point had no cascade and ran for over 20 minutes
+        coarse = replace(coarse, target=Box(tuple(
+            (name, lo - 0.5 * grid.axes[grid.index(name)].step,
+             hi + 0.5 * grid.axes[grid.index(name)].step)
+            for name, lo, hi in problem.target.bounds)))
+        if not coarse.target_mask.any():
+            return None
     return coarse
 
 

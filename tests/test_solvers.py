@@ -284,3 +284,30 @@ def test_policy_iteration_stops_where_policies_never_reach_the_target():
         assert "stalled" in pi.message and "mca-vi" in pi.message
     else:
         assert np.abs(pi.value - vi.value).max() <= 1e-4
+
+
+def test_a_target_between_the_coarse_nodes_keeps_policy_iterations_cascade():
+    """A small target around a node of the grid that is not a node of the coarsened grid (a point
+    target, in effect) is widened by half a coarse step a side on the cascade's coarse level, so
+    policy iteration still starts from it (a 181 x 181 x 96 Dubins point ran for over 20 minutes
+    without); V is the fine problem's, as policy iteration from no cascade finds it."""
+    from occtoolbox.definition.problem_file import problem_from_dict, read_toml
+    from occtoolbox.problems import path
+    from occtoolbox.solvers.mca_pi import coarser_problem
+
+    data = read_toml(path("double_integrator_2d.toml"))
+    for axis in data["axis"]:
+        axis["n"] = 121  # step 1/60; the coarsened grid's is 1/30
+    data["target"] = {"x": [1 / 60 - 1 / 300, 1 / 60 + 1 / 300], "v": [1 / 60 - 1 / 300, 1 / 60 + 1 / 300]}
+    problem = problem_from_dict(data)
+    assert problem.target_mask.sum() == 1
+    coarse = coarser_problem(problem)
+    assert coarse is not None and coarse.grid.shape == (61, 61) and coarse.target_mask.any()
+    options = SolveOptions(tol=1e-6)
+    chain = build_chain(problem)
+    cascaded = get_solver("mca-pi").solve(problem, chain, options=options)
+    alone = get_solver("mca-pi").solve(problem, chain, options=options,
+                                       value0=np.zeros(problem.grid.size))
+    assert cascaded.success and alone.success
+    np.testing.assert_allclose(cascaded.value, alone.value, rtol=0,
+                               atol=cascaded.error_bound + alone.error_bound)
