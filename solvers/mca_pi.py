@@ -85,10 +85,9 @@ def coarser_problem(problem):
         # half a coarse step a side, to the nodes around it: a level of the cascade only has to
         # give policy iteration a first policy, and the fine level alone decides V. Without it
         # the 181 x 181 x 96 Dubins point had no cascade and ran for over 20 minutes
+        half = {axis.name: 0.5 * axis.step for axis in grid.axes}
         coarse = replace(coarse, target=Box(tuple(
-            (name, lo - 0.5 * grid.axes[grid.index(name)].step,
-             hi + 0.5 * grid.axes[grid.index(name)].step)
-            for name, lo, hi in problem.target.bounds)))
+            (name, lo - half[name], hi + half[name]) for name, lo, hi in problem.target.bounds)))
         if not coarse.target_mask.any():
             return None
     return coarse
